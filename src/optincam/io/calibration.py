@@ -1,0 +1,219 @@
+"""``calibration.json``: camera, anchor pose, tag height, head width, UKF noise, matching.
+
+Only ``camera`` and ``anchor`` are required; every other key takes the default documented
+on :class:`Calibration` and its parts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from optincam.geometry.anchor import AnchorPose, check_rotation
+from optincam.geometry.camera import CameraModel
+from optincam.io.csvio import write_text_atomic
+from optincam.io.errors import InputFileError
+
+CALIBRATION_VERSION = 1
+
+
+@dataclass(frozen=True)
+class UkfNoise:
+    """UKF noise parameters.
+
+    Attributes:
+        R_los: Observation variances in line of sight: ``(range m^2, azimuth rad^2,
+            elevation rad^2)``. Default: 0.1 m and 4 degrees standard deviation.
+        R_nlos: The same in non-line-of-sight. Default: 0.6 m and 20 degrees.
+        velocity_var: Process-noise variance of the ground velocity (paper: 4.0 m^2).
+        height_var: Process-noise variance of the tag height (paper: 0.25 m^2).
+    """
+
+    R_los: tuple[float, float, float] = (0.1**2, math.radians(4.0) ** 2,
+                                         math.radians(4.0) ** 2)
+    R_nlos: tuple[float, float, float] = (0.6**2, math.radians(20.0) ** 2,
+                                          math.radians(20.0) ** 2)
+    velocity_var: float = 4.0
+    height_var: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("R_los", "R_nlos"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 3 or not all(math.isfinite(x) and x > 0 for x in v):
+                raise ValueError(f"ukf.{name} must be 3 positive variances, got {v}")
+            object.__setattr__(self, name, v)
+        for name in ("velocity_var", "height_var"):
+            x = float(getattr(self, name))
+            if not (math.isfinite(x) and x > 0):
+                raise ValueError(f"ukf.{name} must be positive, got {x}")
+            object.__setattr__(self, name, x)
+
+
+@dataclass(frozen=True)
+class MatchingParams:
+    """Matching thresholds (paper Sec. V-A).
+
+    Attributes:
+        c_th: Largest admissible time-averaged Mahalanobis cost of a tag-tracklet pair.
+        u_th: Tag moments whose covariance's largest eigenvalue (m^2) exceeds this are
+            excluded from the costs.
+    """
+
+    c_th: float = 1.5
+    u_th: float = 1.5
+
+    def __post_init__(self) -> None:
+        for name in ("c_th", "u_th"):
+            x = float(getattr(self, name))
+            if not (math.isfinite(x) and x > 0):
+                raise ValueError(f"matching.{name} must be positive, got {x}")
+            object.__setattr__(self, name, x)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The system calibration.
+
+    Attributes:
+        camera: The camera model.
+        anchor: The anchor's pose in the world frame.
+        tag_height_m: Height of the tag above the ground (default 1.0 m).
+        head_width_m: Average real head width w_r (default 0.16 m: a typical head-box
+            width; the paper's fitted 0.30 absorbs its detector's box margins).
+        clock_offset_s: ``t_camera = t_uwb + clock_offset_s`` (default 0).
+        ukf: UKF noise.
+        nlos_model: Path of the trained NLoS detector (absolute, resolved against the
+            calibration file), or None for no switching.
+        matching: Matching thresholds.
+        source: The file this was read from, if any.
+    """
+
+    camera: CameraModel
+    anchor: AnchorPose
+    tag_height_m: float = 1.0
+    head_width_m: float = 0.16
+    clock_offset_s: float = 0.0
+    ukf: UkfNoise = field(default_factory=UkfNoise)
+    nlos_model: Path | None = None
+    matching: MatchingParams = field(default_factory=MatchingParams)
+    source: Path | None = None
+
+    def to_dict(self, relative_to: Path | None = None) -> dict:
+        """The spec's JSON form; ``nlos_model`` relative to ``relative_to`` when given."""
+        model = None
+        if self.nlos_model is not None:
+            model = Path(self.nlos_model)
+            if relative_to is not None:
+                try:
+                    model = model.resolve().relative_to(Path(relative_to).resolve())
+                except ValueError:
+                    model = model.resolve()
+            model = str(model)
+        return {
+            "version": CALIBRATION_VERSION,
+            "camera": self.camera.to_dict(),
+            "anchor": self.anchor.to_dict(),
+            "tag_height_m": self.tag_height_m,
+            "head_width_m": self.head_width_m,
+            "clock_offset_s": self.clock_offset_s,
+            "ukf": {"R_los": list(self.ukf.R_los), "R_nlos": list(self.ukf.R_nlos),
+                    "velocity_var": self.ukf.velocity_var, "height_var": self.ukf.height_var},
+            "nlos_model": model,
+            "matching": {"c_th": self.matching.c_th, "u_th": self.matching.u_th},
+        }
+
+    def to_json(self, path: str | Path) -> Path:
+        """Write ``calibration.json`` (``nlos_model`` relative to its folder)."""
+        path = Path(path)
+        return write_text_atomic(path, json.dumps(self.to_dict(path.parent), indent=2) + "\n")
+
+    def with_(self, **changes: object) -> Calibration:
+        """A copy with some fields changed."""
+        return replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str | Path = "calibration.json") -> Calibration:
+        """Build from the JSON form; errors name ``source`` and the key."""
+        source = Path(source)
+        if not isinstance(d, dict):
+            raise InputFileError(source, "calibration must be a JSON object")
+        version = d.get("version", CALIBRATION_VERSION)
+        if version != CALIBRATION_VERSION:
+            raise InputFileError(source, f"unsupported calibration version {version!r} "
+                                         f"(this optincam reads version {CALIBRATION_VERSION})")
+        for key in ("camera", "anchor"):
+            if key not in d:
+                raise InputFileError(source, f"missing key '{key}'")
+        camera = CameraModel.from_dict(d["camera"], f"{source} (key 'camera')")
+        a = d["anchor"]
+        if not isinstance(a, dict) or "position_m" not in a or "rotation" not in a:
+            raise InputFileError(source, "'anchor' needs 'position_m' and 'rotation'")
+        try:
+            pos = np.asarray(a["position_m"], float)
+            rot = np.asarray(a["rotation"], float)
+        except (TypeError, ValueError):
+            raise InputFileError(source, "'anchor' values must be numeric") from None
+        if pos.shape != (3,) or not np.isfinite(pos).all():
+            raise InputFileError(source, "'anchor.position_m' must be 3 finite numbers")
+        why = check_rotation(rot)
+        if why:
+            raise InputFileError(source, f"'anchor.rotation' is not a rotation matrix: {why}")
+        anchor = AnchorPose(pos, rot)
+
+        def number(key: str, default: float, positive: bool = True) -> float:
+            v = d.get(key, default)
+            if v is None:
+                return default
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                raise InputFileError(source, f"'{key}' must be a number, got {v!r}") from None
+            if not math.isfinite(x) or (positive and x <= 0):
+                raise InputFileError(source, f"'{key}' must be a {'positive ' if positive else ''}"
+                                             f"finite number, got {v!r}")
+            return x
+
+        defaults = cls.__dataclass_fields__
+        try:
+            u = d.get("ukf") or {}
+            du = UkfNoise()
+            ukf = UkfNoise(R_los=tuple(u.get("R_los", du.R_los)),
+                           R_nlos=tuple(u.get("R_nlos", du.R_nlos)),
+                           velocity_var=u.get("velocity_var", du.velocity_var),
+                           height_var=u.get("height_var", du.height_var))
+            m = d.get("matching") or {}
+            dm = MatchingParams()
+            matching = MatchingParams(c_th=m.get("c_th", dm.c_th), u_th=m.get("u_th", dm.u_th))
+        except (TypeError, ValueError) as e:
+            raise InputFileError(source, str(e)) from None
+        model = d.get("nlos_model")
+        model_path = None
+        if model is not None:
+            if not isinstance(model, str) or not model:
+                raise InputFileError(source, "'nlos_model' must be null or a path string")
+            model_path = Path(model)
+            if not model_path.is_absolute():
+                model_path = (source.parent / model_path).resolve()
+        return cls(
+            camera=camera, anchor=anchor,
+            tag_height_m=number("tag_height_m", defaults["tag_height_m"].default),
+            head_width_m=number("head_width_m", defaults["head_width_m"].default),
+            clock_offset_s=number("clock_offset_s", 0.0, positive=False),
+            ukf=ukf, nlos_model=model_path, matching=matching, source=source,
+        )
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> Calibration:
+        """Read ``calibration.json``."""
+        path = Path(path)
+        if not path.is_file():
+            raise InputFileError(path, "calibration file not found")
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise InputFileError(path, f"invalid JSON: {e.msg}", e.lineno) from None
+        return cls.from_dict(d, path)
