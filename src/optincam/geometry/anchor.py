@@ -89,13 +89,15 @@ class AnchorPose:
         r = np.asarray(range_m, float)
         az = np.broadcast_to(np.asarray(azimuth_rad, float), r.shape)
         dz = np.asarray(z_world_m, float) - self.position_m[2]
-        # Exact for a level anchor; a few fixed-point steps on the world height correct
-        # for a tilted one.
-        el = np.arcsin(np.clip(dz / np.maximum(r, 1e-9), -1.0, 1.0))
-        for _ in range(3):
-            pw = self.polar_to_world(np.stack([r, az, el], -1))
-            el = el + np.arcsin(np.clip((np.asarray(z_world_m) - pw[..., 2])
-                                        / np.maximum(r, 1e-9), -1, 1))
+        # World height of the local direction d(el) = (cos el cos az, cos el sin az, sin el)
+        # is A cos(el) + B sin(el) = C sin(el + phi): solve for el nearest the horizon.
+        Rz = self.rotation[2]
+        A = Rz[0] * np.cos(az) + Rz[1] * np.sin(az)
+        B = Rz[2]
+        C = np.hypot(A, B)
+        phi = np.arctan2(A, B)
+        el = np.arcsin(np.clip(dz / np.maximum(r * C, 1e-12), -1.0, 1.0)) - phi
+        el = (el + np.pi) % (2 * np.pi) - np.pi
         return self.polar_to_world(np.stack([r, az, el], -1))
 
     def to_dict(self) -> dict:
