@@ -1,0 +1,169 @@
+"""``optincam``: demo, simulate, calibrate, run, evaluate, camera.
+
+Each command is a thin wrapper over library functions; bad input ends with a one-line
+message naming the file, line and problem, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from optincam import __version__
+from optincam.io.errors import InputFileError
+
+
+class Progress:
+    """Prints stage progress to stderr, at most a few times per second per stage."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet
+        self._last: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        if fraction < 1.0 and now - self._last.get(stage, 0.0) < 0.5:
+            return
+        self._last[stage] = now
+        end = "\n" if fraction >= 1.0 else "\r"
+        print(f"  [{now - self._t0:6.1f} s] {stage}: {100 * fraction:5.1f}%", end=end,
+              file=sys.stderr, flush=True)
+
+    def say(self, text: str) -> None:
+        """A line of progress text."""
+        if not self.quiet:
+            print(f"  [{time.perf_counter() - self._t0:6.1f} s] {text}", file=sys.stderr,
+                  flush=True)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from optincam.config import RunConfig
+    from optincam.pipeline import run_recording
+
+    config = RunConfig.from_json(args.config) if args.config else RunConfig()
+    if args.delay is not None:
+        if args.delay < 0:
+            raise ValueError("--delay must be >= 0")
+        config = replace(config, online=replace(config.online, delay_s=args.delay))
+    if args.debug_video:
+        config = replace(config, masking=replace(config.masking, debug_video=True))
+    result = run_recording(args.recording, args.calibration, args.out, online=args.online,
+                           detector_path=args.detector, config=config,
+                           write_video=not args.no_video, progress=Progress(args.quiet))
+    s = result.summary
+    c = s["counts"]
+    print(f"run ({s['mode']}): {c['frames']} frames, {c['tags']} tags, {c['tracklets']} "
+          f"tracklets, {c['revealed_tracklets']} revealed; {s['timings_s']['total']:.2f} s "
+          f"({s['fps_total']} fps) -> {result.out_dir}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from optincam.evaluation.metrics import evaluate_run
+    from optincam.evaluation.report import write_evaluation
+
+    result = evaluate_run(args.run_dir, args.gt)
+    files = write_evaluation(result, args.out or args.run_dir)
+    ident = result["identification"]
+    line = (f"recall {ident['recall']:.3f}, misidentification "
+            f"{ident['misidentification_rate']:.3%}, leak rate {ident['leak_rate']:.3%}")
+    if "tag_tracks" in result:
+        line += f", tag track RMSE {result['tag_tracks']['rmse_m']:.3f} m"
+    if "ground_positions" in result:
+        line += f", ground error median {result['ground_positions']['median_m']:.3f} m"
+    print(f"{line} -> {files['json']}")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from optincam.calibration import calibrate_recording
+
+    calib, report = calibrate_recording(args.recording, args.out, camera_path=args.camera)
+    print(report)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from optincam.demo import run_demo
+
+    report = run_demo(Path(args.out), seed=args.seed, progress=Progress(args.quiet))
+    print(f"demo written to {args.out}/ (report: {report})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of all commands."""
+    p = argparse.ArgumentParser(prog="optincam", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"optincam {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="simulate a scene, run, evaluate, write video and report")
+    d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    d.add_argument("--seed", type=int, default=7, help="simulation seed (default 7)")
+    d.add_argument("--quiet", action="store_true", help="no progress lines")
+    d.set_defaults(func=_cmd_demo)
+
+    from optincam.sim import cli as sim_cli
+
+    sim_cli.add_parser(sub)
+
+    c = sub.add_parser("calibrate", help="system calibration from a walking demonstration")
+    c.add_argument("recording", help="the calibration-walk recording folder")
+    c.add_argument("--out", required=True, help="calibration.json to write")
+    c.add_argument("--camera", help="camera.json to use instead of the recording's")
+    c.set_defaults(func=_cmd_calibrate)
+
+    r = sub.add_parser("run", help="the pipeline: tag tracks, tracklets, identities, video")
+    r.add_argument("recording", help="recording folder")
+    r.add_argument("--calibration", required=True, help="calibration.json")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--online", action="store_true", help="decide each frame causally")
+    r.add_argument("--delay", type=float, default=None,
+                   help="online output delay in seconds (default 0: strictly causal)")
+    r.add_argument("--detector", help="ONNX detector to run on the video "
+                                      "(instead of detections.csv)")
+    r.add_argument("--config", help="run configuration JSON (see optincam.config)")
+    r.add_argument("--debug-video", action="store_true", help="also write debug.mp4")
+    r.add_argument("--no-video", action="store_true", help="skip masked.mp4")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.set_defaults(func=_cmd_run)
+
+    e = sub.add_parser("evaluate", help="recall, misidentifications, leaks vs ground truth")
+    e.add_argument("run_dir", help="output folder of optincam run")
+    e.add_argument("--gt", required=True, help="the recording's gt.csv")
+    e.add_argument("--out", help="where to write evaluation.json/png (default RUN_DIR)")
+    e.set_defaults(func=_cmd_evaluate)
+
+    from optincam.vision import cli as camera_cli
+
+    camera_cli.add_parser(sub)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except InputFileError as e:
+        print(f"optincam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as e:
+        print(f"optincam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Run configuration: the stage configs composed, loadable from one JSON file.
+
+Every field has a documented default on its stage's dataclass; a configuration file need
+only name what it changes, e.g. ``{"uwb": {"max_silence_s": 3.0}, "matching": {...}}``.
+Unknown keys are errors (a typo must not silently fall back to a default). Every run
+writes the resolved configuration into ``run.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from optincam.io.errors import InputFileError
+from optincam.matching.matcher import MatchingConfig
+from optincam.uwb.tracker import UwbTrackerConfig
+from optincam.vision.ground import GroundConfig
+from optincam.vision.tracking import PersonTrackerConfig
+
+
+def to_dict(obj: Any) -> Any:
+    """Dataclasses (nested), tuples, paths -> JSON-ready values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def from_dict(cls: type, data: dict, where: str = "config") -> Any:
+    """Build dataclass ``cls`` from ``data``, recursing into nested dataclass fields.
+
+    Raises:
+        ValueError: Unknown key or a value the dataclass rejects.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {', '.join(unknown)} "
+                         f"(known: {', '.join(fields)})")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints.get(name)
+        sub = _dataclass_in(hint)
+        if sub is not None and isinstance(value, dict):
+            kwargs[name] = from_dict(sub, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def _dataclass_in(hint: Any) -> type | None:
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return hint
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        for h in typing.get_args(hint):
+            if isinstance(h, type) and dataclasses.is_dataclass(h):
+                return h
+    return None
+
+
+@dataclass(frozen=True)
+class MaskingConfig:
+    """Masking settings.
+
+    Attributes:
+        dilate_frac: Each revealed box grows by this fraction of its size on every side.
+        dilate_px: And by this many pixels.
+        background_frames: Frames sampled for the median background (when no clean
+            background image is given).
+        debug_video: Also write the annotated ``debug.mp4``.
+    """
+
+    dilate_frac: float = 0.05
+    dilate_px: int = 4
+    background_frames: int = 50
+    debug_video: bool = False
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Online mode.
+
+    Attributes:
+        delay_s: Output delay: frame t is decided from data up to t + delay_s (0: causal).
+        window_s: Length of the sliding matching window.
+    """
+
+    delay_s: float = 0.0
+    window_s: float = 20.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything ``optincam run`` can be told, by stage."""
+
+    uwb: UwbTrackerConfig = field(default_factory=UwbTrackerConfig)
+    person_tracking: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    masking: MaskingConfig = field(default_factory=MaskingConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> RunConfig:
+        """Read a configuration file (JSON); errors name the file and the key."""
+        path = Path(path)
+        if not path.is_file():
+            raise InputFileError(path, "configuration file not found")
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise InputFileError(path, f"invalid JSON: {e.msg}", e.lineno) from None
+        try:
+            return from_dict(cls, data)
+        except ValueError as e:
+            raise InputFileError(path, str(e)) from None

@@ -1,0 +1,102 @@
+"""``optincam demo``: simulate a scene, run the pipeline, evaluate, write a report."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from optincam.config import RunConfig
+from optincam.io.csvio import write_text_atomic
+
+DEMO_PEOPLE = 12
+DEMO_TAGS = 2
+DEMO_SECONDS = 60.0
+DEMO_WALK_SECONDS = 20.0
+
+
+def _fmt(x: float | None, pct: bool = False) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "n/a"
+    return f"{x:.2%}" if pct else f"{x:.3f}"
+
+
+def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
+    """Simulate 12 people with 2 tags for 60 s (plus a 20 s calibration walk), run with the
+    simulator's true calibration, evaluate, and write the opt-in video, the debug video and
+    ``REPORT.md`` into ``out``.
+
+    Returns:
+        The report's path.
+    """
+    from optincam.evaluation.metrics import evaluate_run
+    from optincam.evaluation.report import write_evaluation
+    from optincam.pipeline import run_recording
+    from optincam.sim import SceneConfig, make_layout, simulate, simulate_calibration_walk
+
+    say = progress.say if progress is not None else (lambda s: None)
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    cfg = SceneConfig(n_people=DEMO_PEOPLE, n_tags=DEMO_TAGS, duration_s=DEMO_SECONDS)
+    say(f"simulating {DEMO_PEOPLE} people, {DEMO_TAGS} tags, {DEMO_SECONDS:.0f} s (seed {seed})")
+    layout = make_layout(cfg, rng)
+    scene = simulate(cfg, rng, layout=layout)
+    walk = simulate_calibration_walk(cfg, rng, DEMO_WALK_SECONDS, layout=layout)
+    rec = out / "recording"
+    scene.write(rec, video=True)
+    walk.write(rec / "calibration_walk", video=False)
+    calib_path = scene.calibration.to_json(out / "calibration.json")
+    t_sim = time.perf_counter() - t0
+
+    say("running the pipeline (true calibration)")
+    config = RunConfig()
+    config = replace(config, masking=replace(config.masking, debug_video=True))
+    result = run_recording(rec, calib_path, out, config=config, progress=progress)
+    say("evaluating")
+    ev = evaluate_run(out, rec / "gt.csv")
+    write_evaluation(ev, out)
+    try:
+        from optincam.masking.birdseye import plot_birdseye
+
+        plot_birdseye(result.tag_tracks, result.tracklets, result.identities,
+                      out / "birdseye.png")
+        birdseye = "![bird's-eye view](birdseye.png)"
+    except ImportError:
+        birdseye = ""
+
+    ident = ev["identification"]
+    s = result.summary
+    lines = [
+        "# optincam demo report", "",
+        f"Simulated scene: {DEMO_PEOPLE} people, {DEMO_TAGS} carrying tags, "
+        f"{DEMO_SECONDS:.0f} s at 10 fps (seed {seed}); run offline with the simulator's "
+        f"true calibration (`calibration.json`).", "",
+        "| figure | value |", "| --- | --- |",
+        f"| recall | {_fmt(ident['recall'])} |",
+        f"| misidentification rate | {_fmt(ident['misidentification_rate'], True)} |",
+        f"| leak rate (non-consenting person-frames revealed) | "
+        f"{_fmt(ident['leak_rate'], True)} |",
+    ]
+    for tag, v in ident["per_tag"].items():
+        lines.append(f"| recall of {tag} | {_fmt(v['recall'])} ({v['frames']} frames) |")
+    if "tag_tracks" in ev:
+        lines.append(f"| tag track RMSE (ground plane) | {_fmt(ev['tag_tracks']['rmse_m'])} m |")
+    if "ground_positions" in ev:
+        lines.append(f"| ground position error, median | "
+                     f"{_fmt(ev['ground_positions']['median_m'])} m |")
+    lines += ["", "Time per stage (s):", "",
+              "| stage | s |", "| --- | --- |"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in s["timings_s"].items()]
+    lines += [f"| simulation (not part of a run) | {t_sim:.3f} |", "",
+              "Files: `masked.mp4` (the opt-in video), `debug.mp4` (annotated), "
+              "`identities.csv`, `tracklets.csv`, `tag_tracks.csv`, `run.json`, "
+              "`evaluation.json`; the recording is in `recording/` (with its calibration "
+              "walk in `recording/calibration_walk/`).", "",
+              "![evaluation](evaluation.png)", "", birdseye, ""]
+    report = write_text_atomic(out / "REPORT.md", "\n".join(lines))
+    say(f"done in {time.perf_counter() - t0:.1f} s")
+    return report

@@ -1,0 +1,247 @@
+"""Identification, privacy and localisation metrics.
+
+Definitions (the paper's, Sec. V-C, made precise):
+
+- Boxes of a run (``identities.csv``) are matched to ground-truth people frame by frame by
+  optimal assignment on IoU (at least ``iou_threshold``).
+- **Recall**: over the frames where an opt-in person (a ground-truth person with a tag)
+  appears, the fraction where the box matched to them is revealed with *their* tag.
+- **Misidentification rate**: over revealed boxes, the fraction whose matched person is not
+  the carrier of the revealed tag (someone else, or nobody).
+- **Leak rate**: over the frames where a non-consenting person (no tag) appears, the
+  fraction where at least ``leak_coverage`` of their ground-truth box lies inside the
+  union of revealed regions (boxes dilated as the masker dilates them). Boxes stand in for
+  pixels: a person partly hidden behind a revealed carrier counts as leaked when the
+  carrier's box covers most of theirs, so this over-counts, never under-counts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Evaluation settings.
+
+    Attributes:
+        iou_threshold: Least IoU for a run box to be matched to a ground-truth box.
+        leak_coverage: Least covered fraction of a non-consenting person's box for a leak.
+        dilate_frac: Dilation of revealed boxes (fraction of box size per side), as masked.
+        dilate_px: Extra dilation in pixels per side.
+    """
+
+    iou_threshold: float = 0.5
+    leak_coverage: float = 0.5
+    dilate_frac: float = 0.05
+    dilate_px: float = 4.0
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes ``a`` (N, 4) against ``b`` (M, 4) -> (N, M)."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    wh = np.clip(rb - lt, 0, None)
+    inter = wh[..., 0] * wh[..., 1]
+    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
+    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def match_boxes_per_frame(frames_a: np.ndarray, boxes_a: np.ndarray, frames_b: np.ndarray,
+                          boxes_b: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
+    """Optimal one-to-one IoU matching, frame by frame.
+
+    Args:
+        frames_a: (N,) frame of each box of ``a``.
+        boxes_a: (N, 4) boxes.
+        frames_b: (M,) frame of each box of ``b``.
+        boxes_b: (M, 4) boxes.
+        iou_threshold: Least IoU of a match.
+
+    Returns:
+        (N,) index into ``b`` of each ``a`` box's match, -1 where unmatched.
+    """
+    out = np.full(len(frames_a), -1, dtype=np.int64)
+    if len(frames_a) == 0 or len(frames_b) == 0:
+        return out
+    order_b = np.argsort(frames_b, kind="stable")
+    fb = frames_b[order_b]
+    for f in np.unique(frames_a):
+        ia = np.flatnonzero(frames_a == f)
+        lo, hi = np.searchsorted(fb, f), np.searchsorted(fb, f, side="right")
+        if hi == lo:
+            continue
+        ib = order_b[lo:hi]
+        iou = iou_matrix(boxes_a[ia], boxes_b[ib])
+        r, c = linear_sum_assignment(-iou)
+        ok = iou[r, c] >= iou_threshold
+        out[ia[r[ok]]] = ib[c[ok]]
+    return out
+
+
+def _dilate(xyxy: np.ndarray, frac: float, px: float) -> np.ndarray:
+    wh = xyxy[:, 2:] - xyxy[:, :2]
+    pad = wh * frac + px
+    return np.concatenate([xyxy[:, :2] - pad, xyxy[:, 2:] + pad], axis=1)
+
+
+def _covered_fraction(box: np.ndarray, revealed: np.ndarray, grid: int = 16) -> float:
+    """Fraction of ``box`` (4,) inside the union of ``revealed`` (K, 4), on a sample grid."""
+    if len(revealed) == 0:
+        return 0.0
+    xs = np.linspace(box[0], box[2], grid)
+    ys = np.linspace(box[1], box[3], grid)
+    gx, gy = np.meshgrid(xs, ys)
+    px, py = gx.ravel()[:, None], gy.ravel()[:, None]
+    inside = ((px >= revealed[:, 0]) & (px <= revealed[:, 2]) & (py >= revealed[:, 1])
+              & (py <= revealed[:, 3])).any(axis=1)
+    return float(inside.mean())
+
+
+def evaluate_identities(identities: Identities, gt: GroundTruth,
+                        config: EvaluationConfig = EvaluationConfig()) -> dict:
+    """Recall, misidentification and leak figures of a run against ground truth.
+
+    Args:
+        identities: The run's identities.
+        gt: Ground truth of the same recording.
+        config: Evaluation settings.
+
+    Returns:
+        A JSON-ready dict with overall figures, per-tag recall and counts.
+    """
+    match = match_boxes_per_frame(gt.frame, gt.xyxy, identities.frame, identities.xyxy,
+                                  config.iou_threshold)
+    carrier = gt.tag_id != ""
+    got_tag = np.where(match >= 0, identities.tag_id[np.clip(match, 0, None)], "")
+    correct = carrier & (match >= 0) & (got_tag == gt.tag_id)
+    per_tag = {}
+    for tag in sorted(set(gt.tag_id[carrier].tolist())):
+        m = gt.tag_id == tag
+        per_tag[tag] = {"frames": int(m.sum()), "recall": float(correct[m].mean())}
+
+    # Misidentifications: revealed boxes that are not their tag's carrier.
+    rev = identities.revealed
+    back = np.full(len(identities), -1, dtype=np.int64)
+    back[match[match >= 0]] = np.flatnonzero(match >= 0)
+    rev_idx = np.flatnonzero(rev)
+    matched_gt = back[rev_idx]
+    ok = (matched_gt >= 0) & (gt.tag_id[np.clip(matched_gt, 0, None)]
+                              == identities.tag_id[rev_idx])
+    n_rev = len(rev_idx)
+    mis_other = int(((matched_gt >= 0) & ~ok).sum())
+    mis_nobody = int((matched_gt < 0).sum())
+
+    # Leaks: non-consenting people covered by revealed regions.
+    leaked = np.zeros(len(gt), bool)
+    coverage = np.zeros(len(gt))
+    rev_frames = identities.frame[rev]
+    rev_boxes = _dilate(identities.xyxy[rev], config.dilate_frac, config.dilate_px)
+    for i in np.flatnonzero(~carrier & np.isin(gt.frame, rev_frames)):
+        coverage[i] = _covered_fraction(gt.xyxy[i], rev_boxes[rev_frames == gt.frame[i]])
+        leaked[i] = coverage[i] >= config.leak_coverage
+    non = ~carrier
+    leaked_people = sorted(set(gt.person_id[leaked].tolist()))
+    n_carrier = int(carrier.sum())
+    return {
+        "recall": float(correct.sum() / n_carrier) if n_carrier else float("nan"),
+        "misidentification_rate": float((mis_other + mis_nobody) / n_rev) if n_rev else 0.0,
+        "leak_rate": float(leaked[non].mean()) if non.any() else 0.0,
+        "leak_mean_coverage": float(coverage[non].mean()) if non.any() else 0.0,
+        "per_tag": per_tag,
+        "counts": {
+            "gt_person_frames": len(gt), "opt_in_person_frames": n_carrier,
+            "correct": int(correct.sum()), "revealed_boxes": n_rev,
+            "misidentified_other_person": mis_other, "misidentified_no_person": mis_nobody,
+            "non_consenting_person_frames": int(non.sum()), "leaked_person_frames":
+                int(leaked.sum()), "leaked_people": leaked_people,
+            "gt_boxes_tracked": int((match >= 0).sum()),
+        },
+        "config": asdict(config),
+    }
+
+
+def evaluate_tag_tracks(tag_tracks: TagTracks, truth_t_s: np.ndarray, truth_tag_id: np.ndarray,
+                        truth_xyz_m: np.ndarray) -> dict:
+    """Ground-plane error of tag tracks against true tag positions.
+
+    The track is interpolated (linearly, per tag) to the truth times inside its span.
+
+    Returns:
+        ``{"rmse_m", "median_m", "p95_m", "per_tag": {...}}``.
+    """
+    errs_all = []
+    per_tag = {}
+    for tag in sorted(set(np.asarray(truth_tag_id).tolist())):
+        tr = tag_tracks.of_tag(tag)
+        m = np.asarray(truth_tag_id) == tag
+        t = np.asarray(truth_t_s)[m]
+        if len(tr) < 2:
+            per_tag[tag] = {"n": 0}
+            continue
+        inside = (t >= tr.t_s[0]) & (t <= tr.t_s[-1])
+        est = np.column_stack([np.interp(t[inside], tr.t_s, tr.xyz_world_m[:, k])
+                               for k in range(2)])
+        e = np.linalg.norm(est - np.asarray(truth_xyz_m)[m][inside, :2], axis=1)
+        errs_all.append(e)
+        per_tag[tag] = {"n": int(len(e)), "rmse_m": float(np.sqrt(np.mean(e**2))),
+                        "median_m": float(np.median(e))}
+    e = np.concatenate(errs_all) if errs_all else np.zeros(0)
+    if len(e) == 0:
+        return {"rmse_m": float("nan"), "median_m": float("nan"), "p95_m": float("nan"),
+                "per_tag": per_tag}
+    return {"rmse_m": float(np.sqrt(np.mean(e**2))), "median_m": float(np.median(e)),
+            "p95_m": float(np.percentile(e, 95)), "per_tag": per_tag, "errors_m": e}
+
+
+def evaluate_ground_positions(tracklets: Tracklets, gt: GroundTruth,
+                              iou_threshold: float = 0.5) -> dict:
+    """Error of tracklets' ground positions against the matched people's true positions."""
+    match = match_boxes_per_frame(tracklets.frame, tracklets.xyxy, gt.frame, gt.xyxy,
+                                  iou_threshold)
+    ok = (match >= 0) & np.isfinite(tracklets.xy_world_m).all(axis=1)
+    e = np.linalg.norm(tracklets.xy_world_m[ok] - gt.xy_world_m[match[ok]], axis=1)
+    out: dict = {"n": int(ok.sum()),
+                 "median_m": float(np.median(e)) if len(e) else float("nan"),
+                 "p90_m": float(np.percentile(e, 90)) if len(e) else float("nan"),
+                 "by_method": {}}
+    for method in ("head", "foot"):
+        mm = tracklets.ground_method[ok] == method
+        if mm.any():
+            out["by_method"][method] = {"n": int(mm.sum()), "median_m": float(np.median(e[mm]))}
+    out["errors_m"] = e
+    return out
+
+
+def evaluate_run(run_dir: str | Path, gt_path: str | Path,
+                 config: EvaluationConfig = EvaluationConfig()) -> dict:
+    """All figures for a run folder against ``gt.csv`` (and ``tags_gt.csv`` beside it, if
+    present). Error arrays are returned under keys ending in ``errors_m`` for plotting."""
+    run_dir, gt_path = Path(run_dir), Path(gt_path)
+    gt = GroundTruth.from_csv(gt_path)
+    identities = Identities.from_csv(run_dir / "identities.csv")
+    result: dict = {"identification": evaluate_identities(identities, gt, config)}
+    tracklets_path = run_dir / "tracklets.csv"
+    if tracklets_path.is_file():
+        result["ground_positions"] = evaluate_ground_positions(
+            Tracklets.from_csv(tracklets_path), gt, config.iou_threshold)
+    tags_gt = gt_path.parent / "tags_gt.csv"
+    tracks_path = run_dir / "tag_tracks.csv"
+    if tags_gt.is_file() and tracks_path.is_file():
+        from optincam.io.csvio import Column, read_csv_columns
+
+        tab = read_csv_columns(tags_gt, (Column("t_s"), Column("tag_id", "str"), Column("x_m"),
+                                         Column("y_m"), Column("z_m")), what="tag truth")
+        c = tab.columns
+        result["tag_tracks"] = evaluate_tag_tracks(
+            TagTracks.from_csv(tracks_path), c["t_s"], c["tag_id"],
+            np.column_stack([c["x_m"], c["y_m"], c["z_m"]]))
+    return result

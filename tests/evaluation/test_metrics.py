@@ -1,0 +1,102 @@
+"""Evaluation metrics on hand-made cases whose answers are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from optincam.evaluation.metrics import (
+    evaluate_ground_positions,
+    evaluate_identities,
+    evaluate_tag_tracks,
+    iou_matrix,
+    match_boxes_per_frame,
+)
+from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets
+
+A = [0.0, 0.0, 10.0, 30.0]   # carrier of tag0
+B = [50.0, 0.0, 60.0, 30.0]  # non-consenting person
+C = [5.0, 0.0, 15.0, 30.0]   # non-consenting person overlapping A half-way
+
+
+def gt_two_frames() -> GroundTruth:
+    return GroundTruth(frame=[0, 0, 1, 1], person_id=["a", "b", "a", "b"],
+                       xyxy=[A, B, A, B], tag_id=["tag0", "", "tag0", ""],
+                       xy_world_m=np.zeros((4, 2)))
+
+
+def ids(frames, boxes, tags) -> Identities:
+    n = len(frames)
+    return Identities(frame=frames, t_s=np.asarray(frames) * 0.1, track_id=np.arange(n),
+                      xyxy=boxes, tag_id=tags, confidence=np.ones(n))
+
+
+def test_iou_and_matching():
+    iou = iou_matrix(np.array([A, B]), np.array([A, C]))
+    np.testing.assert_allclose(iou, [[1.0, 1 / 3], [0.0, 0.0]])
+    m = match_boxes_per_frame(np.array([0, 0, 1]), np.array([A, B, A]),
+                              np.array([0, 1]), np.array([B, C]), 0.3)
+    assert m.tolist() == [-1, 0, 1]
+
+
+def test_perfect_run():
+    r = evaluate_identities(ids([0, 0, 1, 1], [A, B, A, B], ["tag0", "", "tag0", ""]),
+                            gt_two_frames())
+    assert r["recall"] == 1.0 and r["misidentification_rate"] == 0.0 and r["leak_rate"] == 0.0
+
+
+def test_swapped_identity_is_a_misidentification_and_a_leak():
+    r = evaluate_identities(ids([0, 0, 1, 1], [A, B, A, B], ["tag0", "", "", "tag0"]),
+                            gt_two_frames())
+    assert r["recall"] == 0.5
+    assert r["misidentification_rate"] == 0.5
+    assert r["leak_rate"] == 0.5
+    assert r["counts"]["leaked_people"] == ["b"]
+
+
+def test_everything_masked_has_zero_recall_and_no_leak():
+    r = evaluate_identities(ids([0, 0, 1, 1], [A, B, A, B], [""] * 4), gt_two_frames())
+    assert r["recall"] == 0.0 and r["leak_rate"] == 0.0 and r["misidentification_rate"] == 0.0
+
+
+def test_revealed_box_on_nobody_counts_as_misidentification():
+    r = evaluate_identities(ids([0, 0], [A, [200.0, 200, 210, 230]], ["tag0", "tag0"]),
+                            gt_two_frames().select(np.array([0, 1])))
+    assert r["misidentification_rate"] == 0.5
+    assert r["counts"]["misidentified_no_person"] == 1
+
+
+def test_leak_by_coverage_of_a_neighbour():
+    gt = GroundTruth(frame=[0, 0], person_id=["a", "c"], xyxy=[A, C], tag_id=["tag0", ""],
+                     xy_world_m=np.zeros((2, 2)))
+    # The revealed carrier box covers half of C: below 0.5 coverage after no dilation -> no
+    # leak at coverage 0.6, a leak at 0.4.
+    from optincam.evaluation.metrics import EvaluationConfig
+
+    run = ids([0, 0], [A, C], ["tag0", ""])
+    strict = evaluate_identities(run, gt, EvaluationConfig(leak_coverage=0.4, dilate_frac=0,
+                                                           dilate_px=0))
+    loose = evaluate_identities(run, gt, EvaluationConfig(leak_coverage=0.6, dilate_frac=0,
+                                                          dilate_px=0))
+    assert strict["leak_rate"] == 1.0 and loose["leak_rate"] == 0.0
+    assert strict["leak_mean_coverage"] == pytest.approx(0.5, abs=0.05)
+
+
+def test_tag_track_error_interpolates():
+    t = np.array([0.0, 1.0, 2.0])
+    tt = TagTracks(t_s=t, tag_id=["x"] * 3, xyz_world_m=np.column_stack([t, 0 * t, 0 * t]),
+                   cov_xy_m2=np.tile(np.eye(2), (3, 1, 1)), nlos=[0, 0, 0])
+    truth_t = np.array([0.5, 1.5, 5.0])  # the last is outside the track's span
+    r = evaluate_tag_tracks(tt, truth_t, np.array(["x"] * 3),
+                            np.column_stack([truth_t, np.full(3, 0.3), np.zeros(3)]))
+    assert r["per_tag"]["x"]["n"] == 2
+    assert r["rmse_m"] == pytest.approx(0.3)
+
+
+def test_ground_position_error():
+    tr = Tracklets(frame=[0, 0], t_s=[0, 0], track_id=[1, 2], xyxy=[A, B], score=[1, 1],
+                   xy_world_m=[[1.0, 1.0], [np.nan, np.nan]])
+    gt = GroundTruth(frame=[0, 0], person_id=["a", "b"], xyxy=[A, B], tag_id=["", ""],
+                     xy_world_m=[[1.0, 1.2], [5.0, 5.0]])
+    r = evaluate_ground_positions(tr, gt)
+    assert r["n"] == 1 and r["median_m"] == pytest.approx(0.2)
