@@ -89,20 +89,19 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
                    progress: Progress | None = None) -> Tracklets:
     """Stage 2: detections (saved, or from a detector over the video) -> tracklets with
     ground positions."""
-    from optincam.vision.detectors import SavedDetections, load_detector
+    from optincam.vision.detectors import load_detector
     from optincam.vision.ground import ground_positions
     from optincam.vision.tracking import track_people
 
     if detector_path is None and recording.detections is not None:
-        detector = SavedDetections(recording.detections)
-        video = None
+        tracklets = track_people(recording.detections, recording.frames,
+                                 config=config.person_tracking)
     else:
         if recording.video_path is None:
             raise InputFileError(recording.folder, "a detector needs the recording's video")
-        detector = load_detector(detector_path) if detector_path else load_detector(None)
-        video = recording.video_path
-    tracklets = track_people(detector, recording.frames, video_path=video,
-                             config=config.person_tracking, progress=progress)
+        detector = load_detector(detector_path or "yolox_nano")
+        tracklets = track_people(detector, recording.frames, video_path=recording.video_path,
+                                 config=config.person_tracking)
     return ground_positions(tracklets, calibration.camera, calibration.tag_height_m,
                             calibration.head_width_m, config.ground)
 
@@ -168,7 +167,8 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
                 recording.video_path, recording.frames, identities, out_dir / "masked.mp4",
                 masker=BoxMasker(dilate_frac=config.masking.dilate_frac,
                                  dilate_px=config.masking.dilate_px),
-                progress=progress)
+                progress=None if progress is None else
+                (lambda done, total: progress("masking", done / max(total, 1))))
         if config.masking.debug_video:
             from optincam.masking.debug import render_debug
 

@@ -1,0 +1,334 @@
+"""Tag-tracklet costs: time-averaged Mahalanobis distances (paper Sec. III-C, Eq. 6).
+
+A *moment* is one row of a tracklet (one frame) seen against one tag. The tag's filtered
+state is brought to the frame time by linear interpolation, position and covariance alike,
+between the two UKF outputs that bracket it; there is no extrapolation: a frame before the
+tag's first output, after its last one, or between two outputs more than
+``max_interp_gap_s`` apart has no tag state (a frame time equal to an output's time uses
+that output). A moment is *valid* when
+
+- the tag has a state there (above) whose covariance's largest eigenvalue is <= ``u_th``
+  (the paper's T_uc: uncertain moments are excluded), and
+- the tracklet row has a ground position (``xy_world_m`` finite).
+
+Its distance is ``D = sqrt(d^T S^-1 d)`` with ``d`` the difference of the two ground
+positions and ``S`` the tag's interpolated ground covariance plus the tracklet row's ground
+covariance (a configurable isotropic default where the tracklet gives none). The cost of a
+pair is the mean of ``D`` over its valid moments; pairs with fewer than ``min_common``
+valid moments are inadmissible (too young to judge: a privacy rule, not only a statistical
+one).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from optincam.io.tables import TagTracks, Tracklets
+
+# --------------------------------------------------------------------------- kernels
+
+
+def max_eig_2x2(cov: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of symmetric 2x2 matrices.
+
+    Args:
+        cov: (..., 2, 2) symmetric matrices.
+
+    Returns:
+        (...,) largest eigenvalues (NaN where an entry is NaN).
+    """
+    a, b, c = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
+    return 0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b)
+
+
+def mahalanobis_2d(d: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Mahalanobis distances ``sqrt(d^T S^-1 d)`` for 2-D differences, in closed form.
+
+    Args:
+        d: (..., 2) differences.
+        S: (..., 2, 2) covariances (broadcast against ``d``).
+
+    Returns:
+        (...,) distances; NaN where ``S`` is not positive definite or an input is NaN.
+    """
+    a, b, c = S[..., 0, 0], 0.5 * (S[..., 0, 1] + S[..., 1, 0]), S[..., 1, 1]
+    det = a * c - b * b
+    dx, dy = d[..., 0], d[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+        out = np.sqrt(q)
+    bad = ~((det > 0) & (a > 0))
+    if np.ndim(out):
+        out[bad] = np.nan
+    elif bad:
+        out = np.float64(np.nan)
+    return out
+
+
+def pack_states(xy: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Positions and covariances as one (n, 5) array ``x, y, cov_xx, cov_xy, cov_yy``."""
+    return np.column_stack([xy[:, 0], xy[:, 1], cov[:, 0, 0],
+                            0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]])
+
+
+def _unpack_cov(p: np.ndarray) -> np.ndarray:
+    return np.stack([np.stack([p[:, 2], p[:, 3]], -1), np.stack([p[:, 3], p[:, 4]], -1)], -2)
+
+
+def interpolate_packed(t_tag: np.ndarray, p_tag: np.ndarray, t_query: np.ndarray,
+                       max_gap_s: float, hold_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Tag states at query times by linear interpolation between bracketing outputs.
+
+    Args:
+        t_tag: (n,) output times of one tag, sorted (non-decreasing), finite.
+        p_tag: (n, 5) packed states at those times (see :func:`pack_states`); any
+            further columns are interpolated alike.
+        t_query: (m,) query times (any order).
+        max_gap_s: Bracketing outputs further apart than this give no state.
+        hold_s: Where a query has no interpolated state, the output nearest in time is
+            used as is if it lies within ``hold_s`` (0: never; used for the privacy
+            checks, never for costs).
+
+    Returns:
+        ``(p, ok)``: (m, 5) packed states (NaN rows where not ok) and (m,) bool.
+    """
+    t_query = np.asarray(t_query, dtype=np.float64)
+    m, n = len(t_query), len(t_tag)
+    if n == 0 or m == 0:
+        return np.full((m, p_tag.shape[1]), np.nan), np.zeros(m, bool)
+    hi = np.searchsorted(t_tag, t_query, side="left")
+    hi_c = np.minimum(hi, n - 1)
+    lo = np.maximum(hi - 1, 0)
+    t_hi, t_lo = t_tag[hi_c], t_tag[lo]
+    exact = t_hi == t_query
+    gap = t_hi - t_lo
+    ok = exact | ((hi > 0) & (hi < n) & (gap <= max_gap_s))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(exact, 1.0, (t_query - t_lo) / gap)
+    w = np.where(ok, w, np.nan)
+    p_lo = p_tag[lo]
+    out = p_lo + w[:, None] * (p_tag[hi_c] - p_lo)
+    if hold_s > 0:
+        d_lo = np.where(hi > 0, t_query - t_lo, np.inf)
+        d_hi = np.where(hi < n, t_hi - t_query, np.inf)
+        held = ~ok & (np.minimum(d_lo, d_hi) <= hold_s)
+        if held.any():
+            near = np.where(d_lo <= d_hi, lo, hi_c)
+            out[held] = p_tag[near[held]]
+            ok = ok | held
+    return out, ok
+
+
+def interpolate_states(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
+                       t_query: np.ndarray, max_gap_s: float, hold_s: float = 0.0,
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`interpolate_packed` with positions (n, 2) and covariances (n, 2, 2).
+
+    Returns:
+        ``(xy, cov, ok)``: (m, 2) positions, (m, 2, 2) covariances (NaN where not ok),
+        (m,) bool: a state exists.
+    """
+    p, ok = interpolate_packed(t_tag, pack_states(xy_tag, cov_tag), t_query, max_gap_s,
+                               hold_s)
+    return p[:, :2], _unpack_cov(p), ok
+
+
+def distances_packed(t_tag: np.ndarray, p_tag: np.ndarray, t_rows: np.ndarray,
+                     p_rows: np.ndarray, u_th: float, max_gap_s: float, hold_s: float = 0.0
+                     ) -> np.ndarray:
+    """:func:`moment_distances` on packed states (the fast path).
+
+    Args:
+        t_tag: (n,) sorted output times of one tag.
+        p_tag: (n, 5) its packed states.
+        t_rows: (m,) tracklet row times.
+        p_rows: (m, 5) packed tracklet ground positions (NaN position: none) and
+            covariances (finite).
+        u_th: Largest admissible eigenvalue of the tag covariance, m^2.
+        max_gap_s: See :func:`interpolate_packed`.
+        hold_s: See :func:`interpolate_packed` (0 for costs).
+
+    Returns:
+        (m,) distances, NaN where the moment is not valid.
+    """
+    q, _ = interpolate_packed(t_tag, p_tag, t_rows, max_gap_s, hold_s)
+    a, b, c = q[:, 2], q[:, 3], q[:, 4]
+    half = 0.5 * (a - c)
+    with np.errstate(invalid="ignore"):
+        certain = 0.5 * (a + c) + np.sqrt(half * half + b * b) <= u_th
+    dx = q[:, 0] - p_rows[:, 0]
+    dy = q[:, 1] - p_rows[:, 1]
+    a = a + p_rows[:, 2]
+    b = b + p_rows[:, 3]
+    c = c + p_rows[:, 4]
+    det = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.sqrt((c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det)
+    return np.where(certain & (det > 0) & (a > 0), d, np.nan)
+
+
+def moment_distances(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
+                     t_rows: np.ndarray, xy_rows: np.ndarray, cov_rows: np.ndarray,
+                     u_th: float, max_gap_s: float, hold_s: float = 0.0) -> np.ndarray:
+    """Per-moment Mahalanobis distances of tracklet rows to one tag.
+
+    Args:
+        t_tag, xy_tag, cov_tag: The tag's outputs: (n,), (n, 2), (n, 2, 2), time-sorted.
+        t_rows: (m,) tracklet row times.
+        xy_rows: (m, 2) tracklet ground positions (NaN: none).
+        cov_rows: (m, 2, 2) tracklet ground covariances (finite; defaults filled in).
+        u_th: Largest admissible eigenvalue of the tag covariance, m^2.
+        max_gap_s: See :func:`interpolate_states`.
+        hold_s: See :func:`interpolate_states` (0 for costs).
+
+    Returns:
+        (m,) distances, NaN where the moment is not valid.
+    """
+    return distances_packed(t_tag, pack_states(xy_tag, cov_tag), t_rows,
+                            pack_states(xy_rows, cov_rows), u_th, max_gap_s, hold_s)
+
+
+# ------------------------------------------------------------------- table helpers
+
+
+def ground_covariances(tracklets: Tracklets, default_var_m2: float) -> np.ndarray:
+    """Tracklet ground covariances with the isotropic default where none is given.
+
+    Args:
+        tracklets: N rows.
+        default_var_m2: Variance (m^2) per axis used where the row's covariance has a NaN.
+
+    Returns:
+        (N, 2, 2) covariances, all finite.
+    """
+    cov = np.array(tracklets.ground_cov_m2, dtype=np.float64, copy=True)
+    bad = ~np.isfinite(cov).all(axis=(1, 2))
+    cov[bad] = np.eye(2) * default_var_m2
+    return cov
+
+
+def tag_arrays(tag_tracks: TagTracks, tag_id: str
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One tag's usable outputs, time-sorted: rows with finite time, position and covariance.
+
+    Args:
+        tag_tracks: All tags' states.
+        tag_id: The tag.
+
+    Returns:
+        ``(t, xy, cov, measured)``: (n,), (n, 2), (n, 2, 2), and (n,) bool: the row came
+        from a reading that updated the filter (``extra['used']`` when present, else True).
+    """
+    sel = tag_tracks.tag_id == tag_id
+    t = tag_tracks.t_s[sel]
+    xy = tag_tracks.xyz_world_m[sel, :2]
+    cov = tag_tracks.cov_xy_m2[sel]
+    measured = used_mask(tag_tracks)[sel]
+    good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
+    order = np.argsort(t[good], kind="stable")
+    return t[good][order], xy[good][order], cov[good][order], measured[good][order]
+
+
+def used_mask(tag_tracks: TagTracks) -> np.ndarray:
+    """(N,) bool: the row's reading updated the filter (``extra['used']``; True if absent).
+
+    Rows the tracker emitted without a measurement (a failed round, a prediction only) are
+    states but not evidence that the tag is still being read.
+    """
+    used = tag_tracks.extra.get("used")
+    if used is None:
+        return np.ones(len(tag_tracks), bool)
+    arr = np.asarray(used)
+    if arr.dtype.kind in "biuf":
+        with np.errstate(invalid="ignore"):
+            return np.nan_to_num(arr.astype(np.float64), nan=0.0) != 0
+    low = np.char.lower(arr.astype(str))
+    return np.isin(low, ("1", "1.0", "true", "yes"))
+
+
+# --------------------------------------------------------------------------- costs
+
+
+@dataclass(frozen=True)
+class PairCosts:
+    """Costs of every tag-tracklet pair over a whole recording.
+
+    Attributes:
+        tag_ids: The K tags, sorted.
+        track_ids: (J,) the tracklets, sorted.
+        cost: (K, J) mean distance over the pair's valid moments; inf with none.
+        n_common: (K, J) number of valid moments.
+        sum_dist: (K, J) sum of the distances over the valid moments.
+        admissible: (K, J) bool: ``n_common >= min_common`` (``c_th`` is applied by the
+            assignment).
+        start_s: (J,) first row time of each tracklet.
+        end_s: (J,) last row time of each tracklet.
+        row_track: (R,) index into ``track_ids`` of every tracklet row (input order).
+        row_dist: (K, R) per-moment distances, NaN where the moment is not valid.
+        min_common: The minimum number of valid moments used for ``admissible``.
+    """
+
+    tag_ids: list[str]
+    track_ids: np.ndarray
+    cost: np.ndarray
+    n_common: np.ndarray
+    sum_dist: np.ndarray
+    admissible: np.ndarray
+    start_s: np.ndarray
+    end_s: np.ndarray
+    row_track: np.ndarray
+    row_dist: np.ndarray
+    min_common: int
+
+    def gated(self, c_th: float) -> np.ndarray:
+        """(K, J) costs with inf where the pair is inadmissible or above ``c_th``."""
+        return np.where(self.admissible & (self.cost <= c_th), self.cost, np.inf)
+
+
+def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
+                  min_common: int = 20, default_ground_var_m2: float = 0.1,
+                  max_interp_gap_s: float = 1.0) -> PairCosts:
+    """All tag-tracklet costs of a recording (vectorised over rows, one pass per tag).
+
+    Args:
+        tag_tracks: Filtered tag states (camera clock).
+        tracklets: Tracked people with ground positions.
+        u_th: Tag moments whose covariance's largest eigenvalue exceeds this (m^2) are
+            excluded.
+        min_common: Fewest valid moments for an admissible pair.
+        default_ground_var_m2: Per-axis variance of a tracklet ground position without
+            a covariance.
+        max_interp_gap_s: Longest interval between two tag outputs across which the tag
+            state is interpolated.
+
+    Returns:
+        The costs (see :class:`PairCosts`).
+    """
+    tag_ids = tag_tracks.tag_ids
+    track_ids, row_track = np.unique(tracklets.track_id, return_inverse=True)
+    K, J, R = len(tag_ids), len(track_ids), len(tracklets)
+    t_rows = tracklets.t_s
+    p_rows = pack_states(tracklets.xy_world_m,
+                         ground_covariances(tracklets, default_ground_var_m2))
+    row_dist = np.full((K, R), np.nan)
+    for i, tid in enumerate(tag_ids):
+        t, xy, cov, _ = tag_arrays(tag_tracks, tid)
+        row_dist[i] = distances_packed(t, pack_states(xy, cov), t_rows, p_rows, u_th,
+                                       max_interp_gap_s)
+    valid = np.isfinite(row_dist)
+    flat = (np.arange(K)[:, None] * J + row_track[None, :]).ravel()
+    n_common = np.bincount(flat, weights=valid.ravel(), minlength=K * J).reshape(K, J)
+    sum_dist = np.bincount(flat, weights=np.where(valid, row_dist, 0.0).ravel(),
+                           minlength=K * J).reshape(K, J)
+    n_common = n_common.astype(np.int64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cost = np.where(n_common > 0, sum_dist / np.maximum(n_common, 1), np.inf)
+    start = np.full(J, np.inf)
+    end = np.full(J, -np.inf)
+    np.minimum.at(start, row_track, t_rows)
+    np.maximum.at(end, row_track, t_rows)
+    return PairCosts(tag_ids=tag_ids, track_ids=track_ids, cost=cost, n_common=n_common,
+                     sum_dist=sum_dist, admissible=n_common >= min_common, start_s=start,
+                     end_s=end, row_track=row_track, row_dist=row_dist, min_common=min_common)

@@ -1,0 +1,813 @@
+"""Who is shown: tag-tracklet matching with privacy rules that fail closed.
+
+:func:`match` works on a whole recording; :class:`OnlineMatcher` (and its driver
+:func:`match_online`) decides frame by frame, causally, as a live system would.
+
+Both compute the costs of :mod:`optincam.matching.costs`, solve the program of
+:mod:`optincam.matching.assignment`, and then reveal a tracklet row (``tag_id`` set) only if
+all of the following hold; otherwise the row is masked (``tag_id == ""``) and the
+``mask_reason`` column says why (the first rule that failed):
+
+``no_calibration``
+    The matching thresholds (``params``) are missing.
+``unassigned``
+    The tracklet is not assigned to any tag. This includes pairs with fewer than
+    ``min_common_moments`` valid moments (too young to judge) and costs above ``c_th``.
+``tag_stale``
+    The assigned tag has no *valid reading* within ``max_tag_gap_s`` of the frame time
+    (its readings stopped, or became uncertain). A valid reading is a tag-track row that
+    came from a measurement (``extra['used']`` when present), with a finite state and a
+    covariance whose largest eigenvalue is <= ``u_th``.
+``tag_rival``
+    Another tag competes for the tracklet: it has enough common moments and a cost below
+    ``ambiguity_ratio * max(c, ambiguity_floor)``, ``c`` the assigned tag's cost (the
+    floor: two costs that are both small are both plausible, whatever their ratio).
+``tracklet_rival``
+    Another tracklet in the same frame is about as close to the assigned tag: over the
+    moments when both have a valid distance to that tag (at least ``min_common_moments``),
+    its mean distance is below ``ambiguity_ratio * max(m, ambiguity_floor)``, ``m`` this
+    tracklet's mean. (Someone walking right beside the carrier: we cannot tell who
+    carries the tag.)
+``moment_ambiguous``
+    At this frame the tracklet's ground position is near-equally close to another tag:
+    that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
+    ``d`` the assigned tag's (tag states at the frame time interpolated, or held from the
+    nearest reading within ``max_tag_gap_s``; tags that are uncertain there, eigenvalue
+    > ``u_th``, are ignored; rows without a ground position skip this rule).
+
+Confidence (tracklet level, [0, 1], 0 when masked): with ``c`` the assigned cost, ``n`` its
+valid moments and ``c_alt`` the lowest cost of another tag with enough moments for the
+same tracklet, capped at ``confidence_ref_factor * c_th``::
+
+    confidence = (1 - c / c_alt) * n / (n + confidence_half_moments)
+
+(the relative margin to the best alternative, shrunk while there is little evidence).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from optincam.io.calibration import MatchingParams
+from optincam.io.tables import Identities, TagTracks, Tracklets
+from optincam.matching.assignment import solve_assignment
+from optincam.matching.costs import (
+    compute_costs,
+    distances_packed,
+    ground_covariances,
+    max_eig_2x2,
+    pack_states,
+    tag_arrays,
+    used_mask,
+)
+
+REASONS = ("", "no_calibration", "unassigned", "tag_stale", "tag_rival", "tracklet_rival",
+           "moment_ambiguous")
+_R_OK, _R_NOCAL, _R_UNASSIGNED, _R_STALE, _R_TAGRIVAL, _R_TRACKRIVAL, _R_MOMENT = range(7)
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Matching settings beyond the calibrated thresholds ``c_th`` and ``u_th``.
+
+    Attributes:
+        min_common_moments: Fewest valid common moments (tracklet frames with a tag state
+            and a ground position) for a pair to be admissible. Default 20 (2 s at 10 fps).
+        default_ground_var_m2: Per-axis variance (m^2) of a tracklet ground position that
+            comes without a covariance. Default 0.1 (0.32 m standard deviation).
+        max_interp_gap_s: Longest interval between two tag outputs across which the tag
+            state is interpolated to a frame time; there is no extrapolation. Default 1.0.
+        max_tag_gap_s: A row is masked unless its tag has a valid reading within this of
+            the frame time. Default 1.0.
+        objective_eps: Costs below this count as this in the objective ``1 / c``.
+            Default 1e-3.
+        ambiguity_ratio: Ratio margin of the ambiguity rules (tag rival, tracklet rival,
+            moment). Default 1.25.
+        ambiguity_floor: Costs and distances below this count as this in the ambiguity
+            rules. Default 1.0 (the paper's d_th: a correct pair's distances are of
+            order 1).
+        check_tracklet_rivals: Apply the ``tracklet_rival`` rule. Default True.
+        check_moment_ambiguity: Apply the ``moment_ambiguous`` rule. Default True.
+        confidence_half_moments: Moments at which the evidence factor of the confidence
+            is 1/2. Default 20.
+        confidence_ref_factor: The alternative cost in the confidence is capped at this
+            times ``c_th``. Default 3.0.
+        formulation: ``"clique"`` or ``"pairwise"`` rows for the overlap constraint.
+        solver: ``"auto"``, ``"lp_first"`` or ``"milp"`` (see ``solve_assignment``).
+        online_window_s: Length of the online sliding window, seconds. Default 15.
+    """
+
+    min_common_moments: int = 20
+    default_ground_var_m2: float = 0.1
+    max_interp_gap_s: float = 1.0
+    max_tag_gap_s: float = 1.0
+    objective_eps: float = 1e-3
+    ambiguity_ratio: float = 1.25
+    ambiguity_floor: float = 1.0
+    check_tracklet_rivals: bool = True
+    check_moment_ambiguity: bool = True
+    confidence_half_moments: float = 20.0
+    confidence_ref_factor: float = 3.0
+    formulation: str = "clique"
+    solver: str = "auto"
+    online_window_s: float = 15.0
+
+    def __post_init__(self) -> None:
+        if int(self.min_common_moments) < 1:
+            raise ValueError("min_common_moments must be >= 1")
+        for name in ("default_ground_var_m2", "max_interp_gap_s", "max_tag_gap_s",
+                     "objective_eps", "confidence_ref_factor", "online_window_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        if not (float(self.ambiguity_ratio) >= 1.0):
+            raise ValueError("ambiguity_ratio must be >= 1")
+        if not (float(self.ambiguity_floor) >= 0):
+            raise ValueError("ambiguity_floor must be >= 0")
+        if float(self.confidence_half_moments) < 0:
+            raise ValueError("confidence_half_moments must be >= 0")
+        if self.formulation not in ("clique", "pairwise"):
+            raise ValueError(f"unknown formulation {self.formulation!r}")
+        if self.solver not in ("auto", "lp_first", "milp"):
+            raise ValueError(f"unknown solver {self.solver!r}")
+
+
+# ------------------------------------------------------------------ shared judgement
+
+
+def _judge_tracklets(cost: np.ndarray, n: np.ndarray, tag_of: np.ndarray, c_th: float,
+                     config: MatchingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence and tag-rivalry of assigned tracklets.
+
+    Args:
+        cost: (K, S) costs (inf where no valid moment).
+        n: (K, S) valid-moment counts.
+        tag_of: (S,) assigned tag index, -1 for none.
+        c_th: The cost threshold.
+        config: Settings.
+
+    Returns:
+        ``(confidence, tag_rival)``: (S,) floats (0 where unassigned) and (S,) bool.
+    """
+    S = len(tag_of)
+    conf = np.zeros(S)
+    rival = np.zeros(S, bool)
+    a = np.nonzero(tag_of >= 0)[0]
+    if len(a) == 0:
+        return conf, rival
+    ti = tag_of[a]
+    c = cost[ti, a]
+    other = np.where(n[:, a] >= config.min_common_moments, cost[:, a], np.inf)
+    other[ti, np.arange(len(a))] = np.inf
+    c_alt = other.min(axis=0) if len(other) else np.full(len(a), np.inf)
+    rival[a] = c_alt < config.ambiguity_ratio * np.maximum(c, config.ambiguity_floor)
+    ref = np.minimum(c_alt, config.confidence_ref_factor * c_th)
+    na = n[ti, a].astype(np.float64)
+    margin = np.clip(1.0 - c / np.maximum(ref, 1e-12), 0.0, 1.0)
+    conf[a] = margin * na / (na + config.confidence_half_moments)
+    return conf, rival
+
+
+def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_frames: int,
+                  n_cols: int, assigned: np.ndarray, min_common: int, ratio: float,
+                  floor: float) -> np.ndarray:
+    """Which tracklets are about as close to one tag as each assigned tracklet.
+
+    Args:
+        frame_idx: (M,) frame index of each valid moment with the tag.
+        col: (M,) tracklet column of each moment.
+        dist: (M,) the moment's distance to the tag.
+        n_frames: Number of frames (rows of the dense form).
+        n_cols: Number of tracklet columns.
+        assigned: (A,) columns assigned to the tag.
+        min_common: Fewest common moments for a comparison.
+        ratio: The ambiguity ratio.
+        floor: The ambiguity floor.
+
+    Returns:
+        (A, n_cols) bool: ``rival[a, j]``: over their >= min_common common moments,
+        tracklet ``j``'s mean distance is below ``ratio * max(m, floor)``, ``m`` that of
+        ``assigned[a]``.
+    """
+    A = len(assigned)
+    if A == 0 or len(dist) == 0:
+        return np.zeros((A, n_cols), bool)
+    ones = np.ones(len(dist))
+    if n_frames * n_cols <= 2_000_000:
+        Dm = np.zeros((n_frames, n_cols))
+        Dm[frame_idx, col] = dist
+        V = np.zeros((n_frames, n_cols))
+        V[frame_idx, col] = 1.0
+        Da, Va = Dm[:, assigned], V[:, assigned]
+        own = Da.T @ V          # (A, J): sum of a's distances over common moments
+        theirs = Va.T @ Dm      # (A, J): sum of j's distances over common moments
+        common = Va.T @ V
+    else:
+        Dm = sp.csc_matrix((dist, (frame_idx, col)), shape=(n_frames, n_cols))
+        V = sp.csc_matrix((ones, (frame_idx, col)), shape=(n_frames, n_cols))
+        Da, Va = Dm[:, assigned], V[:, assigned]
+        own = (Da.T @ V).toarray()
+        theirs = (Va.T @ Dm).toarray()
+        common = (Va.T @ V).toarray()
+    out = (common >= min_common) & (theirs < ratio * np.maximum(own, floor * common))
+    out[np.arange(A), assigned] = False
+    return out
+
+
+def _recent(t_valid: np.ndarray, t_query: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """(m,) bool: a time in the sorted ``t_valid`` lies within ``max_gap_s`` of each query."""
+    n = len(t_valid)
+    if n == 0:
+        return np.zeros(len(t_query), bool)
+    hi = np.searchsorted(t_valid, t_query, side="left")
+    d_hi = np.where(hi < n, t_valid[np.minimum(hi, n - 1)] - t_query, np.inf)
+    d_lo = np.where(hi > 0, t_query - t_valid[np.maximum(hi - 1, 0)], np.inf)
+    return np.minimum(d_lo, d_hi) <= max_gap_s
+
+
+def _moment_ambiguous(dist: np.ndarray, row_tag: np.ndarray, ratio: float, floor: float
+                      ) -> np.ndarray:
+    """(m,) bool from (m, K) distances: another tag is below ``ratio * max(own, floor)``."""
+    m = len(row_tag)
+    out = np.zeros(m, bool)
+    r = np.nonzero(row_tag >= 0)[0]
+    if len(r) == 0 or dist.shape[1] < 2:
+        return out
+    own = dist[r, row_tag[r]]
+    others = dist[r].copy()
+    others[np.arange(len(r)), row_tag[r]] = np.nan
+    with np.errstate(invalid="ignore"):
+        near = np.nanmin(np.where(np.isfinite(others), others, np.inf), axis=1)
+    out[r] = np.isfinite(own) & (near < ratio * np.maximum(own, floor))
+    return out
+
+
+def _identities(tracklets: Tracklets, tag_names: np.ndarray, conf: np.ndarray,
+                reason: np.ndarray) -> Identities:
+    revealed = reason == _R_OK
+    tag = np.where(revealed, tag_names, "").astype(object)
+    return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
+                      xyxy=tracklets.xyxy, tag_id=tag, confidence=np.where(revealed, conf, 0.0),
+                      extra={"mask_reason": np.asarray(REASONS, dtype=object)[reason]})
+
+
+def _all_masked(tracklets: Tracklets, why: int) -> Identities:
+    R = len(tracklets)
+    return _identities(tracklets, np.full(R, "", object), np.zeros(R), np.full(R, why))
+
+
+def _valid_reading_times(t: np.ndarray, cov: np.ndarray, measured: np.ndarray, u_th: float
+                         ) -> np.ndarray:
+    return t[measured & (max_eig_2x2(cov) <= u_th)]
+
+
+# --------------------------------------------------------------------------- offline
+
+
+def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | None,
+          config: MatchingConfig = MatchingConfig()) -> Identities:
+    """Match a whole recording (offline): who is shown in every tracklet row.
+
+    Args:
+        tag_tracks: Filtered tag states on the camera clock.
+        tracklets: Tracked people with ground positions.
+        params: The calibrated thresholds ``c_th``, ``u_th``; None masks everyone.
+        config: Further settings.
+
+    Returns:
+        One identity row per tracklet row, in the same order, with an extra column
+        ``mask_reason`` (see the module docstring).
+    """
+    R = len(tracklets)
+    if params is None:
+        return _all_masked(tracklets, _R_NOCAL)
+    if R == 0 or len(tag_tracks) == 0:
+        return _all_masked(tracklets, _R_UNASSIGNED)
+    cfg = config
+    pc = compute_costs(tag_tracks, tracklets, params.u_th, min_common=cfg.min_common_moments,
+                       default_ground_var_m2=cfg.default_ground_var_m2,
+                       max_interp_gap_s=cfg.max_interp_gap_s)
+    asg = solve_assignment(pc.gated(params.c_th), pc.start_s, pc.end_s, params.c_th,
+                           eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
+                           method=cfg.solver)  # type: ignore[arg-type]
+    K, J = pc.cost.shape
+    conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
+    row_tag = asg.tag_of[pc.row_track]
+    reason = np.where(row_tag >= 0, _R_OK, _R_UNASSIGNED)
+    assigned_rows = row_tag >= 0
+    t_rows = tracklets.t_s
+    # Tag readings still coming (valid reading near in time).
+    stale = np.zeros(R, bool)
+    tag_data = [tag_arrays(tag_tracks, tid) for tid in pc.tag_ids]
+    for i, (t, _, cov, measured) in enumerate(tag_data):
+        r = np.nonzero(row_tag == i)[0]
+        if len(r):
+            ok = _recent(_valid_reading_times(t, cov, measured, params.u_th), t_rows[r],
+                         cfg.max_tag_gap_s)
+            stale[r] = ~ok
+    reason = np.where((reason == _R_OK) & stale, _R_STALE, reason)
+    reason = np.where((reason == _R_OK) & tag_rival_t[pc.row_track], _R_TAGRIVAL, reason)
+    # Another tracklet in the same frame about as close to the tag.
+    if cfg.check_tracklet_rivals and assigned_rows.any():
+        _, frame_idx = np.unique(t_rows, return_inverse=True)
+        F = int(frame_idx.max()) + 1
+        present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
+        rival_rows = np.zeros(R, bool)
+        for i in range(K):
+            a = np.nonzero(asg.tag_of == i)[0]
+            if len(a) == 0:
+                continue
+            valid = np.isfinite(pc.row_dist[i])
+            riv = _rival_matrix(frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid],
+                                F, J, a, cfg.min_common_moments, cfg.ambiguity_ratio,
+                                cfg.ambiguity_floor)
+            if not riv.any():
+                continue
+            hits = (present @ sp.csr_matrix(riv.T.astype(np.float64))).toarray() > 0  # (F, A)
+            col_of = np.full(J, -1)
+            col_of[a] = np.arange(len(a))
+            r = np.nonzero(row_tag == i)[0]
+            rival_rows[r] = hits[frame_idx[r], col_of[pc.row_track[r]]]
+        reason = np.where((reason == _R_OK) & rival_rows, _R_TRACKRIVAL, reason)
+    # Near-equally close to another tag at this moment.
+    if cfg.check_moment_ambiguity and K > 1:
+        r = np.nonzero(reason == _R_OK)[0]
+        if len(r):
+            p_rows = pack_states(tracklets.xy_world_m[r], ground_covariances(
+                tracklets, cfg.default_ground_var_m2)[r])
+            dist = np.column_stack([
+                distances_packed(t, pack_states(xy, cov), t_rows[r], p_rows, params.u_th,
+                                 cfg.max_interp_gap_s, hold_s=cfg.max_tag_gap_s)
+                for (t, xy, cov, _) in tag_data])
+            amb = _moment_ambiguous(dist, row_tag[r], cfg.ambiguity_ratio,
+                                    cfg.ambiguity_floor)
+            reason[r[amb]] = _R_MOMENT
+    names = np.asarray(pc.tag_ids + [""], dtype=object)[row_tag]
+    return _identities(tracklets, names, conf_t[pc.row_track], reason)
+
+
+# ---------------------------------------------------------------------------- online
+
+
+class _Columns:
+    """Named column arrays with amortised append and cheap dropping from the front."""
+
+    def __init__(self, spec: dict[str, tuple[type | str, tuple[int, ...]]]) -> None:
+        self._spec = spec
+        self._data = {k: np.empty((64, *shape), dtype) for k, (dtype, shape) in spec.items()}
+        self.head = 0
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size - self.head
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._data[name][self.head:self.size]
+
+    def append(self, **cols: np.ndarray) -> None:
+        n = len(next(iter(cols.values())))
+        if n == 0:
+            return
+        cap = len(next(iter(self._data.values())))
+        if self.size + n > cap:
+            live = self.size - self.head
+            new_cap = max(64, 2 * (live + n)) if live + n > cap // 2 else cap
+            for k, arr in self._data.items():
+                fresh = np.empty((new_cap, *arr.shape[1:]), arr.dtype)
+                fresh[:live] = arr[self.head:self.size]
+                self._data[k] = fresh
+            self.head, self.size = 0, live
+        for k, v in cols.items():
+            self._data[k][self.size:self.size + n] = v
+        self.size += n
+
+    def drop(self, n: int) -> None:
+        self.head = min(self.head + int(n), self.size)
+
+
+class _TagState:
+    """One tag in the online matcher: its readings, and its moments in the window."""
+
+    def __init__(self) -> None:
+        self.readings = _Columns({"t": (np.float64, ()), "p": (np.float64, (5,))})
+        self.valid_t = _Columns({"t": (np.float64, ())})
+        self.moments = _Columns({"t": (np.float64, ()), "slot": (np.int64, ()),
+                                 "d": (np.float64, ())})
+        self.ptr = 0  # global tracklet-row index up to which this tag's moments are made
+
+    @property
+    def last_t(self) -> float:
+        t = self.readings["t"]
+        return float(t[-1]) if len(t) else -math.inf
+
+
+class OnlineMatcher:
+    """Causal, incremental matching on a sliding window.
+
+    Feed data as it arrives with :meth:`update` (rows with ``t_s <= now_s`` only, in time
+    order per tag and for tracklets) and ask for a frame's decisions with :meth:`decide`;
+    a decision uses only what was fed so far, and is returned, never revised.
+
+    The window: at ``now_s`` the costs are the means of the moments with
+    ``now_s - window_s <= t <= now_s``. A moment (tracklet row x tag) is made once, when
+    the tag's next output after the row's time has arrived (interpolation, as offline),
+    or as invalid once no future output can bracket it (``now_s - max_interp_gap_s``
+    passed the row without one). Per pair the matcher keeps running sums of the moments'
+    distances and counts, adding moments as they are made and subtracting them as they
+    leave the window, so an update costs work proportional to the new data. The program
+    is re-solved whenever these sums changed, over the tracklets admissible in the window
+    only (at least ``min_common_moments`` moments in the window for some tag and a cost
+    <= ``c_th``), with each tracklet's observed span so far as its interval. The privacy
+    rules of the module docstring apply with the window's costs and moments, and with
+    the tag readings fed so far.
+
+    Args:
+        params: The calibrated thresholds; None masks everyone.
+        config: Settings (``online_window_s`` is the default window).
+        window_s: Window length, seconds (default ``config.online_window_s``).
+    """
+
+    def __init__(self, params: MatchingParams | None,
+                 config: MatchingConfig = MatchingConfig(), window_s: float | None = None
+                 ) -> None:
+        self.params = params
+        self.config = config
+        self.window_s = float(config.online_window_s if window_s is None else window_s)
+        if not (self.window_s > 0):
+            raise ValueError("window_s must be positive")
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget everything fed so far."""
+        self.now_s = -math.inf
+        self._tag_index: dict[str, int] = {}
+        self._tags: list[_TagState] = []
+        self._slot_of: dict[int, int] = {}
+        self._slot_track = np.zeros(64, np.int64)
+        self._first = np.zeros(64)
+        self._last = np.zeros(64)
+        self._n_slots = 0
+        self._S = np.zeros((0, 64))
+        self._N = np.zeros((0, 64), np.int64)
+        self._rows = _Columns({"t": (np.float64, ()), "slot": (np.int64, ()),
+                               "p": (np.float64, (5,))})
+        self._row_base = 0
+        self._last_row_t = -math.inf
+        self._dirty = False
+        self._tag_of = np.full(64, -1, np.int64)
+        self._conf = np.zeros(64)
+        self._tag_rival = np.zeros(64, bool)
+        self._rivals: dict[int, np.ndarray] = {}
+        self.stats = {"updates": 0, "solves": 0, "solve_ms": 0.0, "update_ms": 0.0}
+
+    @property
+    def tag_ids(self) -> list[str]:
+        """The tags seen so far, in index order."""
+        return list(self._tag_index)
+
+    def _grow_slots(self, need: int) -> None:
+        cap = len(self._first)
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        for name, fill in (("_slot_track", 0), ("_first", 0.0), ("_last", 0.0),
+                           ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False)):
+            old = getattr(self, name)
+            arr = np.full(new, fill, old.dtype)
+            arr[:cap] = old
+            setattr(self, name, arr)
+        for name in ("_S", "_N"):
+            old = getattr(self, name)
+            arr = np.zeros((old.shape[0], new), old.dtype)
+            arr[:, :cap] = old
+            setattr(self, name, arr)
+
+    def _tag(self, tag_id: str) -> int:
+        i = self._tag_index.get(tag_id)
+        if i is None:
+            i = len(self._tags)
+            self._tag_index[tag_id] = i
+            st = _TagState()
+            st.ptr = self._row_base + len(self._rows)
+            self._tags.append(st)
+            self._S = np.vstack([self._S, np.zeros((1, self._S.shape[1]))])
+            self._N = np.vstack([self._N, np.zeros((1, self._N.shape[1]), np.int64)])
+        return i
+
+    def _slots(self, track_ids: np.ndarray, t: np.ndarray) -> np.ndarray:
+        out = np.empty(len(track_ids), np.int64)
+        for k, tid in enumerate(track_ids.tolist()):
+            s = self._slot_of.get(tid)
+            if s is None:
+                s = self._n_slots
+                self._grow_slots(s + 1)
+                self._slot_of[tid] = s
+                self._slot_track[s] = tid
+                self._first[s] = t[k]
+                self._n_slots += 1
+            out[k] = s
+        np.maximum.at(self._last, out, t)
+        return out
+
+    # ------------------------------------------------------------------ feeding
+    def update(self, now_s: float, tag_rows: TagTracks | None = None,
+               tracklet_rows: Tracklets | None = None) -> None:
+        """Feed the rows that arrived by ``now_s`` and bring the matching up to date.
+
+        Args:
+            now_s: The current time (camera clock); never decreases.
+            tag_rows: New tag-track rows, all with ``t_s <= now_s`` and not before the
+                tag's previous row.
+            tracklet_rows: New tracklet rows, all with ``t_s <= now_s`` and not before the
+                previous tracklet rows.
+
+        Raises:
+            ValueError: Time runs backwards or a row lies in the future.
+        """
+        tags = None
+        if tag_rows is not None and len(tag_rows):
+            xy = tag_rows.xyz_world_m[:, :2]
+            tags = (tag_rows.t_s, tag_rows.tag_id, xy, tag_rows.cov_xy_m2,
+                    used_mask(tag_rows))
+        rows = None
+        if tracklet_rows is not None and len(tracklet_rows):
+            rows = (tracklet_rows.t_s, tracklet_rows.track_id, tracklet_rows.xy_world_m,
+                    ground_covariances(tracklet_rows, self.config.default_ground_var_m2))
+        self._update(float(now_s), tags, rows)
+
+    def _update(self, now: float, tags: tuple | None, rows: tuple | None) -> None:
+        t0 = time.perf_counter()
+        if now < self.now_s:
+            raise ValueError(f"time runs backwards: {now} after {self.now_s}")
+        self.now_s = now
+        if tags is not None:
+            self._ingest_tags(now, *tags)
+        if rows is not None:
+            self._ingest_rows(now, *rows)
+        self._advance(now)
+        if self._dirty and self.params is not None:
+            self._solve()
+        self.stats["updates"] += 1
+        self.stats["update_ms"] += 1e3 * (time.perf_counter() - t0)
+
+    def _ingest_tags(self, now: float, t: np.ndarray, tag_id: np.ndarray, xy: np.ndarray,
+                     cov: np.ndarray, measured: np.ndarray) -> None:
+        if (t > now).any():
+            raise ValueError("tag rows after now_s fed to the online matcher")
+        good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
+        u_th = self.params.u_th if self.params is not None else -math.inf
+        for tid in dict.fromkeys(tag_id.tolist()):
+            sel = np.nonzero((tag_id == tid) & good)[0]
+            i = self._tag(str(tid))
+            if len(sel) == 0:
+                continue
+            sel = sel[np.argsort(t[sel], kind="stable")]
+            st = self._tags[i]
+            if t[sel[0]] < st.last_t:
+                raise ValueError(f"tag {tid!r}: rows out of time order")
+            st.readings.append(t=t[sel], p=pack_states(xy[sel], cov[sel]))
+            ok = measured[sel] & (max_eig_2x2(cov[sel]) <= u_th)
+            st.valid_t.append(t=t[sel][ok])
+
+    def _ingest_rows(self, now: float, t: np.ndarray, track_id: np.ndarray, xy: np.ndarray,
+                     cov: np.ndarray) -> None:
+        if (t > now).any():
+            raise ValueError("tracklet rows after now_s fed to the online matcher")
+        order = np.argsort(t, kind="stable")
+        t, track_id, xy, cov = t[order], track_id[order], xy[order], cov[order]
+        if t[0] < self._last_row_t:
+            raise ValueError("tracklet rows out of time order")
+        self._last_row_t = float(t[-1])
+        slots = self._slots(track_id, t)
+        self._rows.append(t=t, slot=slots, p=pack_states(xy, cov))
+
+    def _advance(self, now: float) -> None:
+        """Make the moments that became decidable, and drop those that left the window."""
+        cfg = self.config
+        u_th = self.params.u_th if self.params is not None else -math.inf
+        row_t = self._rows["t"]
+        base = self._row_base
+        end = base + len(row_t)
+        w0 = now - self.window_s
+        keep_readings = now - self.window_s - cfg.max_interp_gap_s - cfg.max_tag_gap_s
+        for i, st in enumerate(self._tags):
+            if st.ptr < end:
+                bound = max(st.last_t, now - cfg.max_interp_gap_s)
+                lo = st.ptr - base
+                hi = lo + int(np.searchsorted(row_t[lo:], bound, side="right"))
+                if hi > lo:
+                    rd = st.readings
+                    d = distances_packed(rd["t"], rd["p"], row_t[lo:hi],
+                                         self._rows["p"][lo:hi], u_th, cfg.max_interp_gap_s)
+                    ok = np.isfinite(d)
+                    if ok.any():
+                        slots = self._rows["slot"][lo:hi][ok]
+                        st.moments.append(t=row_t[lo:hi][ok], slot=slots, d=d[ok])
+                        np.add.at(self._S[i], slots, d[ok])
+                        np.add.at(self._N[i], slots, 1)
+                        self._dirty = True
+                    st.ptr = base + hi
+            # Evict moments that left the window.
+            mt = st.moments["t"]
+            n_old = int(np.searchsorted(mt, w0, side="left"))
+            if n_old:
+                slots = st.moments["slot"][:n_old]
+                np.subtract.at(self._S[i], slots, st.moments["d"][:n_old])
+                np.subtract.at(self._N[i], slots, 1)
+                zero = slots[self._N[i, slots] == 0]
+                self._S[i, zero] = 0.0
+                st.moments.drop(n_old)
+                self._dirty = True
+            # Old readings are needed neither for moments nor for the privacy rules.
+            rt = st.readings["t"]
+            n_old = min(int(np.searchsorted(rt, keep_readings, side="left")), len(rt) - 2)
+            if n_old > 0:
+                st.readings.drop(n_old)
+            vt = st.valid_t["t"]
+            n_old = min(int(np.searchsorted(vt, keep_readings, side="left")), len(vt) - 1)
+            if n_old > 0:
+                st.valid_t.drop(n_old)
+        if self._tags:
+            done = min(st.ptr for st in self._tags) - base
+        else:  # a tag created later starts at the end of the buffer (see _tag)
+            done = len(row_t)
+        if done > 0:
+            self._rows.drop(done)
+            self._row_base += done
+
+    # ------------------------------------------------------------------ solving
+    def _solve(self) -> None:
+        t0 = time.perf_counter()
+        cfg, params = self.config, self.params
+        assert params is not None
+        self._dirty = False
+        K, n = len(self._tags), self._n_slots
+        self._tag_of[:n] = -1
+        self._conf[:n] = 0.0
+        self._tag_rival[:n] = False
+        self._rivals = {}
+        if K == 0 or n == 0:
+            return
+        N = self._N[:, :n]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cost = np.where(N > 0, self._S[:, :n] / np.maximum(N, 1), np.inf)
+        admissible = (N >= cfg.min_common_moments) & (cost <= params.c_th)
+        cand = np.nonzero(admissible.any(axis=0))[0]
+        if len(cand) == 0:
+            return
+        gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
+        asg = solve_assignment(gated, self._first[cand], self._last[cand], params.c_th,
+                               eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
+                               method=cfg.solver)  # type: ignore[arg-type]
+        self._tag_of[cand] = asg.tag_of
+        conf, rival = _judge_tracklets(cost[:, cand], N[:, cand], asg.tag_of, params.c_th, cfg)
+        self._conf[cand] = conf
+        self._tag_rival[cand] = rival
+        if cfg.check_tracklet_rivals:
+            for i, st in enumerate(self._tags):
+                a = cand[asg.tag_of == i]
+                if len(a) == 0 or len(st.moments) == 0:
+                    continue
+                mt, ms = st.moments["t"], st.moments["slot"]
+                # Moments are in time order: frame index by counting time steps.
+                fidx = np.concatenate([[0], np.cumsum(np.diff(mt) > 0)])
+                used = np.zeros(n, bool)
+                used[ms] = True
+                used[a] = True
+                us = np.nonzero(used)[0]
+                col = np.cumsum(used) - 1
+                riv = _rival_matrix(fidx, col[ms], st.moments["d"], int(fidx[-1]) + 1, len(us),
+                                    col[a], cfg.min_common_moments, cfg.ambiguity_ratio,
+                                cfg.ambiguity_floor)
+                for k in np.nonzero(riv.any(axis=1))[0]:
+                    self._rivals[int(a[k])] = us[riv[k]]
+        self.stats["solves"] += 1
+        self.stats["solve_ms"] += 1e3 * (time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ deciding
+    def decide(self, rows: Tracklets) -> Identities:
+        """Decisions for the rows of one frame, from what was fed so far.
+
+        Args:
+            rows: All tracklet rows of one frame (already fed with :meth:`update`; the
+                frame is at most ``window_s`` old).
+
+        Returns:
+            Their identity rows (with ``mask_reason``).
+        """
+        if len(rows) == 0:
+            return _all_masked(rows, _R_UNASSIGNED)
+        names, conf, reason = self._decide(
+            float(rows.t_s[0]), rows.track_id, rows.xy_world_m,
+            ground_covariances(rows, self.config.default_ground_var_m2))
+        return _identities(rows, names, conf, reason)
+
+    def _decide(self, t_f: float, track_id: np.ndarray, xy: np.ndarray, cov: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = len(track_id)
+        cfg, params = self.config, self.params
+        names_all = np.asarray(self.tag_ids + [""], dtype=object)
+        if params is None:
+            return np.full(m, "", object), np.zeros(m), np.full(m, _R_NOCAL)
+        slots = np.array([self._slot_of.get(int(k), -1) for k in track_id.tolist()], np.int64)
+        known = slots >= 0
+        row_tag = np.where(known, self._tag_of[np.maximum(slots, 0)], -1)
+        conf = np.where(row_tag >= 0, self._conf[np.maximum(slots, 0)], 0.0)
+        reason = np.where(row_tag >= 0, _R_OK, _R_UNASSIGNED)
+        tq = np.full(1, t_f)
+        for i in np.unique(row_tag[row_tag >= 0]):
+            if not _recent(self._tags[i].valid_t["t"], tq, cfg.max_tag_gap_s)[0]:
+                reason[(row_tag == i) & (reason == _R_OK)] = _R_STALE
+        ok = reason == _R_OK
+        reason[ok & self._tag_rival[np.maximum(slots, 0)]] = _R_TAGRIVAL
+        if cfg.check_tracklet_rivals and self._rivals:
+            present = slots[known]
+            for r in np.nonzero(reason == _R_OK)[0]:
+                riv = self._rivals.get(int(slots[r]))
+                if riv is not None and np.isin(riv, present).any():
+                    reason[r] = _R_TRACKRIVAL
+        K = len(self._tags)
+        r = np.nonzero(reason == _R_OK)[0]
+        if cfg.check_moment_ambiguity and K > 1 and len(r):
+            p_rows = pack_states(xy[r], cov[r])
+            tq = np.full(len(r), t_f)
+            dist = np.column_stack([
+                distances_packed(st.readings["t"], st.readings["p"], tq, p_rows, params.u_th,
+                                 cfg.max_interp_gap_s, hold_s=cfg.max_tag_gap_s)
+                for st in self._tags])
+            amb = _moment_ambiguous(dist, row_tag[r], cfg.ambiguity_ratio,
+                                    cfg.ambiguity_floor)
+            reason[r[amb]] = _R_MOMENT
+        return names_all[row_tag], conf, reason
+
+
+def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | None,
+                 config: MatchingConfig = MatchingConfig(), delay_s: float = 0.0,
+                 window_s: float | None = None) -> Identities:
+    """Replay a recording through :class:`OnlineMatcher`, frame by frame.
+
+    For each frame time ``t_f`` (in order) the matcher is fed the tag and tracklet rows
+    with ``t_s <= t_f + delay_s`` not fed before, and then decides that frame's rows.
+    The decision for a frame therefore depends only on rows up to ``t_f + delay_s``, and
+    is never revised.
+
+    Args:
+        tag_tracks: Tag states on the camera clock.
+        tracklets: Tracked people.
+        params: The calibrated thresholds; None masks everyone.
+        config: Settings.
+        delay_s: How long a decision may wait for data (>= 0).
+        window_s: The sliding window (default ``config.online_window_s``).
+
+    Returns:
+        One identity row per tracklet row, in the input order.
+    """
+    if delay_s < 0:
+        raise ValueError("delay_s must be >= 0")
+    R = len(tracklets)
+    if params is None:
+        return _all_masked(tracklets, _R_NOCAL)
+    om = OnlineMatcher(params, config, window_s)
+    # Row-local preparation only (nothing here looks across time).
+    tag_order = np.argsort(tag_tracks.t_s, kind="stable")
+    tg_t = tag_tracks.t_s[tag_order]
+    tg_id = tag_tracks.tag_id[tag_order]
+    tg_xy = tag_tracks.xyz_world_m[tag_order, :2]
+    tg_cov = tag_tracks.cov_xy_m2[tag_order]
+    tg_used = used_mask(tag_tracks)[tag_order]
+    row_order = np.argsort(tracklets.t_s, kind="stable")
+    tr_t = tracklets.t_s[row_order]
+    tr_id = tracklets.track_id[row_order]
+    tr_xy = tracklets.xy_world_m[row_order]
+    tr_cov = ground_covariances(tracklets, config.default_ground_var_m2)[row_order]
+    names = np.full(R, "", object)
+    conf = np.zeros(R)
+    reason = np.full(R, _R_UNASSIGNED)
+    frame_t, frame_start = np.unique(tr_t, return_index=True)
+    frame_end = np.append(frame_start[1:], R)
+    tag_ptr = row_ptr = 0
+    for t_f, a, b in zip(frame_t.tolist(), frame_start.tolist(), frame_end.tolist(),
+                         strict=True):
+        now = t_f + delay_s
+        tag_hi = int(np.searchsorted(tg_t, now, side="right"))
+        row_hi = int(np.searchsorted(tr_t, now, side="right"))
+        tags = None
+        if tag_hi > tag_ptr:
+            s = slice(tag_ptr, tag_hi)
+            tags = (tg_t[s], tg_id[s], tg_xy[s], tg_cov[s], tg_used[s])
+        rows = None
+        if row_hi > row_ptr:
+            s = slice(row_ptr, row_hi)
+            rows = (tr_t[s], tr_id[s], tr_xy[s], tr_cov[s])
+        om._update(now, tags, rows)
+        tag_ptr, row_ptr = tag_hi, row_hi
+        n_, c_, r_ = om._decide(t_f, tr_id[a:b], tr_xy[a:b], tr_cov[a:b])
+        idx = row_order[a:b]
+        names[idx], conf[idx], reason[idx] = n_, c_, r_
+    return _identities(tracklets, names, conf, reason)

@@ -1,0 +1,156 @@
+"""Costs: Mahalanobis distances, interpolation, u_th, missing ground positions, counts."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from optincam.io.tables import TagTracks, Tracklets
+from optincam.matching.costs import (
+    compute_costs,
+    interpolate_states,
+    mahalanobis_2d,
+    max_eig_2x2,
+    moment_distances,
+)
+from optincam.matching.synthetic import synthetic_matching
+
+
+def tags(t, tag_id, xy, cov):
+    t = np.asarray(t, float)
+    n = len(t)
+    xy = np.broadcast_to(np.asarray(xy, float), (n, 2))
+    cov = np.broadcast_to(np.asarray(cov, float), (n, 2, 2))
+    return TagTracks(t_s=t, tag_id=np.full(n, tag_id, object),
+                     xyz_world_m=np.column_stack([xy, np.ones(n)]), cov_xy_m2=cov.copy(),
+                     nlos=np.zeros(n, np.int64))
+
+
+def tracklet(t, track_id, xy, cov=None):
+    t = np.asarray(t, float)
+    n = len(t)
+    xy = np.broadcast_to(np.asarray(xy, float), (n, 2)).copy()
+    g = None if cov is None else np.broadcast_to(np.asarray(cov, float), (n, 2, 2)).copy()
+    return Tracklets(frame=np.round(t * 10).astype(int), t_s=t, track_id=np.full(n, track_id),
+                     xyxy=np.tile([0, 0, 10, 20], (n, 1)), score=np.ones(n), xy_world_m=xy,
+                     ground_cov_m2=g)
+
+
+def test_mahalanobis_hand_computed_case():
+    tg = tags([0.0, 1.0, 2.0], "A", [0.0, 0.0], np.diag([0.04, 0.09]))
+    tr = tracklet([0.5, 1.5], 7, [0.3, 0.4], np.diag([0.05, 0.07]))
+    pc = compute_costs(tg, tr, u_th=1.5, min_common=1)
+    # S = diag(0.09, 0.16), d = (0.3, 0.4): d^T S^-1 d = 1 + 1 = 2.
+    assert pc.n_common[0, 0] == 2
+    assert pc.cost[0, 0] == pytest.approx(np.sqrt(2.0), rel=1e-12)
+    np.testing.assert_allclose(pc.row_dist[0], np.sqrt(2.0), rtol=1e-12)
+
+
+def test_mahalanobis_matches_linalg_with_correlation():
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(50, 2, 2))
+    S = L @ np.swapaxes(L, 1, 2) + 0.1 * np.eye(2)
+    d = rng.normal(size=(50, 2))
+    ref = np.sqrt(np.einsum("ni,nij,nj->n", d, np.linalg.inv(S), d))
+    np.testing.assert_allclose(mahalanobis_2d(d, S), ref, rtol=1e-10)
+    np.testing.assert_allclose(max_eig_2x2(S), np.linalg.eigvalsh(S)[:, -1], rtol=1e-10)
+
+
+def test_interpolation_of_position_and_covariance_no_extrapolation():
+    t = np.array([0.0, 1.0, 3.0])
+    xy = np.array([[0.0, 0.0], [1.0, 2.0], [3.0, 2.0]])
+    cov = np.stack([np.eye(2) * 0.01, np.eye(2) * 0.03, np.eye(2) * 0.03])
+    q = np.array([-0.1, 0.0, 0.25, 1.0, 2.0, 3.0, 3.1])
+    p, c, ok = interpolate_states(t, xy, cov, q, max_gap_s=1.5)
+    np.testing.assert_array_equal(ok, [False, True, True, True, False, True, False])
+    np.testing.assert_allclose(p[2], [0.25, 0.5])
+    np.testing.assert_allclose(c[2], np.eye(2) * 0.015)
+    np.testing.assert_allclose(p[5], [3.0, 2.0])
+    # A wider gap allowance interpolates across the 2 s gap.
+    p, _, ok = interpolate_states(t, xy, cov, q, max_gap_s=2.0)
+    assert ok[4] and np.allclose(p[4], [2.0, 2.0])
+    # Holding (privacy checks only) uses the nearest output within hold_s.
+    p, _, ok = interpolate_states(t, xy, cov, q, max_gap_s=1.5, hold_s=0.2)
+    assert ok[0] and ok[6] and not ok[4]
+    np.testing.assert_allclose(p[6], [3.0, 2.0])
+
+
+def test_moving_tag_interpolated_exactly():
+    t = np.arange(0.0, 10.0, 0.2)
+    tg = TagTracks(t_s=t, tag_id=np.full(len(t), "A", object),
+                   xyz_world_m=np.column_stack([t, 2 * t, np.ones(len(t))]),
+                   cov_xy_m2=np.broadcast_to(np.eye(2) * 0.01, (len(t), 2, 2)).copy(),
+                   nlos=np.zeros(len(t), np.int64))
+    tf = np.arange(0.05, 9.7, 0.1)
+    tr = tracklet(tf, 1, np.column_stack([tf, 2 * tf]), np.eye(2) * 0.01)
+    pc = compute_costs(tg, tr, u_th=1.5, min_common=1)
+    assert pc.n_common[0, 0] == len(tf)
+    assert pc.cost[0, 0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_u_th_excludes_uncertain_moments():
+    t = np.arange(0.0, 4.01, 0.5)
+    cov = np.broadcast_to(np.eye(2) * 0.05, (len(t), 2, 2)).copy()
+    cov[(t >= 1.5) & (t <= 2.5)] = np.eye(2) * 3.0  # eigenvalue 3 > u_th
+    tg = tags(t, "A", [0.0, 0.0], cov)
+    tf = np.arange(0.0, 4.01, 0.25)
+    tr = tracklet(tf, 1, [0.3, 0.0], np.eye(2) * 0.04)
+    pc = compute_costs(tg, tr, u_th=1.5, min_common=1)
+    d = pc.row_dist[0]
+    # Moments whose interpolated covariance exceeds u_th are NaN, the rest are counted.
+    c_interp = np.interp(tf, t, cov[:, 0, 0])
+    expect_valid = c_interp <= 1.5
+    np.testing.assert_array_equal(np.isfinite(d), expect_valid)
+    assert pc.n_common[0, 0] == expect_valid.sum()
+    ref = 0.3 / np.sqrt(c_interp[expect_valid] + 0.04)
+    assert pc.cost[0, 0] == pytest.approx(ref.mean())
+    # A larger u_th keeps them all.
+    assert compute_costs(tg, tr, u_th=5.0, min_common=1).n_common[0, 0] == len(tf)
+
+
+def test_rows_without_ground_position_excluded_and_default_covariance():
+    tg = tags([0.0, 1.0, 2.0], "A", [0.0, 0.0], np.eye(2) * 0.06)
+    xy = np.array([[0.2, 0.0], [np.nan, np.nan], [0.2, 0.0]])
+    tr = tracklet([0.5, 1.0, 1.5], 3, xy)  # no ground covariance: default
+    pc = compute_costs(tg, tr, u_th=1.5, min_common=1, default_ground_var_m2=0.1)
+    assert pc.n_common[0, 0] == 2
+    assert np.isnan(pc.row_dist[0, 1])
+    assert pc.cost[0, 0] == pytest.approx(0.2 / np.sqrt(0.16))
+
+
+def test_min_common_and_spans_and_gap():
+    tg = tags([0.0, 0.2, 0.4, 5.0, 5.2], "A", [0.0, 0.0], np.eye(2) * 0.01)
+    tr = Tracklets.concat([tracklet(np.arange(0.0, 0.41, 0.1), 1, [0.0, 0.0]),
+                           tracklet(np.arange(1.0, 4.0, 0.1), 2, [0.0, 0.0])])
+    pc = compute_costs(tg, tr, u_th=1.5, min_common=5, max_interp_gap_s=1.0)
+    np.testing.assert_array_equal(pc.track_ids, [1, 2])
+    assert pc.n_common[0].tolist() == [5, 0]  # the 4.6 s gap gives tracklet 2 no state
+    assert pc.admissible[0].tolist() == [True, False]
+    assert np.isinf(pc.cost[0, 1])
+    np.testing.assert_allclose(pc.start_s, [0.0, 1.0])
+    np.testing.assert_allclose(pc.end_s, [0.4, 3.9], atol=1e-9)
+    assert pc.gated(1.5)[0, 0] == 0.0 and np.isinf(pc.gated(1.5)[0, 1])
+
+
+def test_moment_distances_kernel_matches_table_path():
+    sc = synthetic_matching(np.random.default_rng(3), n_people=4, n_tags=2, duration_s=10,
+                            n_tracklets=6)
+    pc = compute_costs(sc.tag_tracks, sc.tracklets, u_th=1.5)
+    tt = sc.tag_tracks.of_tag("T1")
+    cov = sc.tracklets.ground_cov_m2.copy()
+    cov[~np.isfinite(cov).all(axis=(1, 2))] = np.eye(2) * 0.1
+    d = moment_distances(tt.t_s, tt.xyz_world_m[:, :2], tt.cov_xy_m2, sc.tracklets.t_s,
+                         sc.tracklets.xy_world_m, cov, 1.5, 1.0)
+    np.testing.assert_allclose(d, pc.row_dist[1], equal_nan=True)
+
+
+def test_typical_size_is_fast():
+    sc = synthetic_matching(np.random.default_rng(0), n_people=23, n_tags=5, duration_s=60,
+                            n_tracklets=200)
+    t0 = time.perf_counter()
+    pc = compute_costs(sc.tag_tracks, sc.tracklets, u_th=1.5)
+    assert time.perf_counter() - t0 < 1.0
+    assert pc.cost.shape == (5, 200)
+    assert pc.row_dist.shape == (5, len(sc.tracklets))

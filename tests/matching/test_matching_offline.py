@@ -1,0 +1,221 @@
+"""Offline matching: identities for every row, and the privacy rules failing closed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from optincam.io.calibration import MatchingParams
+from optincam.io.tables import Identities, TagTracks, Tracklets
+from optincam.matching.matcher import MatchingConfig, match
+from optincam.matching.synthetic import synthetic_matching
+
+PARAMS = MatchingParams(c_th=1.5, u_th=1.5)
+FPS = 10.0
+
+
+def walk(t, x0=0.0, y0=0.0, vx=1.0, vy=0.0):
+    return np.column_stack([x0 + vx * t, y0 + vy * t])
+
+
+def tag_table(tracks: dict[str, tuple[np.ndarray, np.ndarray]], sigma=0.15) -> TagTracks:
+    t = np.concatenate([v[0] for v in tracks.values()])
+    xy = np.concatenate([v[1] for v in tracks.values()])
+    ids = np.concatenate([np.full(len(v[0]), k, object) for k, v in tracks.items()])
+    n = len(t)
+    return TagTracks(t_s=t, tag_id=ids, xyz_world_m=np.column_stack([xy, np.ones(n)]),
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * sigma**2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+
+
+def track_table(tracks: dict[int, tuple[np.ndarray, np.ndarray]], sigma=0.2) -> Tracklets:
+    t = np.concatenate([v[0] for v in tracks.values()])
+    xy = np.concatenate([v[1] for v in tracks.values()])
+    ids = np.concatenate([np.full(len(v[0]), k) for k, v in tracks.items()])
+    n = len(t)
+    return Tracklets(frame=np.round(t * FPS).astype(int), t_s=t, track_id=ids,
+                     xyxy=np.tile([10.0, 10.0, 50.0, 120.0], (n, 1)), score=np.ones(n),
+                     xy_world_m=xy,
+                     ground_cov_m2=np.broadcast_to(np.eye(2) * sigma**2, (n, 2, 2)).copy())
+
+
+def uwb_times(t0, t1, hz=5.0):
+    return np.arange(t0, t1 + 1e-9, 1.0 / hz)
+
+
+def frame_times(t0, t1):
+    return np.round(np.arange(t0, t1 + 1e-9, 1.0 / FPS), 6)
+
+
+def noisy(rng, xy, s):
+    return xy + rng.normal(0, s, xy.shape)
+
+
+def score(sc, ids: Identities, n_tags: int):
+    person = np.array([sc.track_person[k] for k in ids.track_id.tolist()])
+    true_tag = np.where(person < n_tags, np.char.add("T", person.astype(str)), "")
+    rev = ids.tag_id != ""
+    carrier = true_tag != ""
+    recall = (rev & (ids.tag_id == true_tag)).sum() / max(carrier.sum(), 1)
+    wrong = (rev & (ids.tag_id != true_tag)).sum()
+    return recall, wrong
+
+
+def test_synthetic_scene_rows_confidence_and_no_leak():
+    sc = synthetic_matching(np.random.default_rng(0), n_people=10, n_tags=3, duration_s=30,
+                            n_tracklets=40)
+    ids = match(sc.tag_tracks, sc.tracklets, PARAMS)
+    assert len(ids) == len(sc.tracklets)
+    np.testing.assert_array_equal(ids.frame, sc.tracklets.frame)
+    np.testing.assert_array_equal(ids.track_id, sc.tracklets.track_id)
+    np.testing.assert_array_equal(ids.xyxy, sc.tracklets.xyxy)
+    assert ((ids.confidence >= 0) & (ids.confidence <= 1)).all()
+    assert (ids.confidence[ids.tag_id == ""] == 0).all()
+    assert (ids.confidence[ids.tag_id != ""] > 0).all()
+    recall, wrong = score(sc, ids, 3)
+    assert recall > 0.85
+    assert wrong == 0
+    assert set(ids.extra["mask_reason"][ids.tag_id != ""]) == {""}
+    # Revealed rows of one tracklet all carry the same tag.
+    for k in np.unique(ids.track_id):
+        assert len(set(ids.tag_id[(ids.track_id == k) & (ids.tag_id != "")])) <= 1
+
+
+def test_no_calibration_masks_everyone_and_empty_inputs():
+    sc = synthetic_matching(np.random.default_rng(1), n_people=4, n_tags=2, duration_s=10,
+                            n_tracklets=6)
+    ids = match(sc.tag_tracks, sc.tracklets, None)
+    assert (ids.tag_id == "").all()
+    assert set(ids.extra["mask_reason"]) == {"no_calibration"}
+    ids = match(TagTracks.empty(), sc.tracklets, PARAMS)
+    assert (ids.tag_id == "").all()
+    assert len(match(sc.tag_tracks, Tracklets.empty(), PARAMS)) == 0
+
+
+def single_follow(rng, t_track, offset=(0.0, 0.0)):
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.1))})
+    xy = noisy(rng, walk(t_track), 0.1) + np.asarray(offset)
+    return tags, track_table({1: (t_track, xy)})
+
+
+def test_too_young_tracklet_is_masked():
+    rng = np.random.default_rng(2)
+    cfg = MatchingConfig(min_common_moments=20)
+    tags, tr = single_follow(rng, frame_times(5.0, 5.0 + 1.4))  # 15 frames
+    ids = match(tags, tr, PARAMS, cfg)
+    assert (ids.tag_id == "").all()
+    assert set(ids.extra["mask_reason"]) == {"unassigned"}
+    tags, tr = single_follow(rng, frame_times(5.0, 5.0 + 2.9))  # 30 frames
+    assert (match(tags, tr, PARAMS, cfg).tag_id == "A").all()
+
+
+def test_cost_above_c_th_is_masked():
+    rng = np.random.default_rng(3)
+    tags, tr = single_follow(rng, frame_times(2.0, 12.0), offset=(0.0, 1.0))
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id == "").all()
+    tags, tr = single_follow(rng, frame_times(2.0, 12.0))
+    assert (match(tags, tr, PARAMS).tag_id == "A").all()
+
+
+def test_tag_whose_readings_stop_masks_its_tracklet_after_max_tag_gap():
+    rng = np.random.default_rng(4)
+    tu = uwb_times(0, 10)  # the tag goes silent at t = 10
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.1))})
+    tf = frame_times(0, 20)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.1))})
+    cfg = MatchingConfig(max_tag_gap_s=1.0)
+    ids = match(tags, tr, PARAMS, cfg)
+    late = tf > 10.0 + 1.0 + 1e-9
+    assert (ids.tag_id[~late] == "A").all()
+    assert (ids.tag_id[late] == "").all()
+    assert set(ids.extra["mask_reason"][late]) == {"tag_stale"}
+
+
+def test_predicted_only_rows_do_not_count_as_readings():
+    rng = np.random.default_rng(5)
+    tu = uwb_times(0, 20)
+    xy = noisy(rng, walk(tu), 0.1)
+    tags = tag_table({"A": (tu, xy)})
+    used = (tu <= 10.0).astype(float)  # the tracker keeps predicting, nothing is measured
+    tags = TagTracks(tags.t_s, tags.tag_id, tags.xyz_world_m, tags.cov_xy_m2, tags.nlos,
+                     extra={"used": used})
+    tf = frame_times(0, 20)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.1))})
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id[tf > 11.0 + 1e-9] == "").all()
+    assert (ids.tag_id[tf <= 11.0] == "A").all()
+
+
+def test_two_tags_equally_near_one_tracklet_is_masked():
+    rng = np.random.default_rng(6)
+    tu = uwb_times(0, 20)
+    path = walk(tu)
+    tags = tag_table({"A": (tu, noisy(rng, path, 0.05)), "B": (tu + 0.1, noisy(rng, path, 0.05))})
+    tf = frame_times(1, 19)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.05))})
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id == "").all()
+    assert set(ids.extra["mask_reason"]) == {"tag_rival"}
+
+
+def test_someone_walking_with_the_carrier_makes_both_masked():
+    rng = np.random.default_rng(7)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tf = frame_times(1, 19)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.05)),
+                      2: (tf, noisy(rng, walk(tf, y0=0.1), 0.05))})
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id == "").all()
+    # The same two, but the second walks 2 m away: the carrier is revealed.
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.05)),
+                      2: (tf, noisy(rng, walk(tf, y0=2.0), 0.05))})
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id[ids.track_id == 1] == "A").all()
+    assert (ids.tag_id[ids.track_id == 2] == "").all()
+
+
+def test_moment_near_another_tag_is_masked_only_there():
+    rng = np.random.default_rng(8)
+    tu = uwb_times(0, 20)
+    a = walk(tu)
+    b = walk(tu, y0=4.0)
+    close = (tu >= 9.0) & (tu <= 11.0)
+    b[close] = a[close]  # B meets A for two seconds
+    tags = tag_table({"A": (tu, noisy(rng, a, 0.05)), "B": (tu, noisy(rng, b, 0.05))})
+    tf = frame_times(0, 20)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.05))})
+    ids = match(tags, tr, PARAMS)
+    meet = (tf >= 9.3) & (tf <= 10.7)
+    assert (ids.tag_id[meet] == "").all()
+    assert set(ids.extra["mask_reason"][meet]) == {"moment_ambiguous"}
+    far = (tf < 8.0) | (tf > 12.0)
+    assert (ids.tag_id[far] == "A").all()
+    off = match(tags, tr, PARAMS, MatchingConfig(check_moment_ambiguity=False))
+    assert (off.tag_id == "A").all()
+
+
+def test_two_carriers_with_fragmented_tracks_and_a_bystander():
+    rng = np.random.default_rng(9)
+    tu = uwb_times(0, 30)
+    a, b = walk(tu, vx=0.8), walk(tu, y0=3.0, vx=0.8)
+    tags = tag_table({"A": (tu, noisy(rng, a, 0.1)), "B": (tu + 0.07, noisy(rng, b, 0.1))})
+    parts = {}
+    for k, (t0, t1, y0) in enumerate([(0, 9.5, 0.0), (10, 30, 0.0), (0, 14.5, 3.0),
+                                      (15, 30, 3.0), (0, 30, 6.0)]):
+        tf = frame_times(t0, t1)
+        parts[k + 1] = (tf, noisy(rng, walk(tf, y0=y0, vx=0.8), 0.1))
+    ids = match(tags, track_table(parts), PARAMS)
+    got = {k: set(ids.tag_id[ids.track_id == k]) for k in parts}
+    assert got == {1: {"A"}, 2: {"A"}, 3: {"B"}, 4: {"B"}, 5: {""}}
+
+
+@pytest.mark.parametrize("solver", ["auto", "lp_first", "milp"])
+def test_solvers_agree(solver):
+    sc = synthetic_matching(np.random.default_rng(11), n_people=12, n_tags=4, duration_s=30,
+                            n_tracklets=60)
+    ref = match(sc.tag_tracks, sc.tracklets, PARAMS)
+    ids = match(sc.tag_tracks, sc.tracklets, PARAMS, MatchingConfig(solver=solver))
+    np.testing.assert_array_equal(ids.tag_id, ref.tag_id)
