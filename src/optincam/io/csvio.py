@@ -11,6 +11,9 @@ import csv
 import math
 import os
 import tempfile
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,6 +250,7 @@ def write_csv_columns(path: str | Path, columns: Mapping[str, np.ndarray],
             w = csv.writer(f, lineterminator="\n")
             w.writerow(names)
             w.writerows(zip(*cols, strict=True) if cols else [])
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -263,6 +267,7 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
