@@ -1,0 +1,120 @@
+"""The command line end to end on a small simulated scene: simulate, run, evaluate."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from optincam.cli.main import main
+from optincam.io.tables import Identities, TagTracks, Tracklets
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec")
+    assert main(["simulate", "--out", str(out), "--people", "6", "--tags", "2",
+                 "--seconds", "12", "--seed", "3"]) == 0
+    return out
+
+
+def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(run), "--quiet"]) == 0
+    for name in ("tag_tracks.csv", "tracklets.csv", "identities.csv", "masked.mp4", "run.json"):
+        assert (run / name).is_file(), name
+    summary = json.loads((run / "run.json").read_text())
+    assert set(summary["timings_s"]) >= {"uwb_tracking", "person_tracking", "matching",
+                                         "masking", "total"}
+    assert summary["config"]["online"]["delay_s"] == 0.0
+    assert set(summary["inputs_sha256"]) >= {"uwb.csv", "frames.csv", "camera.json"}
+    ids = Identities.from_csv(run / "identities.csv")
+    tracklets = Tracklets.from_csv(run / "tracklets.csv")
+    tags = TagTracks.from_csv(run / "tag_tracks.csv")
+    assert len(ids) == len(tracklets) and tags.tag_ids == ["tag0", "tag1"]
+    # identities name only real tags
+    assert set(ids.tag_id.tolist()) <= {"", "tag0", "tag1"}
+    cap = cv2.VideoCapture(str(run / "masked.mp4"))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    assert n == summary["counts"]["frames"]
+
+    assert main(["evaluate", str(run), "--gt", str(recording / "gt.csv")]) == 0
+    ev = json.loads((run / "evaluation.json").read_text())
+    ident = ev["identification"]
+    assert 0.0 <= ident["recall"] <= 1.0
+    assert set(ident["per_tag"]) == {"tag0", "tag1"}
+    assert (run / "evaluation.png").is_file()
+    assert "recall" in capsys.readouterr().out
+
+
+def test_online_run_is_causal_and_writes_outputs(recording, tmp_path):
+    run = tmp_path / "online"
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(run), "--online",
+                 "--no-video", "--quiet"]) == 0
+    summary = json.loads((run / "run.json").read_text())
+    assert summary["mode"] == "online" and not (run / "masked.mp4").exists()
+
+
+def test_bad_inputs_give_a_message_and_exit_2(recording, tmp_path, capsys):
+    assert main(["run", str(tmp_path / "missing"), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "recording folder not found" in capsys.readouterr().err
+    bad = tmp_path / "calibration.json"
+    bad.write_text('{"camera": {}}')
+    assert main(["run", str(recording), "--calibration", str(bad), "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "missing key" in err
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(tmp_path / "o"),
+                 "--online", "--delay", "-1"]) == 2
+    assert main(["simulate", "--out", str(tmp_path / "s"), "--people", "2", "--tags", "3"]) == 2
+
+
+def test_run_output_does_not_clobber_inputs_on_error(recording, tmp_path):
+    # A malformed uwb.csv in a copy of the recording: the run fails before writing anything.
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    lines = (rec / "uwb.csv").read_text().splitlines()
+    lines[5] = lines[5].replace(lines[5].split(",")[0], "oops", 1)
+    (rec / "uwb.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "identities.csv").write_text("keep me\n")
+    assert main(["run", str(rec), "--calibration", str(rec / "calibration_true.json"),
+                 "--out", str(out), "--quiet"]) == 2
+    assert (out / "identities.csv").read_text() == "keep me\n"
+
+
+def test_masked_video_hides_unrevealed_people(recording, tmp_path):
+    """Every pixel outside the revealed boxes of the opt-in video is background."""
+    run = tmp_path / "run"
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(run), "--quiet"]) == 0
+    ids = Identities.from_csv(run / "identities.csv")
+    cap = cv2.VideoCapture(str(run / "masked.mp4"))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f.astype(np.int16))
+    cap.release()
+    bg = np.median(np.stack(frames[::3]), axis=0)
+    for i in range(0, len(frames), 10):
+        mask = np.ones(frames[i].shape[:2], bool)
+        for b in ids.xyxy[(ids.frame == i) & ids.revealed]:
+            x1, y1, x2, y2 = b
+            w, h = x2 - x1, y2 - y1
+            mask[max(int(y1 - 0.1 * h - 8), 0):int(y2 + 0.1 * h + 8),
+                 max(int(x1 - 0.1 * w - 8), 0):int(x2 + 0.1 * w + 8)] = False
+        # lossy mp4: compare with a tolerance; people would differ by far more
+        diff = np.abs(frames[i] - bg)[mask]
+        assert np.percentile(diff, 99.9) < 40

@@ -1,0 +1,35 @@
+"""Run configuration: defaults, partial files, typos rejected."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from optincam.config import RunConfig, from_dict, to_dict
+from optincam.io.errors import InputFileError
+
+
+def test_round_trip_of_defaults():
+    d = to_dict(RunConfig())
+    assert set(d) == {"uwb", "person_tracking", "ground", "matching", "masking", "online"}
+    assert from_dict(RunConfig, json.loads(json.dumps(d))) == RunConfig()
+
+
+def test_partial_file_changes_only_what_it_names(tmp_path):
+    p = tmp_path / "config.json"
+    p.write_text(json.dumps({"online": {"delay_s": 0.5}, "masking": {"dilate_px": 9}}))
+    c = RunConfig.from_json(p)
+    assert c.online.delay_s == 0.5 and c.masking.dilate_px == 9
+    assert c.uwb == RunConfig().uwb
+
+
+def test_unknown_key_is_an_error_naming_the_file_and_key(tmp_path):
+    p = tmp_path / "config.json"
+    p.write_text(json.dumps({"online": {"delay": 0.5}}))
+    with pytest.raises(InputFileError) as e:
+        RunConfig.from_json(p)
+    assert "online" in str(e.value) and "delay" in str(e.value) and str(p) in str(e.value)
+    p.write_text("{not json")
+    with pytest.raises(InputFileError, match="invalid JSON"):
+        RunConfig.from_json(p)
