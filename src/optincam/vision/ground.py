@@ -1,0 +1,242 @@
+"""Ground-plane positions of tracked people, with covariances.
+
+Two methods, per row, vectorised:
+
+- ``head`` (the paper's): depth from the head box width, ``d = f_x * w_r / w_p``, then the
+  point at camera-frame depth ``d`` along the ray through the head box centre
+  (:meth:`CameraModel.pixel_at_depth`). That point is the head's 3-D position; its
+  ``(x, y)`` is reported as the ground position (a person's head is above their feet).
+  The paper's "z at tag height" gives that 3-D point the tag's height for comparison with
+  tag trajectories, which leaves ``(x, y)`` unchanged. Heads whose point lies at an
+  implausible height (below ``tag_height_m - head_below_tag_m`` or outside
+  ``[head_z_min_m, head_z_max_m]``) are rejected (wrong depth) and the row falls back to
+  the foot method.
+- ``foot``: where no (plausible) head is available but the feet are in view (box bottom
+  not at the image border, and the box not synthetic), the ray through the box's
+  bottom-centre pixel intersected with the ground ``z = 0``.
+
+Other rows get ``none`` (NaN position and covariance).
+
+Uncertainty: ``head``: the real head width varies between people (relative sigma
+``head_width_rel_sigma``) and the box width and centre carry pixel noise; the depth
+variance ``d^2 (s_rel^2 + (s_px / w_p)^2)`` acts along the ray, the centre noise across
+it, so the covariance is long in the viewing direction. ``foot``: pixel noise on the
+bottom centre plus ``foot_height_frac_sigma`` of the box height vertically (box bottoms
+jitter with the legs), through the Jacobian of ``pixel_to_plane`` (central differences).
+A small isotropic ``floor_sigma_m`` is added to both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from optincam.geometry.camera import CameraModel
+from optincam.io.tables import Tracklets
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """Ground-position options.
+
+    Attributes:
+        prefer: ``"head"`` (head method where a head box is paired, else foot) or
+            ``"foot"`` (foot method where the feet are in view, else head).
+        head_width_rel_sigma: Relative standard deviation of real head widths.
+        head_pixel_sigma_px: Pixel noise of the head box centre and width.
+        head_z_min_m: Lowest plausible head height.
+        head_z_max_m: Highest plausible head height.
+        head_below_tag_m: A head may be at most this far below the tag height (when a tag
+            height is given).
+        foot_pixel_sigma_px: Pixel noise of the bottom-centre point.
+        foot_height_frac_sigma: Extra vertical sigma of the box bottom, in box heights.
+        border_margin_px: A box bottom within this many pixels of the image's bottom edge
+            counts as clipped (feet not in view).
+        require_sides_in_view: The foot method also needs both box sides off the left and
+            right image borders.
+        floor_sigma_m: Isotropic standard deviation added to every covariance.
+    """
+
+    prefer: str = "head"
+    head_width_rel_sigma: float = 0.10
+    head_pixel_sigma_px: float = 1.0
+    head_z_min_m: float = 0.3
+    head_z_max_m: float = 2.6
+    head_below_tag_m: float = 0.5
+    foot_pixel_sigma_px: float = 1.5
+    foot_height_frac_sigma: float = 0.03
+    border_margin_px: float = 2.0
+    require_sides_in_view: bool = False
+    floor_sigma_m: float = 0.03
+
+    def __post_init__(self) -> None:
+        if self.prefer not in ("head", "foot"):
+            raise ValueError(f"prefer must be 'head' or 'foot', got {self.prefer!r}")
+
+
+def _jacobian_uv(fn: Any, uv: np.ndarray, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) derivatives of ``fn(uv)`` along u and along v (central differences)."""
+    du = np.array([step, 0.0])
+    dv = np.array([0.0, step])
+    ju = (fn(uv + du) - fn(uv - du)) / (2 * step)
+    jv = (fn(uv + dv) - fn(uv - dv)) / (2 * step)
+    return ju, jv
+
+
+def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray, head_width_m: float,
+                          config: GroundConfig = GroundConfig()
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """3-D head points from head-box widths, and their ground-plane covariances.
+
+    Args:
+        camera: The camera.
+        head_xyxy: (N, 4) head boxes (NaN rows give NaN).
+        head_width_m: Real head width ``w_r``.
+        config: Noise parameters.
+
+    Returns:
+        ``(p_world, cov)``: (N, 3) head points and (N, 2, 2) covariance of their (x, y).
+    """
+    h = np.asarray(head_xyxy, float).reshape(-1, 4)
+    uv = np.stack([(h[:, 0] + h[:, 2]) / 2, (h[:, 1] + h[:, 3]) / 2], 1)
+    wp = h[:, 2] - h[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.where(wp > 0, camera.fx * head_width_m / wp, np.nan)
+    p = camera.pixel_at_depth(uv, d)
+    c = camera.centre_world_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (p - c) / d[:, None]  # dP/dd, exact: the point is linear in depth
+        var_d = d**2 * (config.head_width_rel_sigma**2 + (config.head_pixel_sigma_px / wp) ** 2)
+    ju, jv = _jacobian_uv(lambda q: camera.pixel_at_depth(q, d), uv)
+    s2 = config.head_pixel_sigma_px**2
+    cov3 = (var_d[:, None, None] * a[:, :, None] * a[:, None, :]
+            + s2 * (ju[:, :, None] * ju[:, None, :] + jv[:, :, None] * jv[:, None, :]))
+    cov = cov3[:, :2, :2] + config.floor_sigma_m**2 * np.eye(2)
+    return p, cov
+
+
+def foot_ground_positions(camera: CameraModel, xyxy: np.ndarray,
+                          config: GroundConfig = GroundConfig()
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Ground points under the bottom centre of person boxes, and their covariances.
+
+    Args:
+        camera: The camera.
+        xyxy: (N, 4) person boxes.
+        config: Noise parameters.
+
+    Returns:
+        ``(xy, cov)``: (N, 2) ground points (NaN where the ray misses the ground) and
+        (N, 2, 2) covariances.
+    """
+    b = np.asarray(xyxy, float).reshape(-1, 4)
+    uv = np.stack([(b[:, 0] + b[:, 2]) / 2, b[:, 3]], 1)
+
+    def plane(q: np.ndarray) -> np.ndarray:
+        return camera.pixel_to_plane(q, 0.0)
+
+    xy = plane(uv)[:, :2]
+    ju, jv = _jacobian_uv(plane, uv)
+    ju, jv = ju[:, :2], jv[:, :2]
+    var_u = np.full(len(b), config.foot_pixel_sigma_px**2)
+    var_v = config.foot_pixel_sigma_px**2 + (config.foot_height_frac_sigma * (b[:, 3] - b[:, 1])
+                                             ) ** 2
+    cov = (var_u[:, None, None] * ju[:, :, None] * ju[:, None, :]
+           + var_v[:, None, None] * jv[:, :, None] * jv[:, None, :]
+           + config.floor_sigma_m**2 * np.eye(2))
+    return xy, cov
+
+
+def feet_in_view(xyxy: np.ndarray, image_size: tuple[int, int],
+                 config: GroundConfig = GroundConfig()) -> np.ndarray:
+    """(N,) bool: the box bottom (and, if required, its sides) is off the image border."""
+    b = np.asarray(xyxy, float).reshape(-1, 4)
+    w, h = image_size
+    m = config.border_margin_px
+    ok = (b[:, 3] < h - m) & (b[:, 3] > b[:, 1]) & np.isfinite(b).all(1)
+    if config.require_sides_in_view:
+        ok &= (b[:, 0] > m) & (b[:, 2] < w - m)
+    return ok
+
+
+def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | None = None,
+                     head_width_m: float | None = None,
+                     config: GroundConfig = GroundConfig()) -> Tracklets:
+    """Fill ``xy_world_m``, ``ground_method`` and ``ground_cov_m2`` of every row.
+
+    Args:
+        tracklets: Tracked people (with ``head_xyxy`` where heads were paired; an extra
+            column ``synthetic`` marks boxes made from a head alone, never used for feet).
+        camera: A :class:`CameraModel`, or a :class:`~optincam.io.calibration.Calibration`
+            (whose ``tag_height_m`` and ``head_width_m`` are then the defaults).
+        tag_height_m: Tag height, for the head-height plausibility check (None: no check
+            against it).
+        head_width_m: Real head width ``w_r`` (default: the calibration's, else 0.16 m).
+        config: Options.
+
+    Returns:
+        A copy of ``tracklets`` with the ground fields filled.
+    """
+    cam: CameraModel
+    if isinstance(camera, CameraModel):
+        cam = camera
+    elif hasattr(camera, "camera") and isinstance(camera.camera, CameraModel):
+        cam = camera.camera
+        if tag_height_m is None:
+            tag_height_m = float(camera.tag_height_m)
+        if head_width_m is None:
+            head_width_m = float(camera.head_width_m)
+    else:
+        raise TypeError(f"expected a CameraModel or Calibration, got {type(camera).__name__}")
+    if head_width_m is None:
+        head_width_m = 0.16
+    n = len(tracklets)
+    xy = np.full((n, 2), np.nan)
+    cov = np.full((n, 2, 2), np.nan)
+    method = np.full(n, "none", dtype=object)
+    if n == 0:
+        return dataclasses.replace(tracklets, xy_world_m=xy, ground_cov_m2=cov,
+                                   ground_method=method)
+    head_xy = np.full((n, 2), np.nan)
+    head_cov = np.full((n, 2, 2), np.nan)
+    foot_xy = np.full((n, 2), np.nan)
+    foot_cov = np.full((n, 2, 2), np.nan)
+    heads = tracklets.head_xyxy
+    has_head = np.isfinite(heads).all(1) & (heads[:, 2] > heads[:, 0])
+    head_ok = np.zeros(n, bool)
+    if has_head.any():
+        idx = np.flatnonzero(has_head)
+        p, c = head_ground_positions(cam, heads[idx], head_width_m, config)
+        z_min = config.head_z_min_m
+        if tag_height_m is not None:
+            z_min = max(z_min, tag_height_m - config.head_below_tag_m)
+        good = np.isfinite(p).all(1) & (p[:, 2] >= z_min) & (p[:, 2] <= config.head_z_max_m)
+        head_ok[idx[good]] = True
+        head_xy[idx] = p[:, :2]
+        head_cov[idx] = c
+    synthetic = tracklets.extra.get("synthetic")
+    foot_ok = feet_in_view(tracklets.xyxy, cam.image_size, config)
+    if synthetic is not None:
+        foot_ok &= ~(np.asarray(synthetic, float) > 0)
+    if foot_ok.any():
+        idx = np.flatnonzero(foot_ok)
+        fxy, fcov = foot_ground_positions(cam, tracklets.xyxy[idx], config)
+        good = np.isfinite(fxy).all(1)
+        foot_ok[idx[~good]] = False
+        foot_xy[idx] = fxy
+        foot_cov[idx] = fcov
+    if config.prefer == "head":
+        use_head, use_foot = head_ok, foot_ok & ~head_ok
+    else:
+        use_foot, use_head = foot_ok, head_ok & ~foot_ok
+    if use_head.any():
+        xy[use_head], cov[use_head] = head_xy[use_head], head_cov[use_head]
+        method[use_head] = "head"
+    if use_foot.any():
+        xy[use_foot], cov[use_foot] = foot_xy[use_foot], foot_cov[use_foot]
+        method[use_foot] = "foot"
+    return dataclasses.replace(tracklets, xy_world_m=xy, ground_cov_m2=cov,
+                               ground_method=method)

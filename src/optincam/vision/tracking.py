@@ -1,0 +1,358 @@
+"""Person tracking: OC-SORT (Roboflow ``trackers``) over person boxes, heads carried along.
+
+:class:`PersonTracker` is the online tracker: one ``update`` per frame with that frame's
+(paired) person boxes, returning the tracked rows of the frame. After OC-SORT's update,
+every OC-SORT tracklet updated in this frame is matched back to the input box it was
+updated with (its last observation is that box, exactly), and so to the input's score,
+head box and flags. Each OC-SORT tracklet also gets a key of ours, which lets the offline
+:func:`track_detections` give a track's id to its rows from before OC-SORT confirmed it
+(``backfill``), and lets both report the rows of an already confirmed track that OC-SORT
+itself returns with id -1 for ``min_hits`` frames after a miss.
+
+Track ids are OC-SORT's (0, 1, 2, ... in order of confirmation); a new tracker (``reset``)
+starts again at 0. OC-SORT runs in timestamp mode (``t_s`` of each frame), so an uneven
+frame rate or dropped frames are handled; ``lost_track_s`` is the time a lost track is kept.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from optincam.io.tables import Detections, Frames, Tracklets
+from optincam.vision.detectors import Detector, SavedDetections
+from optincam.vision.pairing import PairingConfig, pair_heads
+
+
+@dataclass(frozen=True)
+class PersonTrackerConfig:
+    """OC-SORT and pairing parameters.
+
+    Attributes:
+        lost_track_s: How long a track without detections is kept, seconds (OC-SORT's
+            default: 30 frames at 30 fps).
+        min_hits: Consecutive matches before OC-SORT confirms a track (gives it an id).
+        iou_threshold: Minimum IoU to associate a detection with a track.
+        direction_weight: OC-SORT's direction-consistency weight.
+        score_threshold: Detections below this never start or update tracks (``trackers``'
+            default; on PETS with YOLOX-Nano it keeps a static sign, scored 0.5-0.56, out).
+        delta_t: Frames back for OC-SORT's velocity estimate.
+        frame_rate_hz: Nominal frame rate for OC-SORT's Kalman steps; None: from the
+            frames' times (10 Hz for a single frame).
+        backfill: Offline only: rows of a track before its confirmation get its id.
+        pairing: Head-to-person pairing geometry.
+    """
+
+    lost_track_s: float = 1.0
+    min_hits: int = 3
+    iou_threshold: float = 0.3
+    direction_weight: float = 0.2
+    score_threshold: float = 0.6
+    delta_t: int = 3
+    frame_rate_hz: float | None = None
+    backfill: bool = True
+    pairing: PairingConfig = field(default_factory=PairingConfig)
+
+    def __post_init__(self) -> None:
+        if not self.lost_track_s >= 0:
+            raise ValueError(f"lost_track_s must be >= 0, got {self.lost_track_s}")
+        if self.min_hits < 1:
+            raise ValueError(f"min_hits must be >= 1, got {self.min_hits}")
+        if self.frame_rate_hz is not None and not self.frame_rate_hz > 0:
+            raise ValueError(f"frame_rate_hz must be positive, got {self.frame_rate_hz}")
+
+
+def _empty_tracklets() -> Tracklets:
+    t = Tracklets.empty()
+    return Tracklets(t.frame, t.t_s, t.track_id, t.xyxy, t.score, t.xy_world_m,
+                     extra={"synthetic": np.zeros(0)})
+
+
+@dataclass
+class _StepResult:
+    """Per input box of one frame: our tracklet key (-1: none) and its current id (-1)."""
+
+    key: np.ndarray
+    track_id: np.ndarray
+
+
+class PersonTracker:
+    """Online person tracker (OC-SORT) with heads carried along.
+
+    Args:
+        config: Parameters.
+        frame_rate_hz: Overrides ``config.frame_rate_hz`` (10 Hz when both are None).
+    """
+
+    def __init__(self, config: PersonTrackerConfig = PersonTrackerConfig(),
+                 frame_rate_hz: float | None = None) -> None:
+        self.config = config
+        rate = frame_rate_hz if frame_rate_hz is not None else config.frame_rate_hz
+        self.frame_rate_hz = float(rate) if rate is not None else 10.0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all tracks; ids start again at 0 (a new OC-SORT instance)."""
+        from trackers import OCSORTTracker
+
+        c = self.config
+        self._tracker = OCSORTTracker(
+            lost_track_buffer=int(round(c.lost_track_s * 30.0)),
+            frame_rate=self.frame_rate_hz,
+            minimum_consecutive_frames=c.min_hits,
+            minimum_iou_threshold=c.iou_threshold,
+            direction_consistency_weight=c.direction_weight,
+            high_conf_det_threshold=c.score_threshold,
+            delta_t=c.delta_t,
+        )
+        self._next_key = 0
+        self.key_to_id: dict[int, int] = {}
+        self._last_t: float | None = None
+
+    # ------------------------------------------------------------------ core step
+    def _step(self, t_s: float, xyxy: np.ndarray, scores: np.ndarray) -> _StepResult:
+        import supervision as sv
+
+        n = len(xyxy)
+        if not math.isfinite(t_s):
+            raise ValueError(f"frame time must be finite, got {t_s}")
+        if self._last_t is not None and not t_s > self._last_t:
+            raise ValueError(f"frame times must increase: {t_s} after {self._last_t}")
+        self._last_t = float(t_s)
+        dets = sv.Detections(xyxy=xyxy.astype(np.float64).reshape(-1, 4),
+                             confidence=scores.astype(np.float64))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            self._tracker.update(dets, timestamp=float(t_s))
+        key = np.full(n, -1, np.int64)
+        fresh = [trk for trk in self._tracker.tracks if trk.time_since_update == 0]
+        if fresh and n:
+            obs = np.array([np.asarray(trk.last_observation, float) for trk in fresh])
+            equal = (obs[:, None, :] == xyxy[None, :, :]).all(-1)  # (T, N)
+            taken = np.zeros(n, bool)
+            for j, trk in enumerate(fresh):
+                cand = np.flatnonzero(equal[j] & ~taken)
+                if len(cand) == 0:
+                    continue
+                if not hasattr(trk, "_optincam_key"):
+                    trk._optincam_key = self._next_key
+                    self._next_key += 1
+                key[cand[0]] = trk._optincam_key
+                taken[cand[0]] = True
+        for trk in self._tracker.tracks:
+            if trk.tracker_id >= 0 and hasattr(trk, "_optincam_key"):
+                self.key_to_id[trk._optincam_key] = int(trk.tracker_id)
+        tid = np.array([self.key_to_id.get(int(k), -1) for k in key], np.int64)
+        return _StepResult(key=key, track_id=tid)
+
+    @staticmethod
+    def _inputs(persons_xyxy: Any, scores: Any, heads_xyxy: Any
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xyxy = np.asarray(persons_xyxy, float).reshape(-1, 4)
+        sc = np.asarray(scores, float).reshape(-1)
+        if len(sc) != len(xyxy):
+            raise ValueError(f"{len(xyxy)} boxes but {len(sc)} scores")
+        if heads_xyxy is None:
+            heads = np.full((len(xyxy), 4), np.nan)
+        else:
+            heads = np.asarray(heads_xyxy, float).reshape(-1, 4)
+            if len(heads) != len(xyxy):
+                raise ValueError(f"{len(xyxy)} boxes but {len(heads)} head rows")
+        return xyxy, sc, heads
+
+    def update(self, frame: int, t_s: float, persons_xyxy: np.ndarray, scores: np.ndarray,
+               heads_xyxy: np.ndarray | None = None,
+               synthetic: np.ndarray | None = None) -> Tracklets:
+        """Track one frame.
+
+        Args:
+            frame: Frame index.
+            t_s: Frame time, seconds (strictly increasing between calls).
+            persons_xyxy: (N, 4) person boxes.
+            scores: (N,) their scores.
+            heads_xyxy: (N, 4) each person's paired head box, NaN rows for none (None:
+                no heads).
+            synthetic: (N,) bool, persons made from a head alone (kept as the
+                ``synthetic`` extra column).
+
+        Returns:
+            The frame's tracked persons (those of tracks that have an id), with
+            ``xy_world_m`` NaN and ``ground_method`` ``none`` (see ``ground_positions``).
+        """
+        xyxy, sc, heads = self._inputs(persons_xyxy, scores, heads_xyxy)
+        syn = np.zeros(len(xyxy)) if synthetic is None else np.asarray(synthetic, float)
+        res = self._step(t_s, xyxy, sc)
+        m = res.track_id >= 0
+        return _rows(frame, t_s, res.track_id[m], xyxy[m], sc[m], heads[m], syn[m])
+
+    def update_detections(self, dets: Detections, t_s: float, frame: int | None = None
+                          ) -> Tracklets:
+        """Track one frame from its raw person and head detections (paired here).
+
+        Args:
+            dets: The frame's detections.
+            t_s: Frame time.
+            frame: Frame index (default: that of the detections, else 0).
+
+        Returns:
+            As :meth:`update`.
+        """
+        pp = _pair(dets, self.config.pairing)
+        if frame is None:
+            frame = int(dets.frame[0]) if len(dets) else 0
+        return self.update(frame, t_s, pp[0], pp[1], pp[2], pp[3])
+
+
+def _pair(dets: Detections, config: PairingConfig
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    is_head = dets.is_head
+    pp = pair_heads(dets.xyxy[~is_head], dets.score[~is_head], dets.xyxy[is_head],
+                    dets.score[is_head], config)
+    return pp.xyxy, pp.score, pp.head_xyxy, pp.synthetic.astype(float)
+
+
+def _rows(frame: int | np.ndarray, t_s: float | np.ndarray, track_id: np.ndarray,
+          xyxy: np.ndarray, score: np.ndarray, heads: np.ndarray, synthetic: np.ndarray
+          ) -> Tracklets:
+    n = len(track_id)
+    return Tracklets(frame=np.broadcast_to(np.asarray(frame, np.int64), (n,)).copy(),
+                     t_s=np.broadcast_to(np.asarray(t_s, float), (n,)).copy(),
+                     track_id=track_id, xyxy=xyxy, score=score,
+                     xy_world_m=np.full((n, 2), np.nan), head_xyxy=heads,
+                     ground_method=np.full(n, "none", dtype=object),
+                     extra={"synthetic": np.asarray(synthetic, float)})
+
+
+def _frame_rate(frames: Frames, config: PersonTrackerConfig) -> float:
+    if config.frame_rate_hz is not None:
+        return float(config.frame_rate_hz)
+    return float(frames.fps)
+
+
+def read_video_frames(video_path: str | Path, frames: Frames
+                      ) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Yield ``(row, frame_index, image)`` for the frames of ``frames`` from a video.
+
+    Frame ``i`` of the video is row ``i`` of ``frames`` (spec).
+
+    Args:
+        video_path: Any file OpenCV reads.
+        frames: The recording's frames.
+
+    Raises:
+        FileNotFoundError: No such video.
+        ValueError: OpenCV cannot open it.
+    """
+    import cv2
+
+    path = Path(video_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: video file not found")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: OpenCV cannot open this video")
+    try:
+        for i in range(len(frames)):
+            ok, img = cap.read()
+            if not ok:
+                warnings.warn(f"{path}: video ends after {i} frames; frames.csv lists "
+                              f"{len(frames)}", RuntimeWarning, stacklevel=2)
+                return
+            yield i, int(frames.frame[i]), img
+    finally:
+        cap.release()
+
+
+def detect_video(detector: Detector, frames: Frames, video_path: str | Path | None = None
+                 ) -> Detections:
+    """Run a detector over every frame of a recording.
+
+    Args:
+        detector: Any :class:`Detector`.
+        frames: The recording's frames.
+        video_path: The video; needed when ``detector.needs_image``.
+
+    Returns:
+        All frames' detections.
+    """
+    parts: list[Detections] = []
+    if getattr(detector, "needs_image", True):
+        if video_path is None:
+            raise ValueError("this detector needs the video: pass video_path")
+        for _, f, img in read_video_frames(video_path, frames):
+            parts.append(detector.detect(img, f))
+    else:
+        parts = [detector.detect(None, int(f)) for f in frames.frame]
+    parts = [p for p in parts if len(p)]
+    return Detections.concat(parts) if parts else Detections.empty()
+
+
+def track_detections(detections: Detections, frames: Frames,
+                     config: PersonTrackerConfig = PersonTrackerConfig()) -> Tracklets:
+    """Offline tracking of a whole recording's detections.
+
+    Heads are paired with persons per frame; with ``config.backfill`` a track's rows
+    from before OC-SORT confirmed it carry its id; rows of tracks never confirmed are
+    dropped.
+
+    Args:
+        detections: All frames' detections (frames not in ``frames`` are ignored).
+        frames: The recording's frames (times).
+        config: Parameters.
+
+    Returns:
+        Tracklets sorted by frame then track id (ground positions not yet made).
+    """
+    tracker = PersonTracker(config, frame_rate_hz=_frame_rate(frames, config))
+    saved = SavedDetections(detections)
+    keys, rows = [], []
+    for f, t in zip(frames.frame.tolist(), frames.t_s.tolist(), strict=True):
+        d = saved.detect(None, f)
+        xyxy, sc, heads, syn = _pair(d, config.pairing)
+        res = tracker._step(t, xyxy, sc)
+        m = res.key >= 0 if config.backfill else res.track_id >= 0
+        if m.any():
+            keys.append(res.key[m])
+            rows.append(_rows(f, t, res.track_id[m], xyxy[m], sc[m], heads[m], syn[m]))
+    if not rows:
+        return _empty_tracklets()
+    out = Tracklets.concat(rows)
+    key = np.concatenate(keys)
+    final = np.array([tracker.key_to_id.get(int(k), -1) for k in key], np.int64)
+    out = _with_ids(out, final).select(final >= 0)
+    order = np.lexsort((out.track_id, out.frame))
+    return out.select(order)
+
+
+def _with_ids(t: Tracklets, ids: np.ndarray) -> Tracklets:
+    return Tracklets(t.frame, t.t_s, ids, t.xyxy, t.score, t.xy_world_m, t.head_xyxy,
+                     t.ground_method, t.ground_cov_m2, dict(t.extra))
+
+
+def track_people(detector_or_detections: Detector | Detections, frames: Frames,
+                 video_path: str | Path | None = None,
+                 config: PersonTrackerConfig = PersonTrackerConfig()) -> Tracklets:
+    """Detect (when given a detector) and track the people of a recording, offline.
+
+    Args:
+        detector_or_detections: A :class:`Detector` (run on the video's frames; a
+            detector with ``needs_image`` False, e.g. :class:`SavedDetections`, needs no
+            video) or the recording's :class:`Detections`.
+        frames: The recording's frames.
+        video_path: The video, for detectors that need images.
+        config: Tracking parameters.
+
+    Returns:
+        Tracklets (see :func:`track_detections`).
+    """
+    if isinstance(detector_or_detections, Detections):
+        dets = detector_or_detections
+    else:
+        dets = detect_video(detector_or_detections, frames, video_path)
+    return track_detections(dets, frames, config)
