@@ -12,7 +12,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,22 +86,26 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
 
 def make_tracklets(recording: Recording, calibration: Calibration, config: RunConfig,
                    detector_path: str | Path | None = None,
-                   progress: Progress | None = None) -> Tracklets:
+                   progress: Progress | None = None, online: bool = False) -> Tracklets:
     """Stage 2: detections (saved, or from a detector over the video) -> tracklets with
-    ground positions."""
+    ground positions. Online, track ids are never relabelled after the fact (no
+    backfill of a track's unconfirmed first rows)."""
     from optincam.vision.detectors import load_detector
     from optincam.vision.ground import ground_positions
     from optincam.vision.tracking import track_people
 
+    tracker_config = config.person_tracking
+    if online:
+        tracker_config = replace(tracker_config, backfill=False)
     if detector_path is None and recording.detections is not None:
         tracklets = track_people(recording.detections, recording.frames,
-                                 config=config.person_tracking)
+                                 config=tracker_config)
     else:
         if recording.video_path is None:
             raise InputFileError(recording.folder, "a detector needs the recording's video")
         detector = load_detector(detector_path or "yolox_nano")
         tracklets = track_people(detector, recording.frames, video_path=recording.video_path,
-                                 config=config.person_tracking)
+                                 config=tracker_config)
     return ground_positions(tracklets, calibration.camera, calibration.tag_height_m,
                             calibration.head_width_m, config.ground)
 
@@ -152,7 +156,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         tag_tracks = make_tag_tracks(recording, calib, config, nlos)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
     with timer.stage("person_tracking"):
-        tracklets = make_tracklets(recording, calib, config, detector_path, progress)
+        tracklets = make_tracklets(recording, calib, config, detector_path, progress, online)
     tracklets.to_csv(out_dir / "tracklets.csv")
     with timer.stage("matching"):
         identities = make_identities(tag_tracks, tracklets, calib, config, online)
