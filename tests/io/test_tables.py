@@ -182,7 +182,7 @@ def test_writer_is_atomic_on_failure(tmp_path):
         def __len__(self):
             return 1
 
-    with pytest.raises(Exception):
+    with pytest.raises(TypeError):
         write_csv_columns(p, {"a": np.array([1.0]), "b": Boom()})  # type: ignore[dict-item]
     assert p.read_text() == "precious\n"
     assert [q.name for q in tmp_path.iterdir()] == ["identities.csv"]

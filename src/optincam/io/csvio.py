@@ -11,9 +11,6 @@ import csv
 import math
 import os
 import tempfile
-
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +21,14 @@ import numpy as np
 from optincam.io.errors import InputFileError
 
 Kind = Literal["float", "int", "str"]
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
 
 _NAN_TOKENS = {"", "nan", "NaN", "NAN", "na", "NA", "null", "None"}
 

@@ -15,7 +15,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from optincam.io.csvio import Column, CsvTable, read_csv_columns, write_csv_columns
+from optincam.io.csvio import Column, read_csv_columns, write_csv_columns
 from optincam.io.errors import InputFileError
 
 T = TypeVar("T", bound="Table")
