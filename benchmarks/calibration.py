@@ -1,0 +1,125 @@
+"""System calibration from a simulated walking demonstration: errors against the truth.
+
+Part 1, per seed: simulate a layout and a calibration walk (``optincam.sim``), write it,
+calibrate it (:func:`optincam.calibration.calibrate`, as ``calibrate_recording`` does), and
+print
+
+* ``anchor_pos_err_m``: |estimated - true anchor position| (3-D),
+* ``anchor_xy_err_m``: the same in the ground plane,
+* ``anchor_yaw_err_deg``: boresight yaw error,
+* ``tag_height_err_m``: |estimated - true tag height| (the tag height is held at its prior
+  by default: the walk cannot tell it from the anchor height, see the module docstring of
+  ``optincam.calibration.pose``),
+* ``head_width_rel_err``: estimated / true head width - 1,
+* ``nlos_precision`` / ``nlos_recall``: RANSAC outliers against the simulator's ``nlos``
+  column (``nlos_base_rate``: the NLoS fraction of the readings used),
+* ``seconds``: wall time of the calibration.
+
+Part 2 (``--recall``, needs ``optincam.pipeline`` and ``optincam.evaluation``): per seed a
+12-person, 60 s scene in the same layout, run once with the true calibration and once with
+the estimated one; prints the identification recall of both.
+
+Usage::
+
+    python benchmarks/calibration.py [--seeds 0 1 2 3 4] [--walk 20] [--recall]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from optincam.calibration import calibrate
+from optincam.calibration.pose import yaw_pitch_roll
+from optincam.io.calibration import Calibration
+from optincam.io.recording import load_recording
+from optincam.sim import SceneConfig, make_layout, simulate, simulate_calibration_walk
+
+
+def errors(est: Calibration, true: Calibration) -> dict[str, float]:
+    """Errors of an estimated calibration against the truth."""
+    d = est.anchor.position_m - true.anchor.position_m
+    ypr_e = yaw_pitch_roll(est.anchor.rotation)
+    ypr_t = yaw_pitch_roll(true.anchor.rotation)
+    dyaw = (ypr_e[0] - ypr_t[0] + math.pi) % (2 * math.pi) - math.pi
+    return {
+        "anchor_pos_err_m": float(np.linalg.norm(d)),
+        "anchor_xy_err_m": float(np.linalg.norm(d[:2])),
+        "anchor_yaw_err_deg": float(abs(math.degrees(dyaw))),
+        "anchor_pitch_err_deg": float(abs(math.degrees(ypr_e[1] - ypr_t[1]))),
+        "tag_height_err_m": float(abs(est.tag_height_m - true.tag_height_m)),
+        "head_width_rel_err": float(est.head_width_m / true.head_width_m - 1.0),
+    }
+
+
+def run_seed(seed: int, walk_s: float, work: Path, recall: bool) -> dict[str, float]:
+    """Simulate, calibrate and (optionally) run the pipeline for one seed."""
+    rng = np.random.default_rng(seed)
+    cfg = SceneConfig(n_people=12, n_tags=2, duration_s=60.0)
+    layout = make_layout(cfg, rng)
+    walk = simulate_calibration_walk(cfg, rng, walk_s, layout=layout)
+    wdir = work / f"walk{seed}"
+    walk.write(wdir, video=False)
+    cal_path = work / f"cal{seed}" / "calibration.json"
+    cal_path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rec = load_recording(wdir)
+    est, rep = calibrate(rec, rng=np.random.default_rng(seed),
+                         nlos_model_path=cal_path.parent / "nlos_model.json")
+    est.to_json(cal_path)
+    row: dict[str, float] = {"seed": seed, **errors(est, walk.calibration),
+                             "seconds": time.perf_counter() - t0}
+    # RANSAC labels against the simulator's NLoS truth
+    used = rep.labels >= 0
+    nl = rec.uwb.nlos_true[used] == 1
+    out = rep.labels[used] == 1
+    row["nlos_base_rate"] = float(nl.mean())
+    row["nlos_precision"] = float(nl[out].mean()) if out.any() else math.nan
+    row["nlos_recall"] = float(out[nl].mean()) if nl.any() else math.nan
+    if recall:
+        from optincam.evaluation.metrics import evaluate_run
+        from optincam.pipeline import run_recording
+
+        scene = simulate(cfg, rng, layout=layout)
+        sdir = work / f"scene{seed}"
+        scene.write(sdir, video=False)
+        true_path = scene.calibration.to_json(work / f"true{seed}" / "calibration.json")
+        for name, path in (("true", true_path), ("est", cal_path)):
+            out_dir = work / f"run_{name}{seed}"
+            run_recording(sdir, path, out_dir)
+            ev = evaluate_run(out_dir, sdir / "gt.csv")
+            row[f"recall_{name}"] = float(ev["identification"]["recall"])
+    return row
+
+
+def main() -> None:
+    """Command line entry point."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--walk", type=float, default=20.0, help="walk length, seconds")
+    ap.add_argument("--recall", action="store_true", help="also run the pipeline")
+    ap.add_argument("--json", help="write the rows to this file")
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            row = run_seed(seed, args.walk, Path(tmp), args.recall)
+            rows.append(row)
+            print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in row.items()), flush=True)
+    keys = [k for k in rows[0] if k != "seed"]
+    print("mean:   " + " ".join(f"{k}={np.nanmean([r[k] for r in rows]):.3f}" for k in keys))
+    print("median: " + " ".join(f"{k}={np.nanmedian([r[k] for r in rows]):.3f}"
+                                for k in keys))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,587 @@
+"""The paper's system calibration (Sec. IV) from a walking demonstration.
+
+A calibration recording shows one person carrying one tag, walking alone in view. With the
+camera known (``camera.json``), :func:`calibrate` estimates, in order:
+
+1. **Anchor pose, tag height, head width** (Eq. 8, :mod:`optincam.calibration.pose`):
+   the walker's head track (person tracker on the detections, per frame the longest
+   tracklet's head; more than ``max_crowded_fraction`` of frames with two heads is an
+   error) gives camera head points at unit head width (depth from the undistorted box
+   width, corrected for the off-axis angle), smoothed over time (robust local-linear,
+   ``smooth_half_window_s``) and interpolated to the UWB reading times
+   (``t_uwb + clock_offset_s``; bracketing frames at most ``max_interp_gap_s`` apart);
+   every full polar reading gives the tag in the anchor frame. RANSAC over closed-form
+   hypotheses, then robust least squares on the inliers; a second fit adds the tag's
+   offset from the head in the body frame (walking directions from the head track), and a
+   last one whitens the residuals by both sensors' covariances (Deming-style, against the
+   head-width shrinkage of noisy camera depths) and relabels inliers by Mahalanobis
+   distance. The anchor height and the tag height are not separately observable (only
+   their difference): the tag height is held at ``tag_height_m`` unless
+   ``anchor_height_m`` is given (then that is held and the tag height estimated).
+   Optionally a grid of clock offsets is tried (``clock_offset_grid_s``, e.g. -0.5 to
+   0.5 s): the offset whose first RANSAC fit has the most inliers (then the smallest mean
+   inlier distance) wins. Range-only readings are not used in the fit (the UKF of step 3
+   uses them).
+2. **NLoS labels and detector** (Sec. IV-B): readings the fit calls outliers (the final
+   fit's: Mahalanobis distance above ``weighted.mahalanobis_threshold``, or with the
+   weighted refinement off, 3-D distance above the RANSAC threshold) are labelled NLoS
+   (1), inliers LoS (0); a
+   :class:`~optincam.uwb.nlos.LightGbmNlosDetector` is trained on the recording's
+   signal-quality feature columns. Without feature columns, or with fewer than
+   ``min_nlos_class_size`` readings in either class, there is no detector (noted in the
+   report; the calibration then has no NLoS switching).
+3. **R_LoS / R_NLoS** (Eq. 9, :mod:`optincam.calibration.noise`): CMA-ES on the
+   log-variances minimising the traces plus a penalty on the moments whose Mahalanobis
+   distance between the camera position and the UKF track (with the detector's switching)
+   exceeds ``d_th``. The moments are the walker's raw per-frame head positions with the
+   covariances of :func:`optincam.vision.ground.head_ground_positions`, as the matcher
+   sees tracklets.
+
+:func:`calibrate_recording` reads a recording folder, calibrates and writes
+``calibration.json`` with ``nlos_model.json`` next to it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from optincam.calibration.camera_track import (
+    HeadTrack,
+    SmoothedTrack,
+    camera_noise,
+    crowded_fraction,
+    interpolate_rows,
+    smooth_track,
+    unit_covariances,
+    unit_head_points,
+    walker_heads,
+    walking_headings,
+)
+from optincam.calibration.noise import NoiseTuningConfig, NoiseTuningResult, tune_noise
+from optincam.calibration.pose import (
+    PoseFit,
+    PoseFitConfig,
+    WeightedFitConfig,
+    fit_pose_ransac,
+    refine_pose_weighted,
+    yaw_pitch_roll,
+)
+from optincam.geometry.anchor import polar_to_local
+from optincam.geometry.camera import CameraModel
+from optincam.io.calibration import Calibration, MatchingParams, UkfNoise
+from optincam.io.errors import InputFileError
+from optincam.io.recording import Recording, load_recording
+from optincam.uwb.tracker import UwbTrackerConfig
+from optincam.vision.ground import GroundConfig
+from optincam.vision.tracking import PersonTrackerConfig
+
+__all__ = ["CalibrationConfig", "CalibrationReport", "calibrate", "calibrate_recording"]
+
+#: File name of the trained NLoS detector, next to ``calibration.json``.
+NLOS_MODEL_NAME = "nlos_model.json"
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Settings of the system calibration.
+
+    Attributes:
+        pose: RANSAC / least-squares settings of the pose fit (inlier threshold
+            ``pose.threshold_m + pose.threshold_per_m * range``, default 0.4 m + 0.05 m/m;
+            ``pose.iterations`` samples per pitch).
+        noise: CMA-ES settings of the R tuning (``noise.d_th`` = 1.0 as the paper,
+            ``noise.budget`` evaluations, the penalty).
+        tag_height_m: Tag height: held fixed (default 1.0 m, a trouser pocket) unless
+            ``anchor_height_m`` is given, then the starting value of its estimate.
+        anchor_height_m: Measured anchor height (fixes the height gauge; the tag height is
+            then estimated), or None (default) to estimate the anchor height.
+        clock_offset_grid_s: Clock offsets ``t_camera - t_uwb`` to try (default ``(0.0,)``:
+            none estimated; e.g. ``tuple(np.arange(-0.5, 0.51, 0.1))`` for a small grid).
+        max_interp_gap_s: Camera frames bracketing a reading time may be at most this far
+            apart (default 0.5 s).
+        smooth_half_window_s: Half window of the robust local-linear smoothing of the head
+            track (default 0.5 s; 0 for none). Head-width depth is noisy (a few percent of
+            the box width per frame); smoothing over about ten frames cuts the noise about
+            threefold, so RANSAC residuals are dominated by the UWB errors it is meant to
+            find.
+        estimate_tag_offset: Also estimate the tag's horizontal offset from the head's
+            vertical in the walker's body frame (forward, right; a trouser pocket sits
+            about 0.2 m to the side), a nuisance parameter of a second pose fit (default
+            True). Without it an off-centre tag biases the anchor pose by a rotation about
+            the walking area (in simulation 0.3-0.5 m and 2-5 degrees).
+        heading_half_window_s: Half window of the smoothing whose slope gives the walking
+            direction (default 1.0 s).
+        heading_min_speed_mps: Slower than this the walking direction is held from before
+            (default 0.5 m/s).
+        weighted_refinement: Refine the fit with residuals whitened by both sensors'
+            covariances and relabel inliers by Mahalanobis distance (default True;
+            :func:`~optincam.calibration.pose.refine_pose_weighted`): removes the head-width
+            shrinkage that noisy camera depths cause in a plain least-squares fit.
+        weighted: Settings of that refinement.
+        min_track_rows: Tracklets with fewer head rows are ignored (default 5).
+        min_readings: Fewest full readings matched to the camera track (default 20).
+        max_crowded_fraction: Largest fraction of head frames with two or more tracked
+            heads (default 0.2; more means the recording is not a walk alone: error).
+        min_inlier_fraction: Smallest fraction of matched readings the pose fit must
+            explain (default 0.3; fewer: no consistent fit, error).
+        min_nlos_class_size: Fewest readings of each class to train a detector (default 5).
+        train_nlos: Train the NLoS detector (default True).
+        tune_noise: Tune R_LoS / R_NLoS (default True; else the defaults are written).
+        c_th: Matching cost threshold to write (paper: 1.5).
+        u_th: Matching uncertainty threshold to write (paper: 1.5).
+        tracker: UWB tracker settings of the tuning passes.
+        person_tracker: Person tracker settings.
+        ground: Camera ground-position model of the Eq. 9 moments (default
+            :class:`~optincam.vision.ground.GroundConfig`, as ``optincam run`` uses): the
+            moments compare the walker's raw per-frame head positions and covariances, as
+            the matcher will, with the UKF track.
+    """
+
+    pose: PoseFitConfig = field(default_factory=PoseFitConfig)
+    noise: NoiseTuningConfig = field(default_factory=NoiseTuningConfig)
+    tag_height_m: float = 1.0
+    anchor_height_m: float | None = None
+    clock_offset_grid_s: tuple[float, ...] = (0.0,)
+    max_interp_gap_s: float = 0.5
+    smooth_half_window_s: float = 0.5
+    estimate_tag_offset: bool = True
+    heading_half_window_s: float = 1.0
+    heading_min_speed_mps: float = 0.5
+    weighted_refinement: bool = True
+    weighted: WeightedFitConfig = field(default_factory=WeightedFitConfig)
+    min_track_rows: int = 5
+    min_readings: int = 20
+    max_crowded_fraction: float = 0.2
+    min_inlier_fraction: float = 0.3
+    min_nlos_class_size: int = 5
+    train_nlos: bool = True
+    tune_noise: bool = True
+    c_th: float = 1.5
+    u_th: float = 1.5
+    tracker: UwbTrackerConfig = field(default_factory=UwbTrackerConfig)
+    person_tracker: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
+    ground: GroundConfig = field(default_factory=GroundConfig)
+
+    def __post_init__(self) -> None:
+        if not self.tag_height_m > 0:
+            raise ValueError(f"tag_height_m must be positive, got {self.tag_height_m}")
+        if not self.clock_offset_grid_s:
+            raise ValueError("clock_offset_grid_s must not be empty")
+        object.__setattr__(self, "clock_offset_grid_s",
+                           tuple(float(v) + 0.0 for v in self.clock_offset_grid_s))
+        if self.min_readings < 3:
+            raise ValueError("min_readings must be >= 3")
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """What the calibration did and how well it fits.
+
+    Attributes:
+        recording: The recording folder.
+        tag_id: The walker's tag.
+        n_readings: UWB readings in the recording.
+        n_full: Readings with range and angles.
+        n_head_frames: Frames with the walker's head.
+        n_matched: Full readings with a camera position (used by the pose fit).
+        labels: (N,) per reading of the recording: 1 = RANSAC outlier (NLoS label),
+            0 = inlier (LoS), -1 = not used (failed, range-only, or outside the camera
+            track).
+        distance_m: (N,) per reading ``|p_uwb - p_cam|`` under the fit (NaN if not used).
+        pose: The pose fit.
+        clock_offset_s: The clock offset used (``t_camera - t_uwb``).
+        clock_offset_scores: Per offset tried: ``(offset, inliers, mean inlier distance)``
+            of its first RANSAC fit.
+        mahalanobis: (M,) per used reading (``labels >= 0``, in row order) the Mahalanobis
+            distance under the weighted refinement, or None without it.
+        uwb_sigma: (3,) the UWB noise ``(range m, azimuth rad, elevation rad)`` estimated
+            by the weighted refinement, or None.
+        height_gauge: Which of tag height / anchor height was held fixed.
+        nlos_detector: The trained detector, or None.
+        nlos_note: Why there is no detector, or a short description of it.
+        nlos_model_path: Where the detector was saved, or None.
+        noise: The R tuning result, or None when not tuned.
+        seconds: Wall time of the whole calibration.
+        timings_s: Wall time per step.
+    """
+
+    recording: str
+    tag_id: str
+    n_readings: int
+    n_full: int
+    n_head_frames: int
+    n_matched: int
+    labels: np.ndarray
+    distance_m: np.ndarray
+    pose: PoseFit
+    clock_offset_s: float
+    clock_offset_scores: list[tuple[float, int, float]]
+    height_gauge: str
+    mahalanobis: np.ndarray | None
+    uwb_sigma: np.ndarray | None
+    nlos_detector: object | None
+    nlos_note: str
+    nlos_model_path: Path | None
+    noise: NoiseTuningResult | None
+    seconds: float
+    timings_s: dict[str, float]
+
+    @property
+    def n_inliers(self) -> int:
+        """Readings labelled LoS."""
+        return int((self.labels == 0).sum())
+
+    @property
+    def n_outliers(self) -> int:
+        """Readings labelled NLoS."""
+        return int((self.labels == 1).sum())
+
+    def residual_stats(self) -> dict[str, float]:
+        """Median, mean and 90th percentile of the inliers' distances, metres."""
+        d = self.distance_m[self.labels == 0]
+        if d.size == 0:
+            return {"median_m": math.nan, "mean_m": math.nan, "p90_m": math.nan}
+        return {"median_m": float(np.median(d)), "mean_m": float(np.mean(d)),
+                "p90_m": float(np.percentile(d, 90))}
+
+    def _inlier_rule(self) -> str:
+        th = self.pose.threshold_m
+        rule = f"threshold {np.nanmin(th):.2f}-{np.nanmax(th):.2f} m"
+        if self.mahalanobis is not None:
+            rule += ", then Mahalanobis after the weighted refinement"
+        return rule
+
+    def summary(self) -> str:
+        """A short human-readable summary."""
+        p = self.pose
+        ypr = np.degrees(yaw_pitch_roll(p.anchor.rotation))
+        pos = p.anchor.position_m
+        st = self.residual_stats()
+        lines = [
+            f"calibration from {self.recording} (tag {self.tag_id!r}): {self.n_readings} "
+            f"readings, {self.n_full} with angles, {self.n_matched} matched to "
+            f"{self.n_head_frames} head frames",
+            f"  RANSAC ({self._inlier_rule()}): {self.n_inliers} inliers, {self.n_outliers} "
+            f"outliers (labelled NLoS); inlier distance median {st['median_m']:.3f} m, "
+            f"mean {st['mean_m']:.3f} m, p90 {st['p90_m']:.3f} m",
+            f"  anchor position ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m, yaw "
+            f"{ypr[0]:.2f} deg, pitch {ypr[1]:.2f} deg, roll {ypr[2]:.2f} deg",
+            f"  tag height {p.tag_height_m:.3f} m, head width {p.head_width_m:.4f} m "
+            f"({self.height_gauge}); clock offset {self.clock_offset_s:+.3f} s",
+            f"  tag offset from the head: {p.params[8]:+.3f} m forward, {p.params[9]:+.3f} m "
+            f"right (nuisance parameter, not written)",
+            f"  NLoS detector: {self.nlos_note}",
+        ]
+        if self.uwb_sigma is not None:
+            sg = self.uwb_sigma
+            lines.append(f"  UWB LoS noise seen by the pose fit: range {sg[0]:.3f} m, azimuth "
+                         f"{math.degrees(sg[1]):.2f} deg, elevation {math.degrees(sg[2]):.2f} "
+                         f"deg")
+        if self.noise is not None:
+            u = self.noise.ukf
+            sd = np.sqrt(np.r_[u.R_los, u.R_nlos])
+            lines.append(
+                f"  R_LoS sd: range {sd[0]:.3f} m, azimuth {math.degrees(sd[1]):.2f} deg, "
+                f"elevation {math.degrees(sd[2]):.2f} deg"
+                + (f"; R_NLoS sd: range {sd[3]:.3f} m, azimuth {math.degrees(sd[4]):.2f} "
+                   f"deg, elevation {math.degrees(sd[5]):.2f} deg" if self.noise.tuned_nlos
+                   else " (R_NLoS not tuned: no detector)"))
+            d = self.noise.distances
+            med = float(np.median(d)) if d.size else math.nan
+            lines.append(
+                f"  CMA-ES: {self.noise.n_evaluations} UKF passes, objective "
+                f"{self.noise.initial_objective:.4g} -> {self.noise.objective:.4g}; "
+                f"Mahalanobis D median {med:.3f}, {self.noise.violation_fraction:.1%} of "
+                f"{d.size} moments above d_th")
+        else:
+            lines.append("  R_LoS / R_NLoS: defaults (not tuned)")
+        lines.append(f"  took {self.seconds:.1f} s")
+        return "\n".join(lines)
+
+
+def _bad(recording: Recording, problem: str) -> InputFileError:
+    return InputFileError(recording.folder, f"calibration recording: {problem}")
+
+
+def _walker_tracklets(recording: Recording, config: CalibrationConfig,
+                      detector: object | None):  # noqa: ANN202
+    from optincam.vision.tracking import track_people
+
+    dets = recording.detections
+    if dets is not None:
+        if not dets.is_head.any():
+            raise _bad(recording, "detections.csv has no head boxes (the calibration needs "
+                                  "the walker's head boxes)")
+        return track_people(dets, recording.frames, config=config.person_tracker)
+    if detector is None:
+        raise _bad(recording, "no detections.csv, and no detector was given to run on the "
+                              "video")
+    return track_people(detector, recording.frames, recording.video_path,  # type: ignore[arg-type]
+                        config=config.person_tracker)
+
+
+def calibrate(recording: Recording, camera: CameraModel | None = None,
+              config: CalibrationConfig = CalibrationConfig(),
+              rng: np.random.Generator | None = None, *, detector: object | None = None,
+              nlos_model_path: str | Path | None = None
+              ) -> tuple[Calibration, CalibrationReport]:
+    """Calibrate the system from a walking demonstration (see the module docstring).
+
+    Args:
+        recording: The calibration recording (one tag carrier walking alone in view).
+        camera: The camera (default: the recording's ``camera.json``).
+        config: Settings.
+        rng: Random generator (RANSAC samples, LightGBM seed, CMA-ES seed).
+        detector: A person/head detector to run on the video when the recording has no
+            ``detections.csv``.
+        nlos_model_path: Where to save the trained NLoS detector; the returned calibration
+            then refers to it. None: not saved (the calibration's ``nlos_model`` is None,
+            the detector is in the report).
+
+    Returns:
+        ``(calibration, report)``.
+
+    Raises:
+        InputFileError: (a ValueError naming the recording) more or fewer than one tag, all
+            readings failed, too few readings, no head boxes or no person track, or no
+            consistent fit.
+    """
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    rng = np.random.default_rng() if rng is None else rng
+    cfg = config
+    cam = recording.camera if camera is None else camera
+    uwb = recording.uwb
+    n = len(uwb)
+
+    # ---- input checks
+    tags = uwb.tag_ids
+    if len(tags) != 1:
+        raise _bad(recording, f"{len(tags)} tags ({', '.join(map(repr, tags[:5]))}); a "
+                              f"calibration walk has exactly one tag carrier")
+    tag = tags[0]
+    if uwb.failed.all():
+        raise _bad(recording, f"all {n} UWB readings are failed rounds (no range)")
+    full = (~uwb.failed & np.isfinite(uwb.azimuth_rad) & np.isfinite(uwb.elevation_rad)
+            & np.isfinite(uwb.t_s))
+    if full.sum() < cfg.min_readings:
+        raise _bad(recording, f"only {int(full.sum())} UWB readings with range and angles "
+                              f"(need at least {cfg.min_readings})")
+
+    # ---- the walker's head track
+    t0 = time.perf_counter()
+    tracklets = _walker_tracklets(recording, cfg, detector)
+    crowd = crowded_fraction(tracklets, cfg.min_track_rows)
+    if crowd > cfg.max_crowded_fraction:
+        raise _bad(recording, f"two or more people are in view in {crowd:.0%} of the frames "
+                              f"(a calibration walk shows the tag carrier alone)")
+    heads = walker_heads(tracklets, cfg.min_track_rows)
+    if len(heads) < cfg.min_track_rows:
+        raise _bad(recording, f"no person track with head boxes ({len(tracklets)} tracked "
+                              f"rows, {len(heads)} with the walker's head)")
+    q_raw = unit_head_points(cam, heads.head_xyxy)
+    if cfg.smooth_half_window_s > 0:
+        smooth = smooth_track(heads.t_s, q_raw, cfg.smooth_half_window_s)
+    else:
+        smooth = SmoothedTrack(q_raw, np.ones(len(q_raw)), np.ones(len(q_raw), bool),
+                               np.zeros_like(q_raw), np.full_like(q_raw, np.nan))
+    timings["camera_track"] = time.perf_counter() - t0
+
+    # ---- step 1: pose, head width, tag height (RANSAC + refinements)
+    t0 = time.perf_counter()
+    pose = _fit_pose(recording, cfg, cam, full, heads, q_raw, smooth, rng)
+    fit, offset, used_rows = pose.fit, pose.offset, pose.rows
+    n_matched = len(used_rows)
+    labels = np.full(n, -1, np.int64)
+    labels[used_rows] = np.where(fit.inliers, 0, 1)
+    distance = np.full(n, np.nan)
+    distance[used_rows] = fit.distance_m
+    gauge = ("tag height held at the prior; anchor height estimated"
+             if cfg.anchor_height_m is None else
+             "anchor height held at the given value; tag height estimated")
+    timings["pose"] = time.perf_counter() - t0
+
+    # ---- step 2: NLoS detector from the RANSAC labels
+    t0 = time.perf_counter()
+    detector_nlos, note = _train_detector(uwb, labels, cfg, rng)
+    model_path = None
+    if detector_nlos is not None and nlos_model_path is not None:
+        model_path = Path(nlos_model_path).resolve()
+        detector_nlos.save(model_path)  # type: ignore[attr-defined]
+        note += f" -> {model_path.name}"
+    timings["nlos"] = time.perf_counter() - t0
+
+    calib = Calibration(camera=cam, anchor=fit.anchor, tag_height_m=fit.tag_height_m,
+                        head_width_m=fit.head_width_m, clock_offset_s=offset, ukf=UkfNoise(),
+                        nlos_model=model_path,
+                        matching=MatchingParams(c_th=cfg.c_th, u_th=cfg.u_th))
+
+    # ---- step 3: R_LoS / R_NLoS by CMA-ES
+    t0 = time.perf_counter()
+    noise = None
+    if cfg.tune_noise:
+        from optincam.vision.ground import head_ground_positions
+
+        p_head, cam_cov = head_ground_positions(cam, heads.head_xyxy, fit.head_width_m,
+                                                cfg.ground)
+        good = np.isfinite(p_head).all(1) & np.isfinite(cam_cov).all(axis=(1, 2))
+        noise = tune_noise(uwb, calib, heads.t_s[good], p_head[good, :2], cam_cov[good],
+                           detector_nlos, cfg.noise, rng, cfg.tracker)
+        calib = calib.with_(ukf=noise.ukf)
+    timings["noise"] = time.perf_counter() - t0
+
+    report = CalibrationReport(
+        recording=str(recording.folder), tag_id=tag, n_readings=n, n_full=int(full.sum()),
+        n_head_frames=len(heads), n_matched=n_matched, labels=labels, distance_m=distance,
+        pose=fit, clock_offset_s=offset, clock_offset_scores=pose.scores, height_gauge=gauge,
+        mahalanobis=pose.mahalanobis, uwb_sigma=pose.uwb_sigma,
+        nlos_detector=detector_nlos, nlos_note=note, nlos_model_path=model_path, noise=noise,
+        seconds=time.perf_counter() - t_start, timings_s=timings)
+    return calib, report
+
+
+@dataclass(frozen=True)
+class _PoseStep:
+    fit: PoseFit
+    offset: float
+    rows: np.ndarray
+    scores: list[tuple[float, int, float]]
+    mahalanobis: np.ndarray | None
+    uwb_sigma: np.ndarray | None
+
+
+def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
+              full: np.ndarray, heads: HeadTrack, q_raw: np.ndarray, smooth: SmoothedTrack,
+              rng: np.random.Generator) -> _PoseStep:
+    """Step 1: RANSAC per clock offset, then the tag-offset and weighted refinements."""
+    uwb = recording.uwb
+    q_ok = np.isfinite(smooth.values).all(1)
+    t_rows, q_rows = heads.t_s[q_ok], smooth.values[q_ok]
+    fi = np.flatnonzero(full)
+    local = polar_to_local(np.stack([uwb.range_m[fi], uwb.azimuth_rad[fi],
+                                     uwb.elevation_rad[fi]], -1))
+    centre = cam.centre_world_m
+    gauge = {"tag_height_m": cfg.tag_height_m, "anchor_height_m": cfg.anchor_height_m}
+    best: tuple[tuple[int, float], float, PoseFit, np.ndarray] | None = None
+    scores: list[tuple[float, int, float]] = []
+    errors: list[str] = []
+    for off in cfg.clock_offset_grid_s:
+        q, ok = interpolate_rows(t_rows, q_rows, uwb.t_s[fi] + off, cfg.max_interp_gap_s)
+        if ok.sum() < cfg.min_readings:
+            errors.append(f"offset {off:+.2f} s: {int(ok.sum())} readings within the "
+                          f"camera track")
+            scores.append((off, 0, math.nan))
+            continue
+        try:
+            fit = fit_pose_ransac(local[ok], q[ok], centre, cfg.pose, rng, **gauge)
+        except ValueError as e:
+            errors.append(f"offset {off:+.2f} s: {e}")
+            scores.append((off, 0, math.nan))
+            continue
+        mean_d = float(np.mean(fit.distance_m[fit.inliers]))
+        scores.append((off, fit.n_inliers, mean_d))
+        key = (fit.n_inliers, -mean_d)
+        if best is None or key > best[0]:
+            best = (key, off, fit, ok)
+    if best is None:
+        raise _bad(recording, "no consistent fit of UWB and camera positions: "
+                   + "; ".join(errors[:3]))
+    _, offset, fit, ok = best
+    if fit.n_inliers < cfg.min_inlier_fraction * ok.sum():
+        raise _bad(recording, f"no consistent fit of UWB and camera positions: only "
+                              f"{fit.n_inliers} of {int(ok.sum())} readings agree with the "
+                              f"camera track (is the tag carrier the person in view?)")
+    rows, local_used = fi[ok], local[ok]
+    t_read = uwb.t_s[rows] + offset
+    q, _ = interpolate_rows(t_rows, q_rows, t_read, cfg.max_interp_gap_s)
+
+    heading = None
+    if cfg.estimate_tag_offset:
+        # walking directions from a wider smoothing of the head track (speeds at the fitted
+        # head width); the refit adds the tag's offset from the head in the body frame
+        wide = smooth_track(heads.t_s, q_raw, cfg.heading_half_window_s)
+        head_dir = walking_headings(fit.head_width_m * wide.slope[:, :2],
+                                    cfg.heading_min_speed_mps)
+        hd, ok_h = interpolate_rows(heads.t_s, head_dir, t_read, cfg.max_interp_gap_s)
+        norm = np.maximum(np.linalg.norm(hd, axis=1, keepdims=True), 1e-9)
+        hd = np.where(ok_h[:, None], hd / norm, 0.0)
+        try:
+            fit = fit_pose_ransac(local_used, q, centre, cfg.pose, rng, heading_xy=hd, **gauge)
+            heading = hd
+        except ValueError:
+            pass  # keep the first pass
+    mahal = sigma = None
+    if cfg.weighted_refinement:
+        s_rel, s_across = camera_noise(smooth)
+        cov_rows = unit_covariances(q_rows, smooth.leverage[q_ok], s_rel, s_across)
+        cq, _ = interpolate_rows(t_rows, cov_rows, t_read, cfg.max_interp_gap_s)
+        fixed = (7,) if cfg.anchor_height_m is None else (2,)
+        fit, mahal, sigma = refine_pose_weighted(fit, local_used, q, centre, cq, heading,
+                                                 cfg.weighted, cfg.pose, fixed)
+    return _PoseStep(fit=fit, offset=offset, rows=rows, scores=scores, mahalanobis=mahal,
+                     uwb_sigma=sigma)
+
+
+def _train_detector(uwb: object, labels: np.ndarray, cfg: CalibrationConfig,
+                    rng: np.random.Generator) -> tuple[object | None, str]:
+    """(detector or None, note) from the RANSAC labels."""
+    from optincam.uwb.nlos import LightGbmNlosDetector
+
+    if not cfg.train_nlos:
+        return None, "none (disabled in the configuration)"
+    X, names = uwb.feature_matrix()  # type: ignore[attr-defined]
+    if not names:
+        return None, "none: the recording has no signal-quality feature columns"
+    sel = labels >= 0
+    y = labels[sel]
+    n_out, n_in = int((y == 1).sum()), int((y == 0).sum())
+    k = cfg.min_nlos_class_size
+    if n_out < k or n_in < k:
+        return None, (f"none: too few {'outliers' if n_out < k else 'inliers'} to learn from "
+                      f"({n_out} outliers, {n_in} inliers; need {k} of each)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        det = LightGbmNlosDetector().fit(X[sel], y, names, rng=rng)
+    return det, (f"LightGBM on {len(names)} features ({', '.join(names[:6])}"
+                 f"{', ...' if len(names) > 6 else ''}), {n_in} LoS / {n_out} NLoS readings")
+
+
+def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
+                        camera_path: str | Path | None = None,
+                        config: CalibrationConfig | None = None, seed: int = 0
+                        ) -> tuple[Calibration, str]:
+    """``optincam calibrate``: calibrate from a recording folder and write the files.
+
+    Writes ``out_path`` (``calibration.json``) and, when a detector was trained,
+    ``nlos_model.json`` in the same folder (referenced relative to it).
+
+    Args:
+        recording_dir: The calibration-walk recording.
+        out_path: The ``calibration.json`` to write.
+        camera_path: A ``camera.json`` to use instead of the recording's.
+        config: Settings (default :class:`CalibrationConfig`).
+        seed: Seed of the random generator.
+
+    Returns:
+        ``(calibration, summary)``: the calibration (as read back from ``out_path``) and a
+        short human-readable summary.
+
+    Raises:
+        InputFileError: Bad recording or camera file (names the file).
+    """
+    rec = load_recording(recording_dir)
+    camera = CameraModel.from_json(camera_path) if camera_path is not None else None
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    calib, report = calibrate(rec, camera, config or CalibrationConfig(),
+                              np.random.default_rng(seed),
+                              nlos_model_path=out_path.parent / NLOS_MODEL_NAME)
+    calib.to_json(out_path)
+    written = Calibration.from_json(out_path)
+    return written, report.summary() + f"\n  wrote {out_path}"
