@@ -24,13 +24,14 @@ def _fmt(x: float | None, pct: bool = False) -> str:
 
 
 def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
-    """Simulate 12 people with 2 tags for 60 s (plus a 20 s calibration walk), run with the
-    simulator's true calibration, evaluate, and write the opt-in video, the debug video and
-    ``REPORT.md`` into ``out``.
+    """Simulate 12 people with 2 tags for 60 s plus a 20 s calibration walk, calibrate from
+    the walk, run, evaluate, and write the opt-in video, the debug video and ``REPORT.md``
+    into ``out``.
 
     Returns:
         The report's path.
     """
+    from optincam.calibration import calibrate_recording
     from optincam.evaluation.metrics import evaluate_run
     from optincam.evaluation.report import write_evaluation
     from optincam.pipeline import run_recording
@@ -49,10 +50,23 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
     rec = out / "recording"
     scene.write(rec, video=True)
     walk.write(rec / "calibration_walk", video=False)
-    calib_path = scene.calibration.to_json(out / "calibration.json")
     t_sim = time.perf_counter() - t0
 
-    say("running the pipeline (true calibration)")
+    say(f"calibrating from the {DEMO_WALK_SECONDS:.0f} s walking demonstration")
+    t1 = time.perf_counter()
+    calib, calib_summary = calibrate_recording(rec / "calibration_walk", out / "calibration.json",
+                                               seed=seed)
+    calib_path = out / "calibration.json"
+    write_text_atomic(out / "calibration_report.txt", calib_summary + "\n")
+    t_cal = time.perf_counter() - t1
+    truth = scene.calibration
+    pos_err = float(np.linalg.norm(calib.anchor.position_m - truth.anchor.position_m))
+    yaw = [np.degrees(np.arctan2(c.anchor.rotation[1, 0], c.anchor.rotation[0, 0]))
+           for c in (calib, truth)]
+    yaw_err = float(abs((yaw[0] - yaw[1] + 180) % 360 - 180))
+    w_err = calib.head_width_m / truth.head_width_m - 1
+
+    say("running the pipeline")
     config = RunConfig()
     config = replace(config, masking=replace(config.masking, debug_video=True))
     result = run_recording(rec, calib_path, out, config=config, progress=progress)
@@ -73,8 +87,14 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
     lines = [
         "# optincam demo report", "",
         f"Simulated scene: {DEMO_PEOPLE} people, {DEMO_TAGS} carrying tags, "
-        f"{DEMO_SECONDS:.0f} s at 10 fps (seed {seed}); run offline with the simulator's "
-        f"true calibration (`calibration.json`).", "",
+        f"{DEMO_SECONDS:.0f} s at 10 fps (seed {seed}). The system was calibrated from a "
+        f"{DEMO_WALK_SECONDS:.0f} s walk of one tag carrier alone (`calibration.json`, "
+        f"`nlos_model.json`; the paper's RANSAC + CMA-ES method) and run offline with it.",
+        "",
+        f"Calibration against the simulator's truth (`recording/calibration_true.json`): "
+        f"anchor position error {pos_err:.2f} m, anchor yaw error {yaw_err:.1f} degrees, "
+        f"head width error {w_err:+.1%}; NLoS detector: "
+        f"{'trained' if calib.nlos_model else 'none'}.", "",
         "| figure | value |", "| --- | --- |",
         f"| recall | {_fmt(ident['recall'])} |",
         f"| misidentification rate | {_fmt(ident['misidentification_rate'], True)} |",
@@ -91,11 +111,12 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
     lines += ["", "Time per stage (s):", "",
               "| stage | s |", "| --- | --- |"]
     lines += [f"| {k} | {v:.3f} |" for k, v in s["timings_s"].items()]
-    lines += [f"| simulation (not part of a run) | {t_sim:.3f} |", "",
+    lines += [f"| simulation (not part of a run) | {t_sim:.3f} |",
+              f"| calibration (not part of a run) | {t_cal:.3f} |", "",
               "Files: `masked.mp4` (the opt-in video), `debug.mp4` (annotated), "
               "`identities.csv`, `tracklets.csv`, `tag_tracks.csv`, `run.json`, "
-              "`evaluation.json`; the recording is in `recording/` (with its calibration "
-              "walk in `recording/calibration_walk/`).", "",
+              "`evaluation.json`, `calibration_report.txt`; the recording is in "
+              "`recording/` (with its calibration walk in `recording/calibration_walk/`).", "",
               "![evaluation](evaluation.png)", "", birdseye, ""]
     report = write_text_atomic(out / "REPORT.md", "\n".join(lines))
     say(f"done in {time.perf_counter() - t0:.1f} s")
