@@ -2,8 +2,9 @@
 
 Steps:
 
-1. Camera calibration from ground points taken from the ground truth: in a handful of
-   frames (``--calib-frames``, default 8 frames 100 apart), the bottom centres of the
+1. Camera calibration from ground points taken from the ground truth
+   (``optincam.sim.pets.calibrate_from_points``): in a handful of frames
+   (``--calib-frames``, default 8 frames 100 apart), the bottom centres of the
    flag-1 boxes whose feet are inside the image are paired with the boxes' world foot
    points (z = 0). K has square pixels and the principal point at the image centre; the
    focal length and k1 are found by a small Nelder-Mead search minimising the RMS
@@ -36,7 +37,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize
 
 from optincam.evaluation.mot import (
     BoxSequence,
@@ -45,9 +45,8 @@ from optincam.evaluation.mot import (
     identity_scores,
     match_boxes_per_frame,
 )
-from optincam.geometry.camera import CameraModel
 from optincam.io.tables import Frames
-from optincam.vision.camera_calibration import estimate_pose_points
+from optincam.sim.pets import calibrate_from_points, calibration_points, read_gt
 from optincam.vision.detectors import YoloxDetector
 from optincam.vision.ground import GroundConfig, ground_positions
 from optincam.vision.tracking import PersonTrackerConfig, detect_video, track_detections
@@ -55,53 +54,7 @@ from optincam.vision.tracking import PersonTrackerConfig, detect_video, track_de
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DEFAULT_DATA = SHARED / "data" / "pets2009_s2l1"
 DEFAULT_MODEL = SHARED / "models" / "yolox_nano.onnx"
-IMAGE_SIZE = (768, 576)
 FPS = 7.0
-
-
-def read_gt(path: Path) -> dict[str, np.ndarray]:
-    """MOT15 gt: frame (1-based -> 0-based video index), id, 0-based box, flag, world xy."""
-    a = np.loadtxt(path, delimiter=",", ndmin=2)
-    x1, y1 = a[:, 2] - 1.0, a[:, 3] - 1.0
-    return {"frame": a[:, 0].astype(np.int64) - 1, "id": a[:, 1].astype(np.int64),
-            "xyxy": np.column_stack([x1, y1, x1 + a[:, 4], y1 + a[:, 5]]),
-            "flag": a[:, 6].astype(np.int64), "world": a[:, 7:9]}
-
-
-def calibration_points(gt: dict[str, np.ndarray], frames: list[int]
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) world foot points and (N, 2) box bottom centres from the given frames."""
-    w, h = IMAGE_SIZE
-    b = gt["xyxy"]
-    m = (np.isin(gt["frame"], frames) & (gt["flag"] == 1) & (b[:, 3] < h - 2)
-         & (b[:, 0] > 1) & (b[:, 2] < w - 2))
-    px = np.column_stack([(b[m, 0] + b[m, 2]) / 2, b[m, 3]])
-    world = np.column_stack([gt["world"][m], np.zeros(int(m.sum()))])
-    return world, px
-
-
-def calibrate_from_points(world: np.ndarray, px: np.ndarray) -> tuple[CameraModel, float]:
-    """Focal length and k1 by Nelder-Mead on the solvePnP reprojection RMS."""
-    w, h = IMAGE_SIZE
-
-    def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        f = float(np.exp(p[0]))
-        K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
-        return K, np.array([p[1], 0, 0, 0, 0.0])
-
-    def cost(p: np.ndarray) -> float:
-        K, d = model(p)
-        try:
-            return estimate_pose_points(world, px, K, d)[2]
-        except ValueError:
-            return 1e9
-
-    best = min((cost(np.array([np.log(f), 0.0])), f) for f in (400, 600, 800, 1000, 1300, 1800))
-    res = minimize(cost, np.array([np.log(best[1]), 0.0]), method="Nelder-Mead",
-                   options={"xatol": 1e-5, "fatol": 1e-5, "maxiter": 400})
-    K, d = model(res.x)
-    R, t, rms = estimate_pose_points(world, px, K, d)
-    return CameraModel(K=K, dist=d, R=R, t=t, image_size=IMAGE_SIZE), rms
 
 
 def main(argv: list[str] | None = None) -> int:

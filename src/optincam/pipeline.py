@@ -7,13 +7,18 @@ files (``tag_tracks.csv``, ``tracklets.csv``, ``identities.csv``) of an earlier 
 from __future__ import annotations
 
 import json
+import math
+import os
 import platform
+import queue
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,7 +28,11 @@ from optincam.io.calibration import Calibration
 from optincam.io.csvio import write_text_atomic
 from optincam.io.errors import InputFileError
 from optincam.io.recording import Recording, file_sha256, load_recording
-from optincam.io.tables import Identities, TagTracks, Tracklets
+from optincam.io.tables import Detections, Frames, Identities, TagTracks, Tracklets
+
+if TYPE_CHECKING:
+    from optincam.masking.masker import Masker
+    from optincam.vision.detectors import Detector
 
 Progress = Callable[[str, float], None]
 
@@ -86,13 +95,22 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
 
 def make_tracklets(recording: Recording, calibration: Calibration, config: RunConfig,
                    detector_path: str | Path | None = None,
-                   progress: Progress | None = None, online: bool = False) -> Tracklets:
+                   progress: Progress | None = None, online: bool = False, *,
+                   frame_store: FrameStore | None = None,
+                   details: dict[str, float] | None = None) -> Tracklets:
     """Stage 2: detections (saved, or from a detector over the video) -> tracklets with
     ground positions. Online, track ids are never relabelled after the fact (no
-    backfill of a track's unconfirmed first rows)."""
+    backfill of a track's unconfirmed first rows).
+
+    An image detector runs over the video with decoding in a reader thread
+    (:func:`detect_video_frames`); ``frame_store`` keeps the decoded frames for masking.
+    ``details`` gets the sub-stage times (``detect_s``, ``decode_wait_s``, ``track_s``,
+    ``ground_s``) where they apply."""
     from optincam.vision.detectors import load_detector
     from optincam.vision.ground import ground_positions
-    from optincam.vision.tracking import track_people
+    from optincam.vision.tracking import track_detections, track_people
+
+    details = {} if details is None else details
 
     tracker_config = config.person_tracking
     if online:
@@ -104,10 +122,20 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
         if recording.video_path is None:
             raise InputFileError(recording.folder, "a detector needs the recording's video")
         detector = load_detector(detector_path or "yolox_nano")
-        tracklets = track_people(detector, recording.frames, video_path=recording.video_path,
-                                 config=tracker_config)
-    return ground_positions(tracklets, calibration.camera, calibration.tag_height_m,
-                            calibration.head_width_m, config.ground)
+        if getattr(detector, "needs_image", True):
+            dets = detect_video_frames(detector, recording.video_path, recording.frames,
+                                       frame_store, progress, details)
+            t0 = time.perf_counter()
+            tracklets = track_detections(dets, recording.frames, tracker_config)
+            details["track_s"] = time.perf_counter() - t0
+        else:
+            tracklets = track_people(detector, recording.frames,
+                                     video_path=recording.video_path, config=tracker_config)
+    t0 = time.perf_counter()
+    out = ground_positions(tracklets, calibration.camera, calibration.tag_height_m,
+                           calibration.head_width_m, config.ground)
+    details["ground_s"] = time.perf_counter() - t0
+    return out
 
 
 def make_identities(tag_tracks: TagTracks, tracklets: Tracklets, calibration: Calibration,
@@ -155,24 +183,24 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     with timer.stage("uwb_tracking"):
         tag_tracks = make_tag_tracks(recording, calib, config, nlos)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
+    want_video = write_video and recording.video_path is not None
+    store = FrameStore(len(recording.frames), config.masking.background_frames) \
+        if want_video else None
+    details: dict[str, float] = {}
     with timer.stage("person_tracking"):
-        tracklets = make_tracklets(recording, calib, config, detector_path, progress, online)
+        tracklets = make_tracklets(recording, calib, config, detector_path, progress, online,
+                                   frame_store=store, details=details)
     tracklets.to_csv(out_dir / "tracklets.csv")
     with timer.stage("matching"):
         identities = make_identities(tag_tracks, tracklets, calib, config, online)
     identities.to_csv(out_dir / "identities.csv")
 
     video_info: dict = {}
-    if write_video and recording.video_path is not None:
-        from optincam.masking import BoxMasker, render_masked
-
+    if want_video:
         with timer.stage("masking"):
-            video_info = render_masked(
-                recording.video_path, recording.frames, identities, out_dir / "masked.mp4",
-                masker=BoxMasker(dilate_frac=config.masking.dilate_frac,
-                                 dilate_px=config.masking.dilate_px),
-                progress=None if progress is None else
-                (lambda done, total: progress("masking", done / max(total, 1))))
+            video_info = write_masked_video(recording, identities, out_dir / "masked.mp4",
+                                            config, store, progress)
+        store = None  # the frames are no longer needed
         if config.masking.debug_video:
             from optincam.masking.debug import render_debug
 
@@ -208,6 +236,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         },
         "video": {k: v for k, v in video_info.items() if isinstance(v, (int, float, str))},
         "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},
+        "stage_details_s": {k: round(v, 4) for k, v in details.items()},
     }
     total = sum(timer.seconds.values())
     summary["timings_s"]["total"] = round(total, 4)
@@ -216,3 +245,296 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     summary["fps_all_stages"] = round(n_frames / no_det, 2) if no_det > 0 else None
     write_text_atomic(out_dir / "run.json", json.dumps(summary, indent=2) + "\n")
     return RunResult(out_dir, tag_tracks, tracklets, identities, summary)
+
+
+# --------------------------------------------------------------------------- video handling
+#
+# The video is decoded once for detection (in a reader thread, overlapping the detector)
+# and, when it fits in memory, its frames are kept for masking, which then neither decodes
+# the video again for the median background nor for compositing; the masked frames are
+# encoded in a writer thread. Where the frames do not fit, only the background samples
+# are kept and masking decodes the video once more (``render_masked``).
+
+#: Most bytes of decoded frames kept in memory between detection and masking (also at
+#: most half of the memory free when the run starts).
+FRAME_CACHE_MAX_BYTES = 2 * 2**30
+#: Frames decoded ahead of the detector / queued for the encoder.
+PREFETCH_FRAMES = 8
+
+_END = object()
+
+
+def _free_memory_bytes() -> int | None:
+    """Free physical memory in bytes, or None where the platform cannot tell."""
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _prefetched(items: Iterator, depth: int = PREFETCH_FRAMES) -> Iterator:
+    """Iterate ``items`` in a background thread, up to ``depth`` items ahead.
+
+    OpenCV releases the GIL while decoding, so decoding overlaps the consumer's work.
+    Exceptions of the producer are raised in the consumer; a consumer that stops early
+    stops the producer (and closes ``items``).
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for item in items:
+                if not put(item):
+                    break
+            else:
+                put(_END)
+        except BaseException as e:  # noqa: BLE001 (handed to the consumer)
+            put(_ProducerError(e))
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
+
+    thread = threading.Thread(target=work, name="optincam-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            if isinstance(item, _ProducerError):
+                raise item.error
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+@dataclass(frozen=True)
+class _ProducerError:
+    error: BaseException
+
+
+class FrameStore:
+    """Decoded frames kept for masking: all of them while they fit the memory budget,
+    and always the frames sampled for the median background.
+
+    Args:
+        n_frames: Frames of the recording (rows of ``frames.csv``).
+        n_samples: Background frames, evenly spaced (``MaskingConfig.background_frames``).
+        max_bytes: Memory budget for all frames; None: ``FRAME_CACHE_MAX_BYTES`` and at
+            most half the free memory.
+    """
+
+    def __init__(self, n_frames: int, n_samples: int, max_bytes: int | None = None) -> None:
+        from optincam.masking.background import sample_indices
+
+        if max_bytes is None:
+            free = _free_memory_bytes()
+            max_bytes = FRAME_CACHE_MAX_BYTES if free is None else \
+                min(FRAME_CACHE_MAX_BYTES, free // 2)
+        self.n_frames = int(n_frames)
+        self.max_bytes = int(max_bytes)
+        self.sample_rows = sample_indices(self.n_frames, n_samples)
+        self._wanted = set(self.sample_rows.tolist())
+        self.frames: list[np.ndarray] | None = []
+        self.samples: dict[int, np.ndarray] = {}
+        self.rows_seen = 0
+
+    def add(self, row: int, image: np.ndarray) -> None:
+        """Keep frame ``row`` (rows arrive in order, from 0)."""
+        self.rows_seen = row + 1
+        if row in self._wanted:
+            self.samples[row] = image
+        if self.frames is not None:
+            if image.nbytes * self.n_frames > self.max_bytes:
+                self.frames = None
+            else:
+                self.frames.append(image)
+
+    @property
+    def complete(self) -> bool:
+        """True when every decoded frame is kept (masking needs no second decode)."""
+        return self.frames is not None and self.rows_seen > 0
+
+    def background(self, band_rows: int = 32) -> np.ndarray:
+        """The per-pixel median of the sampled frames: the same image as
+        ``masking.background.video_background`` (the ``n // 2``-th order statistic of the
+        ``n`` samples, 0-based), found bit by bit from the top: the answer is the largest
+        value ``v`` with at most ``n // 2`` samples below it. Eight vectorised passes of
+        comparisons per band of rows, 3-5 times faster than partitioning across frames.
+
+        Raises:
+            OSError: No frame was decoded.
+        """
+        rows = [self.samples[r] for r in sorted(self.samples)]
+        if not rows:
+            raise OSError("no video frame could be decoded")
+        k = len(rows) // 2
+        if rows[0].dtype != np.uint8:
+            from optincam.masking.background import median_background
+
+            return median_background(rows)
+        count_dtype = np.uint8 if len(rows) < 256 else np.uint32
+        out = np.empty_like(rows[0])
+        for y0 in range(0, out.shape[0], band_rows):
+            band = np.stack([f[y0:y0 + band_rows] for f in rows])
+            value = np.zeros(band.shape[1:], np.uint8)
+            for bit in range(7, -1, -1):
+                cand = value | np.uint8(1 << bit)
+                below = (band < cand).sum(axis=0, dtype=count_dtype)
+                value = np.where(below <= k, cand, value)
+            out[y0:y0 + band_rows] = value
+        return out
+
+
+def decode_into(store: FrameStore, video_path: Path, frames: Frames) -> None:
+    """Decode the video (in a reader thread) into ``store``."""
+    from optincam.vision.tracking import read_video_frames
+
+    for row, _, img in _prefetched(read_video_frames(video_path, frames)):
+        store.add(row, img)
+
+
+def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
+                        store: FrameStore | None = None, progress: Progress | None = None,
+                        details: dict[str, float] | None = None) -> Detections:
+    """Run an image detector over the video, decoding in a reader thread.
+
+    Args:
+        detector: The detector (``needs_image``).
+        video_path: The video.
+        frames: The recording's frames (frame ``i`` of the video is row ``i``).
+        store: Where to keep the decoded frames for masking (None: not kept).
+        progress: Called with ``("person_tracking", fraction)``.
+        details: Gets ``detect_s`` (time in the detector) and ``decode_wait_s`` (time
+            waiting for decoded frames).
+
+    Returns:
+        All frames' detections (as ``vision.tracking.detect_video``).
+    """
+    from optincam.vision.tracking import read_video_frames
+
+    parts: list[Detections] = []
+    n = max(len(frames), 1)
+    t_det = 0.0
+    t0 = time.perf_counter()
+    for row, f, img in _prefetched(read_video_frames(video_path, frames)):
+        t1 = time.perf_counter()
+        d = detector.detect(img, f)
+        t_det += time.perf_counter() - t1
+        if len(d):
+            parts.append(d)
+        if store is not None:
+            store.add(row, img)
+        if progress is not None:
+            progress("person_tracking", (row + 1) / n)
+    if details is not None:
+        details["detect_s"] = t_det
+        details["decode_wait_s"] = time.perf_counter() - t0 - t_det
+    return Detections.concat(parts) if parts else Detections.empty()
+
+
+def render_masked_frames(images: list[np.ndarray], frames: Frames, identities: Identities,
+                         out_path: Path, background: np.ndarray, masker: Masker,
+                         progress: Progress | None = None) -> dict:
+    """``masking.render_masked`` over frames already in memory, encoding in a writer
+    thread: the same ``masked.mp4`` and ``masked_frames.csv``, the same summary keys."""
+    from optincam.masking.masker import open_writer, revealed_boxes_by_frame
+
+    n_total = len(frames)
+    fps = frames.fps if n_total >= 2 else 10.0
+    if not (math.isfinite(fps) and fps > 0):
+        fps = 10.0
+    lookup = revealed_boxes_by_frame(identities)
+    t1 = time.perf_counter()
+    q: queue.Queue = queue.Queue(maxsize=PREFETCH_FRAMES)
+    errors: list[BaseException] = []
+    writer = None
+    thread: threading.Thread | None = None
+    written = n_boxes = 0
+
+    def encode() -> None:
+        while (img := q.get()) is not _END:
+            if not errors:
+                try:
+                    writer.write(img)
+                except BaseException as e:  # noqa: BLE001 (raised by the caller)
+                    errors.append(e)
+
+    try:
+        for i, img in enumerate(images[:n_total]):
+            if background.shape != img.shape:
+                raise ValueError(f"background {background.shape} does not match the "
+                                 f"video's frames {img.shape}")
+            if writer is None:
+                writer = open_writer(out_path, fps, (img.shape[1], img.shape[0]))
+                thread = threading.Thread(target=encode, name="optincam-encode", daemon=True)
+                thread.start()
+            boxes = lookup(int(frames.frame[i]))
+            n_boxes += len(boxes)
+            q.put(masker.composite(img, background, boxes))
+            if errors:
+                raise errors[0]
+            written += 1
+            if progress is not None:
+                progress("masking", written / max(n_total, 1))
+    finally:
+        if thread is not None:
+            q.put(_END)
+            thread.join()
+        if writer is not None:
+            writer.release()
+    if errors:
+        raise errors[0]
+    side = out_path.parent / "masked_frames.csv"
+    Frames(frame=frames.frame[:written], t_s=frames.t_s[:written]).to_csv(side)
+    return {"frames_written": written, "frames_expected": n_total, "revealed_boxes": n_boxes,
+            "render_s": time.perf_counter() - t1, "fps": fps, "video": str(out_path),
+            "frames_csv": str(side)}
+
+
+def write_masked_video(recording: Recording, identities: Identities, out_path: Path,
+                       config: RunConfig, store: FrameStore | None = None,
+                       progress: Progress | None = None) -> dict:
+    """Stage 4: ``masked.mp4``, decoding the video at most once more.
+
+    Frames kept by detection (``store``) are used as they are; otherwise the video is
+    decoded into a new store first. All frames in memory: the background is their
+    sampled median and they are composited from memory; otherwise the background comes
+    from the kept samples and ``masking.render_masked`` decodes the video once more.
+    """
+    from optincam.masking import BoxMasker, render_masked
+
+    assert recording.video_path is not None
+    masker = BoxMasker(dilate_frac=config.masking.dilate_frac,
+                       dilate_px=config.masking.dilate_px)
+    t0 = time.perf_counter()
+    decoded_here = store is None or store.rows_seen == 0
+    if decoded_here:
+        store = FrameStore(len(recording.frames), config.masking.background_frames)
+        decode_into(store, recording.video_path, recording.frames)
+    t_decode = time.perf_counter() - t0 if decoded_here else 0.0
+    background = store.background()
+    t_bg = time.perf_counter() - t0
+    if store.complete:
+        assert store.frames is not None
+        info = render_masked_frames(store.frames, recording.frames, identities, out_path,
+                                    background, masker, progress)
+    else:
+        info = render_masked(recording.video_path, recording.frames, identities, out_path,
+                             background=background, masker=masker,
+                             progress=None if progress is None else
+                             (lambda done, total: progress("masking", done / max(total, 1))))
+    info.update(background_s=t_bg, decode_s=t_decode, frames_in_memory=int(store.complete))
+    return info
