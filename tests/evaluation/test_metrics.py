@@ -100,3 +100,23 @@ def test_ground_position_error():
                      xy_world_m=[[1.0, 1.2], [5.0, 5.0]])
     r = evaluate_ground_positions(tr, gt)
     assert r["n"] == 1 and r["median_m"] == pytest.approx(0.2)
+
+
+def test_leak_counts_only_visible_and_revealed_pixels():
+    from optincam.evaluation.metrics import EvaluationConfig
+
+    carrier = [0.0, 0.0, 40.0, 60.0]
+    front = [20.0, 20.0, 60.0, 90.0]   # non-consenting, nearer (bottom lower)
+    behind = [5.0, 0.0, 35.0, 50.0]    # non-consenting, farther, almost all behind the carrier
+    gt = GroundTruth(frame=[0, 0, 0], person_id=["a", "f", "b"],
+                     xyxy=[carrier, front, behind], tag_id=["tag0", "", ""],
+                     xy_world_m=np.zeros((3, 2)))
+    run = ids([0, 0], [carrier, front], ["tag0", ""])
+    cfg = EvaluationConfig(leak_coverage=0.2, dilate_frac=0, dilate_px=0)
+    r = evaluate_identities(run, gt, cfg)
+    # the person in front is cut out of the carrier's box; the one behind is hidden by it
+    # but that part is the carrier's pixels, and the rest of their box is not revealed
+    assert r["leak_rate"] == 0.0
+    unsafe = evaluate_identities(run, gt, EvaluationConfig(leak_coverage=0.2, dilate_frac=0,
+                                                           dilate_px=0, hide_occluders=False))
+    assert unsafe["counts"]["leaked_people"] == ["f"]

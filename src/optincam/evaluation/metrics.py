@@ -9,10 +9,12 @@ Definitions (the paper's, Sec. V-C, made precise):
 - **Misidentification rate**: over revealed boxes, the fraction whose matched person is not
   the carrier of the revealed tag (someone else, or nobody).
 - **Leak rate**: over the frames where a non-consenting person (no tag) appears, the
-  fraction where at least ``leak_coverage`` of their ground-truth box lies inside the
-  union of revealed regions (boxes dilated as the masker dilates them). Boxes stand in for
-  pixels: a person partly hidden behind a revealed carrier counts as leaked when the
-  carrier's box covers most of theirs, so this over-counts, never under-counts.
+  fraction where at least ``leak_coverage`` of their *visible* box lies inside the revealed
+  pixels. Boxes stand in for pixels: a person's visible region is their ground-truth box
+  less the boxes of people nearer to the camera (box bottom lower in the image); the
+  revealed pixels are those the default :class:`~optincam.masking.masker.BoxMasker`
+  reveals: dilated revealed boxes, less the (slightly dilated) boxes of masked people in
+  front of each of them.
 """
 
 from __future__ import annotations
@@ -35,12 +37,16 @@ class EvaluationConfig:
         leak_coverage: Least covered fraction of a non-consenting person's box for a leak.
         dilate_frac: Dilation of revealed boxes (fraction of box size per side), as masked.
         dilate_px: Extra dilation in pixels per side.
+        hide_occluders: Masked people in front of a revealed one stay hidden (as masked).
+        occluder_dilate_px: Their boxes' dilation.
     """
 
     iou_threshold: float = 0.5
     leak_coverage: float = 0.5
     dilate_frac: float = 0.05
     dilate_px: float = 4.0
+    hide_occluders: bool = True
+    occluder_dilate_px: float = 2.0
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -93,17 +99,43 @@ def _dilate(xyxy: np.ndarray, frac: float, px: float) -> np.ndarray:
     return np.concatenate([xyxy[:, :2] - pad, xyxy[:, 2:] + pad], axis=1)
 
 
-def _covered_fraction(box: np.ndarray, revealed: np.ndarray, grid: int = 16) -> float:
-    """Fraction of ``box`` (4,) inside the union of ``revealed`` (K, 4), on a sample grid."""
-    if len(revealed) == 0:
-        return 0.0
-    xs = np.linspace(box[0], box[2], grid)
-    ys = np.linspace(box[1], box[3], grid)
+def _grid(box: np.ndarray, n: int = 16) -> np.ndarray:
+    xs = np.linspace(box[0], box[2], n)
+    ys = np.linspace(box[1], box[3], n)
     gx, gy = np.meshgrid(xs, ys)
-    px, py = gx.ravel()[:, None], gy.ravel()[:, None]
-    inside = ((px >= revealed[:, 0]) & (px <= revealed[:, 2]) & (py >= revealed[:, 1])
-              & (py <= revealed[:, 3])).any(axis=1)
-    return float(inside.mean())
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def _inside(pts: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(P, K) bool: point p inside box k."""
+    px, py = pts[:, :1], pts[:, 1:]
+    return ((px >= boxes[:, 0]) & (px <= boxes[:, 2]) & (py >= boxes[:, 1])
+            & (py <= boxes[:, 3]))
+
+
+def _leak_coverage(box: np.ndarray, nearer: np.ndarray, revealed: np.ndarray,
+                   revealed_raw: np.ndarray, hidden: np.ndarray, hidden_raw: np.ndarray
+                   ) -> float:
+    """Fraction of the visible part of ``box`` (4,) that is revealed.
+
+    Args:
+        box: The person's ground-truth box.
+        nearer: (N, 4) ground-truth boxes of people nearer to the camera (they hide it).
+        revealed: (R, 4) dilated revealed boxes; ``revealed_raw`` (R, 4) the same undilated.
+        hidden: (K, 4) dilated boxes of the masked identities of the frame; ``hidden_raw``
+            (K, 4) the same undilated (their bottoms order them in depth).
+    """
+    pts = _grid(box)
+    if len(nearer):
+        pts = pts[~_inside(pts, nearer).any(axis=1)]
+    if len(pts) == 0 or len(revealed) == 0:
+        return 0.0
+    in_rev = _inside(pts, revealed)  # (P, R)
+    if len(hidden):
+        front = hidden_raw[None, :, 3] > revealed_raw[:, None, 3]  # (R, K): k in front of r
+        cut = _inside(pts, hidden).astype(np.int32) @ front.T.astype(np.int32) > 0  # (P, R)
+        in_rev &= ~cut
+    return float(in_rev.any(axis=1).mean())
 
 
 def evaluate_identities(identities: Identities, gt: GroundTruth,
@@ -140,13 +172,23 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
     mis_other = int(((matched_gt >= 0) & ~ok).sum())
     mis_nobody = int((matched_gt < 0).sum())
 
-    # Leaks: non-consenting people covered by revealed regions.
+    # Leaks: the visible parts of non-consenting people inside the revealed pixels.
     leaked = np.zeros(len(gt), bool)
     coverage = np.zeros(len(gt))
     rev_frames = identities.frame[rev]
-    rev_boxes = _dilate(identities.xyxy[rev], config.dilate_frac, config.dilate_px)
+    rev_raw = identities.xyxy[rev]
+    rev_boxes = _dilate(rev_raw, config.dilate_frac, config.dilate_px)
+    hid_frames = identities.frame[~rev]
+    hid_raw = identities.xyxy[~rev] if config.hide_occluders else np.zeros((0, 4))
+    hid_frames = hid_frames if config.hide_occluders else np.zeros(0, np.int64)
+    hid_boxes = _dilate(hid_raw, 0.0, config.occluder_dilate_px)
     for i in np.flatnonzero(~carrier & np.isin(gt.frame, rev_frames)):
-        coverage[i] = _covered_fraction(gt.xyxy[i], rev_boxes[rev_frames == gt.frame[i]])
+        f = gt.frame[i]
+        same = np.flatnonzero((gt.frame == f) & (gt.xyxy[:, 3] > gt.xyxy[i, 3]))
+        rf = rev_frames == f
+        hf = hid_frames == f
+        coverage[i] = _leak_coverage(gt.xyxy[i], gt.xyxy[same], rev_boxes[rf], rev_raw[rf],
+                                     hid_boxes[hf], hid_raw[hf])
         leaked[i] = coverage[i] >= config.leak_coverage
     non = ~carrier
     leaked_people = sorted(set(gt.person_id[leaked].tolist()))
