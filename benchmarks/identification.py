@@ -2,9 +2,43 @@
 
 Recall and misidentification for 1 tag among 8, 12, 16, 20, 23 people and for 1-5 tags
 among 8, offline and online (causal, delay 0), plus online recall against the output
-delay. Scenes are fresh random draws (seeds 1000 + k) that no tuning has seen.
+delay (0, 0.5, 1, 2 s). Scenes are fresh random draws (seeds ``1000 + 97 n + 13 k + s``,
+``n`` people, ``k`` tags, ``s`` = 0, 1, ...) that no tuning has seen: all development
+used seeds below 100.
 
-    .venv/bin/python benchmarks/identification.py [--seeds 3] [--seconds 60]
+"True calibration" here means:
+
+* geometry from the simulator's truth (``scene.calibration``): camera, anchor pose, tag
+  height and head width (the scene's means over its people), clock offset;
+* the noise parameters and the NLoS detector from the paper's procedure (Sec. IV-B, Eq. 9)
+  run on the scene's own calibration walk (``simulate_calibration_walk(cfg, rng, 20 s,
+  layout=scene.layout)``: one tag carrier walking alone through the same layout), with the
+  geometry held at the truth. ``optincam.calibration.calibrate`` always fits the pose, so
+  this benchmark runs its steps 2-3 itself (:func:`true_geometry_calibration`):
+
+  1. the walker's head track: person tracking on the walk's detections, the longest
+     track's head per frame (``calibration.camera_track.walker_heads``), smoothed as
+     ``calibrate`` smooths it;
+  2. NLoS labels: a full reading is an outlier (NLoS) when the 3-D distance between its
+     position under the true anchor pose and the walker's head point (at the walker's true
+     head width, at the walker's true tag height) exceeds the RANSAC inlier threshold of
+     the pose fit (``PoseFitConfig``: 0.4 m + 0.05 m per metre of range);
+  3. a LightGBM detector on the walk's signal-quality features and those labels
+     (``uwb.nlos.LightGbmNlosDetector``, saved as ``nlos_model.json``);
+  4. R_LoS / R_NLoS by CMA-ES (``calibration.noise.tune_noise``, the paper's Eq. 9
+     relaxation with ``d_th = 1``), the camera moments being the walker's per-frame head
+     positions and covariances (``vision.ground.head_ground_positions``).
+
+  The written calibration is the scene's truth with the tuned ``ukf`` noise, the detector
+  and the default matching thresholds (``c_th = u_th = 1.5``). The walker's own head width
+  and tag height are the walk's truth (``walk.calibration``), which is what the paper's fit
+  estimates from the walk.
+
+Every scene is then run through ``optincam.pipeline.run_recording`` from its
+``detections.csv`` (offline, and online at each delay) and scored with
+``evaluation.metrics.evaluate_identities``.
+
+    .venv/bin/python benchmarks/identification.py [--seeds 3] [--seconds 60] [--workers 2]
 
 Ends with ``name: value`` lines.
 """
@@ -12,89 +46,201 @@ Ends with ``name: value`` lines.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from optincam.calibration.camera_track import (
+    interpolate_rows,
+    smooth_track,
+    unit_head_points,
+    walker_heads,
+)
+from optincam.calibration.noise import NoiseTuningConfig, tune_noise
+from optincam.calibration.pose import PoseFitConfig
 from optincam.config import RunConfig
 from optincam.evaluation.metrics import evaluate_identities
+from optincam.io.calibration import Calibration
 from optincam.io.tables import GroundTruth
 from optincam.pipeline import run_recording
-from optincam.sim import SceneConfig, simulate
+from optincam.sim import SceneConfig, simulate, simulate_calibration_walk
+from optincam.uwb.nlos import LightGbmNlosDetector
+from optincam.uwb.tracker import UwbTrackerConfig
+from optincam.vision.ground import GroundConfig, head_ground_positions
+from optincam.vision.tracking import PersonTrackerConfig, track_people
+
+DELAYS = (0.0, 0.5, 1.0, 2.0)
+CASES = [(n, 1) for n in (8, 12, 16, 20, 23)] + [(8, k) for k in (2, 3, 4, 5)]
+
+
+def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Generator,
+                              nlos_path: Path, budget: int = 240,
+                              pose: PoseFitConfig | None = None
+                              ) -> tuple[Calibration, dict]:
+    """The paper's NLoS labels, detector and R tuning on a walk, geometry held at the truth.
+
+    Args:
+        walk: The calibration walk (a simulated :class:`~optincam.sim.Scene`).
+        scene_truth: The scene's true calibration (written with the tuned noise).
+        rng: Seeds LightGBM and CMA-ES.
+        nlos_path: Where to save the detector.
+        budget: CMA-ES evaluations.
+        pose: The pose fit's inlier threshold (labels; default ``PoseFitConfig()``).
+
+    Returns:
+        ``(calibration, info)``.
+    """
+    pose = PoseFitConfig() if pose is None else pose
+    truth = walk.calibration  # the walker's own head width and tag height
+    cam = truth.camera
+    tracklets = track_people(walk.detections, walk.frames, config=PersonTrackerConfig())
+    heads = walker_heads(tracklets, 5)
+    uwb = walk.uwb
+    info: dict = {"head_frames": len(heads)}
+    # NLoS labels: RANSAC's inlier rule at the true pose
+    q = unit_head_points(cam, heads.head_xyxy)
+    sm = smooth_track(heads.t_s, q, 0.5)
+    ok = np.isfinite(sm.values).all(1)
+    full = ~uwb.failed & np.isfinite(uwb.azimuth_rad) & np.isfinite(uwb.elevation_rad)
+    fi = np.flatnonzero(full)
+    qi, okq = interpolate_rows(heads.t_s[ok], sm.values[ok], uwb.t_s[fi] + truth.clock_offset_s,
+                               0.5)
+    p_cam = cam.centre_world_m + truth.head_width_m * qi
+    p_cam[:, 2] = truth.tag_height_m
+    p_uwb = truth.anchor.polar_to_world(np.stack([uwb.range_m[fi], uwb.azimuth_rad[fi],
+                                                  uwb.elevation_rad[fi]], -1))
+    dist = np.linalg.norm(p_uwb - p_cam, axis=1)
+    thr = pose.threshold_m + pose.threshold_per_m * uwb.range_m[fi]
+    labels = np.full(len(uwb), -1)
+    labels[fi[okq]] = (dist[okq] > thr[okq]).astype(int)
+    sel = labels >= 0
+    info.update(labels_nlos=int((labels == 1).sum()), labels_los=int((labels == 0).sum()))
+    detector = None
+    X, names = uwb.feature_matrix()
+    if names and min((labels[sel] == 1).sum(), (labels[sel] == 0).sum()) >= 5:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            detector = LightGbmNlosDetector().fit(X[sel], labels[sel], names, rng=rng)
+    # R_LoS / R_NLoS by CMA-ES against the walker's per-frame head positions
+    p_head, cov = head_ground_positions(cam, heads.head_xyxy, truth.head_width_m,
+                                        GroundConfig())
+    good = np.isfinite(p_head).all(1) & np.isfinite(cov).all(axis=(1, 2))
+    res = tune_noise(uwb, truth, heads.t_s[good], p_head[good, :2], cov[good], detector,
+                     NoiseTuningConfig(budget=budget), rng,
+                     tracker_config=UwbTrackerConfig(smoother="none", adaptive_noise=False))
+    cal = scene_truth.with_(ukf=res.ukf)
+    if detector is not None:
+        detector.save(nlos_path)
+        cal = cal.with_(nlos_model=Path(nlos_path).resolve())
+    info.update(R_los_sd=np.sqrt(res.ukf.R_los).round(4).tolist(),
+                R_nlos_sd=np.sqrt(res.ukf.R_nlos).round(4).tolist(),
+                violation_fraction=round(float(res.violation_fraction), 3),
+                detector=detector is not None)
+    return cal, info
 
 
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
-             delays: list[float]) -> dict[str, dict]:
-    """Simulate one scene and evaluate it offline and online at each delay."""
+             delays: tuple[float, ...] = DELAYS, budget: int = 240) -> dict[str, dict]:
+    """Simulate one scene and its walk, calibrate, run offline and online at each delay."""
     rng = np.random.default_rng(seed)
-    scene = simulate(SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds), rng)
+    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds)
+    scene = simulate(cfg, rng)
+    walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
     rec = work / f"rec_{n_people}_{n_tags}_{seed}"
     scene.write(rec, video=False)
-    calib = scene.calibration.to_json(rec / "calibration_true.json")
+    calib, info = true_geometry_calibration(walk, scene.calibration, rng,
+                                            rec / "nlos_model.json", budget)
+    calib.to_json(rec / "calibration.json")
     gt = GroundTruth.from_csv(rec / "gt.csv")
-    out: dict[str, dict] = {}
+    out: dict[str, dict] = {"calibration": info}
     base = RunConfig()
     modes = [("offline", False, 0.0)] + [(f"online_{d:g}", True, d) for d in delays]
     for name, online, delay in modes:
-        cfg = replace(base, online=replace(base.online, delay_s=delay))
-        res = run_recording(rec, calib, work / f"run_{name}", online=online, config=cfg,
-                            write_video=False)
+        rc = replace(base, online=replace(base.online, delay_s=delay))
+        res = run_recording(rec, rec / "calibration.json", work / f"run_{seed}_{name}",
+                            online=online, config=rc, write_video=False)
         ev = evaluate_identities(res.identities, gt)
         out[name] = {"recall": ev["recall"], "mis": ev["misidentification_rate"],
                      "leak": ev["leak_rate"], "fps": res.summary["fps_all_stages"]}
     return out
 
 
+def _job(args: tuple) -> tuple[tuple[int, int], dict]:
+    n, k, seed, seconds, tmp, budget = args
+    with tempfile.TemporaryDirectory(dir=tmp) as work:
+        return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=3, help="scenes per case (default 3)")
     p.add_argument("--seconds", type=float, default=60.0, help="scene length (default 60)")
+    p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    p.add_argument("--budget", type=int, default=240,
+                   help="CMA-ES evaluations of the R tuning (default 240)")
+    p.add_argument("--json", type=Path, default=None, help="also write all figures here")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
-    delays = [0.0, 0.5, 1.0, 2.0]
-    cases = [(n, 1) for n in (8, 12, 16, 20, 23)] + [(8, k) for k in (2, 3, 4, 5)]
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for n, k in cases:
-            for s in range(args.seeds):
-                r = run_case(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, Path(tmp), delays)
-                for mode, v in r.items():
-                    table.setdefault((n, k), {}).setdefault(mode, []).append(v)
-            print(f"{n:2d} people, {k} tags: " + ", ".join(
-                f"{m} recall {np.mean([v['recall'] for v in vs]):.3f} mis "
-                f"{np.mean([v['mis'] for v in vs]):.3%}" for m, vs in table[(n, k)].items()
-                if m in ("offline", "online_0")), file=sys.stderr, flush=True)
+        jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget)
+                for n, k in CASES for s in range(args.seeds)]
+        if args.workers > 1:
+            from multiprocessing import get_context
+
+            with get_context("spawn").Pool(args.workers) as pool:
+                results = pool.map(_job, jobs, chunksize=1)
+        else:
+            results = [_job(j) for j in jobs]
+    for (n, k), r in results:
+        for mode, v in r.items():
+            table.setdefault((n, k), {}).setdefault(mode, []).append(v)
 
     def mean(mode: str, key: str, n: int, k: int) -> float:
         return float(np.mean([v[key] for v in table[(n, k)][mode]]))
 
+    for n, k in CASES:
+        print(f"{n:2d} people, {k} tags: " + ", ".join(
+            f"{m} recall {mean(m, 'recall', n, k):.3f} mis {mean(m, 'mis', n, k):.3%}"
+            for m in ("offline", "online_0")), file=sys.stderr)
     print("| people | tags | offline recall | offline mis. | online recall | online mis. |")
     print("| --- | --- | --- | --- | --- | --- |")
-    for n, k in cases:
+    for n, k in CASES:
         print(f"| {n} | {k} | {mean('offline', 'recall', n, k):.3f} | "
               f"{mean('offline', 'mis', n, k):.2%} | {mean('online_0', 'recall', n, k):.3f} | "
               f"{mean('online_0', 'mis', n, k):.2%} |")
-    for n, k in cases:
+    for n, k in CASES:
         tag = f"{n}_people_{k}_tags"
         print(f"recall_offline_{tag}: {mean('offline', 'recall', n, k):.4f}")
         print(f"mis_offline_{tag}: {mean('offline', 'mis', n, k):.4f}")
         print(f"recall_online_{tag}: {mean('online_0', 'recall', n, k):.4f}")
         print(f"mis_online_{tag}: {mean('online_0', 'mis', n, k):.4f}")
     for mode in ("offline", "online_0"):
-        rec = [mean(mode, "recall", n, k) for n, k in cases]
-        mis = [mean(mode, "mis", n, k) for n, k in cases]
-        leak = [mean(mode, "leak", n, k) for n, k in cases]
+        rec = [mean(mode, "recall", n, k) for n, k in CASES]
+        mis = [mean(mode, "mis", n, k) for n, k in CASES]
+        leak = [mean(mode, "leak", n, k) for n, k in CASES]
         label = "offline" if mode == "offline" else "online"
+        print(f"mean_recall_{label}: {np.mean(rec):.4f}")
         print(f"min_recall_{label}: {min(rec):.4f}")
         print(f"max_mis_{label}: {max(mis):.4f}")
         print(f"max_leak_{label}: {max(leak):.4f}")
-    for d in delays:
-        r = np.mean([mean(f"online_{d:g}", "recall", n, k) for n, k in cases])
+    for d in DELAYS:
+        r = np.mean([mean(f"online_{d:g}", "recall", n, k) for n, k in CASES])
+        m = np.mean([mean(f"online_{d:g}", "mis", n, k) for n, k in CASES])
         print(f"recall_online_delay_{d:g}_s: {r:.4f}")
+        print(f"mis_online_delay_{d:g}_s: {m:.4f}")
+    fps = [v["fps"] for r in table.values() for m, vs in r.items() if m != "calibration"
+           for v in vs]
+    print(f"min_fps_all_stages: {min(fps):.1f}")
+    if args.json is not None:
+        args.json.write_text(json.dumps({f"{n}_{k}": v for (n, k), v in table.items()},
+                                        indent=1))
     print(f"seconds: {time.perf_counter() - t0:.1f}")
     return 0
 

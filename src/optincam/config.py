@@ -111,7 +111,9 @@ class OnlineConfig:
 class RunConfig:
     """Everything ``optincam run`` can be told, by stage."""
 
-    uwb: UwbTrackerConfig = field(default_factory=UwbTrackerConfig)
+    #: ``optincam run`` adapts the tags' R to their innovations (the tracker's own default
+    #: is the paper's fixed-R filter, which the noise calibration tunes).
+    uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(adaptive_noise=True))
     person_tracking: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)

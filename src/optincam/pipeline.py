@@ -86,11 +86,15 @@ def load_nlos_detector(calibration: Calibration):  # noqa: ANN201 (protocol obje
 
 
 def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunConfig,
-                    nlos=None) -> TagTracks:  # noqa: ANN001
-    """Stage 1: UWB readings -> filtered tag tracks (camera clock)."""
+                    nlos=None, online: bool = False) -> TagTracks:  # noqa: ANN001
+    """Stage 1: UWB readings -> filtered tag tracks (camera clock). Online, the smoothed
+    extra columns are fixed-lag, over the output delay only (causal with that delay)."""
     from optincam.uwb import track_tags
 
-    return track_tags(recording.uwb, calibration, config.uwb, nlos)
+    uwb = config.uwb
+    if online:
+        uwb = replace(uwb, smoother_lag_s=config.online.delay_s)
+    return track_tags(recording.uwb, calibration, uwb, nlos)
 
 
 def make_tracklets(recording: Recording, calibration: Calibration, config: RunConfig,
@@ -113,8 +117,11 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
     details = {} if details is None else details
 
     tracker_config = config.person_tracking
+    ground_config = config.ground
     if online:
-        tracker_config = replace(tracker_config, backfill=False)
+        tracker_config = replace(tracker_config, backfill=False,
+                                 causal_delay_s=config.online.delay_s)
+        ground_config = replace(ground_config, smooth_lag_s=config.online.delay_s)
     if detector_path is None and recording.detections is not None:
         tracklets = track_people(recording.detections, recording.frames,
                                  config=tracker_config)
@@ -133,7 +140,7 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
                                      video_path=recording.video_path, config=tracker_config)
     t0 = time.perf_counter()
     out = ground_positions(tracklets, calibration.camera, calibration.tag_height_m,
-                           calibration.head_width_m, config.ground)
+                           calibration.head_width_m, ground_config)
     details["ground_s"] = time.perf_counter() - t0
     return out
 
@@ -181,7 +188,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         recording = load_recording(recording_dir)
         nlos = load_nlos_detector(calib)
     with timer.stage("uwb_tracking"):
-        tag_tracks = make_tag_tracks(recording, calib, config, nlos)
+        tag_tracks = make_tag_tracks(recording, calib, config, nlos, online)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
     want_video = write_video and recording.video_path is not None
     store = FrameStore(len(recording.frames), config.masking.background_frames) \

@@ -64,7 +64,8 @@ def score(sc, ids: Identities, n_tags: int):
 def test_synthetic_scene_rows_confidence_and_no_leak():
     sc = synthetic_matching(np.random.default_rng(0), n_people=10, n_tags=3, duration_s=30,
                             n_tracklets=40)
-    ids = match(sc.tag_tracks, sc.tracklets, PARAMS)
+    # the paper's admissibility (no evidence minimum): short tracklets are revealed too
+    ids = match(sc.tag_tracks, sc.tracklets, PARAMS, MatchingConfig(min_evidence=0.0))
     assert len(ids) == len(sc.tracklets)
     np.testing.assert_array_equal(ids.frame, sc.tracklets.frame)
     np.testing.assert_array_equal(ids.track_id, sc.tracklets.track_id)
@@ -79,6 +80,11 @@ def test_synthetic_scene_rows_confidence_and_no_leak():
     # Revealed rows of one tracklet all carry the same tag.
     for k in np.unique(ids.track_id):
         assert len(set(ids.tag_id[(ids.track_id == k) & (ids.tag_id != "")])) <= 1
+    # The default evidence minimum only ever masks more (never a wrong reveal).
+    strict = match(sc.tag_tracks, sc.tracklets, PARAMS)
+    r2, w2 = score(sc, strict, 3)
+    assert w2 == 0 and 0.5 < r2 <= recall
+    assert not ((strict.tag_id != "") & (strict.tag_id != ids.tag_id)).any()
 
 
 def test_no_calibration_masks_everyone_and_empty_inputs():
@@ -101,13 +107,49 @@ def single_follow(rng, t_track, offset=(0.0, 0.0)):
 
 def test_too_young_tracklet_is_masked():
     rng = np.random.default_rng(2)
-    cfg = MatchingConfig(min_common_moments=20)
+    cfg = MatchingConfig(min_common_moments=20, min_evidence=0.0)
     tags, tr = single_follow(rng, frame_times(5.0, 5.0 + 1.4))  # 15 frames
     ids = match(tags, tr, PARAMS, cfg)
     assert (ids.tag_id == "").all()
     assert set(ids.extra["mask_reason"]) == {"unassigned"}
     tags, tr = single_follow(rng, frame_times(5.0, 5.0 + 2.9))  # 30 frames
     assert (match(tags, tr, PARAMS, cfg).tag_id == "A").all()
+
+
+def test_weak_evidence_is_masked_and_grows_with_the_moments():
+    """The evidence ``n (c_th - c)`` must reach ``min_evidence``: a pair of cost ~1 needs
+    ~60 moments for 30; a closer one fewer."""
+    rng = np.random.default_rng(12)
+    cfg = MatchingConfig(min_evidence=30.0)
+    for secs, offset, revealed in ((3.0, 0.25, False), (9.0, 0.25, True), (4.0, 0.0, True)):
+        tags, tr = single_follow(rng, frame_times(5.0, 5.0 + secs), offset=(0.0, offset))
+        ids = match(tags, tr, PARAMS, cfg)
+        assert (ids.tag_id == "A").all() == revealed, (secs, offset)
+        assert ((ids.tag_id == "") | (ids.tag_id == "A")).all()
+        if not revealed:
+            assert set(ids.extra["mask_reason"]) == {"unassigned"}
+
+
+def test_a_fragment_continuing_an_assigned_one_counts_its_chain_evidence():
+    """One walker's track cut into a long and a short fragment: the short one alone is too
+    weak, as the continuation of the long one (within ``chain_gap_s``) it is revealed;
+    a fragment that starts too late is not."""
+    rng = np.random.default_rng(13)
+    tu = uwb_times(0, 30)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.3), 0.05))})
+    t1, t2 = frame_times(0.0, 10.0), frame_times(10.5, 12.5)
+    xy = {k: noisy(rng, walk(t, vx=0.3), 0.1) + np.array([0.0, 0.1])
+          for k, t in ((1, t1), (2, t2))}
+    tr = track_table({1: (t1, xy[1]), 2: (t2, xy[2])})
+    alone = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.0))
+    chained = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0))
+    assert (alone.tag_id[tr.track_id == 1] == "A").all()
+    assert (alone.tag_id[tr.track_id == 2] == "").all()
+    assert (chained.tag_id == "A").all()
+    late = track_table({1: (t1, xy[1]), 2: (t2 + 2.0, noisy(rng, walk(t2 + 2.0, vx=0.3), 0.1)
+                                            + np.array([0.0, 0.1]))})
+    ids = match(tags, late, PARAMS, MatchingConfig(chain_gap_s=1.0))
+    assert (ids.tag_id[late.track_id == 2] == "").all()
 
 
 def test_cost_above_c_th_is_masked():
@@ -187,13 +229,13 @@ def test_moment_near_another_tag_is_masked_only_there():
     tags = tag_table({"A": (tu, noisy(rng, a, 0.05)), "B": (tu, noisy(rng, b, 0.05))})
     tf = frame_times(0, 20)
     tr = track_table({1: (tf, noisy(rng, walk(tf), 0.05))})
-    ids = match(tags, tr, PARAMS)
+    ids = match(tags, tr, PARAMS, MatchingConfig(check_moment_ambiguity=True))
     meet = (tf >= 9.3) & (tf <= 10.7)
     assert (ids.tag_id[meet] == "").all()
     assert set(ids.extra["mask_reason"][meet]) == {"moment_ambiguous"}
     far = (tf < 8.0) | (tf > 12.0)
     assert (ids.tag_id[far] == "A").all()
-    off = match(tags, tr, PARAMS, MatchingConfig(check_moment_ambiguity=False))
+    off = match(tags, tr, PARAMS)  # the rule is off by default
     assert (off.tag_id == "A").all()
 
 

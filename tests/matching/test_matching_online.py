@@ -77,17 +77,23 @@ def test_stepwise_decisions_are_final_and_equal_the_replay(scene):
 
 
 def test_online_quality_and_no_leaks(scene):
-    ids = match_online(scene.tag_tracks, scene.tracklets, PARAMS)
+    # the paper's admissibility: the synthetic scene's tracklets are short (~8 s)
+    cfg = MatchingConfig(min_evidence=0.0)
+    ids = match_online(scene.tag_tracks, scene.tracklets, PARAMS, cfg)
     person = np.array([scene.track_person[k] for k in ids.track_id.tolist()])
     true_tag = np.where(person < 3, np.char.add("T", person.astype(str)), "")
     rev = ids.tag_id != ""
     assert (rev & (ids.tag_id != true_tag)).sum() == 0
     assert (rev & (ids.tag_id == true_tag)).sum() / (true_tag != "").sum() > 0.6
     # Waiting for data helps, and offline (all data) is at least as good.
-    later = match_online(scene.tag_tracks, scene.tracklets, PARAMS, delay_s=2.0)
-    off = match(scene.tag_tracks, scene.tracklets, PARAMS)
+    later = match_online(scene.tag_tracks, scene.tracklets, PARAMS, cfg, delay_s=2.0)
+    off = match(scene.tag_tracks, scene.tracklets, PARAMS, cfg)
     assert (later.tag_id != "").sum() >= rev.sum()
     assert (off.tag_id != "").sum() >= rev.sum()
+    # with the default evidence minimum: fewer reveals, still none wrong
+    strict = match_online(scene.tag_tracks, scene.tracklets, PARAMS)
+    assert 0 < (strict.tag_id != "").sum() <= rev.sum()
+    assert ((strict.tag_id == "") | (strict.tag_id == true_tag)).all()
 
 
 def test_running_sums_equal_costs_recomputed_on_the_window():
@@ -159,3 +165,64 @@ def test_stopped_tag_masks_online_after_max_tag_gap():
     assert (ids.tag_id[tf > 11.0 + 1e-9] == "").all()
     assert (ids.tag_id[(tf > 4.0) & (tf <= 10.0)] == "A").all()
     assert (ids.tag_id[tf < 1.5] == "").all()  # too young at the start
+
+
+def _with_lagged_smoothing(tt: TagTracks, lag: float, shift: np.ndarray | None = None
+                           ) -> TagTracks:
+    """Tag tracks with 'smoothed' columns (the filtered states, optionally shifted) that
+    claim to be fixed-lag smoothed with ``lag``."""
+    xy = tt.xyz_world_m[:, :2] + (0.0 if shift is None else shift)
+    extra = {"x_smooth_m": xy[:, 0], "y_smooth_m": xy[:, 1],
+             "cov_smooth_xx": tt.cov_xy_m2[:, 0, 0], "cov_smooth_xy": tt.cov_xy_m2[:, 0, 1],
+             "cov_smooth_yy": tt.cov_xy_m2[:, 1, 1], "smooth_lag_s": np.full(len(tt), lag)}
+    return TagTracks(tt.t_s, tt.tag_id, tt.xyz_world_m, tt.cov_xy_m2, tt.nlos, extra=extra)
+
+
+@pytest.mark.parametrize("delay,lag", [(1.0, 1.0), (1.0, 0.4)])
+def test_fixed_lag_tag_states_are_used_causally(scene, delay, lag):
+    """A smoothed tag row is known ``lag`` after its time: changing the rows a decision
+    could not have seen changes nothing; the smoothed (not the filtered) states are used."""
+    cfg = MatchingConfig(online_window_s=10.0, min_evidence=0.0)
+    tt = scene.tag_tracks
+    base = _with_lagged_smoothing(tt, lag)
+    full = match_online(base, scene.tracklets, PARAMS, cfg, delay_s=delay)
+    # the same as the filtered states (the columns are equal), only later
+    plain = match_online(tt, scene.tracklets, PARAMS, cfg, delay_s=delay)
+    assert (full.tag_id != "").sum() > 0.5 * (plain.tag_id != "").sum()
+    rng = np.random.default_rng(3)
+    for T in (8.0, 17.3):
+        unseen = tt.t_s + lag > T
+        shift = np.where(unseen[:, None], rng.normal(0, 3.0, (len(tt), 2)), 0.0)
+        other = match_online(_with_lagged_smoothing(tt, lag, shift), scene.tracklets, PARAMS,
+                             cfg, delay_s=delay)
+        keep = scene.tracklets.t_s + delay <= T
+        np.testing.assert_array_equal(other.tag_id[keep], full.tag_id[keep])
+    # moving the smoothed states (filtered ones untouched) does change the decisions
+    moved = match_online(_with_lagged_smoothing(tt, lag, rng.normal(0, 3.0, (len(tt), 2))),
+                         scene.tracklets, PARAMS, cfg, delay_s=delay)
+    assert (moved.tag_id != full.tag_id).any()
+    # infinite lag (offline-smoothed tables): online falls back to the filtered states
+    off = match_online(_with_lagged_smoothing(tt, np.inf, rng.normal(0, 3.0, (len(tt), 2))),
+                       scene.tracklets, PARAMS, cfg, delay_s=delay)
+    np.testing.assert_array_equal(off.tag_id, plain.tag_id)
+
+
+def test_lagged_ground_positions_wait_for_their_lag(scene):
+    """Tracklet rows whose ground position is smoothed with a lag are fed once known."""
+    cfg = MatchingConfig(online_window_s=10.0, min_evidence=0.0)
+    tr0 = scene.tracklets
+    delay = 0.8
+    lagged = Tracklets(tr0.frame, tr0.t_s, tr0.track_id, tr0.xyxy, tr0.score, tr0.xy_world_m,
+                       ground_cov_m2=tr0.ground_cov_m2,
+                       extra={"ground_lag_s": np.full(len(tr0), delay)})
+    full = match_online(scene.tag_tracks, lagged, PARAMS, cfg, delay_s=delay)
+    rng = np.random.default_rng(4)
+    T = 15.0
+    xy = tr0.xy_world_m.copy()
+    late = tr0.t_s + delay > T
+    xy[late] = rng.uniform(0, 10, (late.sum(), 2))
+    moved = Tracklets(tr0.frame, tr0.t_s, tr0.track_id, tr0.xyxy, tr0.score, xy,
+                      ground_cov_m2=tr0.ground_cov_m2, extra=dict(lagged.extra))
+    other = match_online(scene.tag_tracks, moved, PARAMS, cfg, delay_s=delay)
+    keep = tr0.t_s + delay <= T
+    np.testing.assert_array_equal(other.tag_id[keep], full.tag_id[keep])

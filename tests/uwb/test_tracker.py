@@ -431,3 +431,38 @@ def test_config_validation_and_raw_inversion_is_exact_without_noise():
     np.testing.assert_allclose(raw.t_s, [-1.0, 0.0, 1.0])
     np.testing.assert_allclose(raw.xyz_world_m, p[[1, 0, 2]], atol=1e-12)
     assert (raw.extra["used"] == 1).all()
+
+
+def test_adaptive_noise_restores_consistency_and_never_shrinks_r():
+    """Readings noisier than R: the fixed filter is overconfident (NIS far above the
+    chi-square median), the adaptive one scales R up until it is about consistent. With R
+    already conservative, adaptation hardly changes anything (the scale never goes below
+    1, so it only briefly leaves it)."""
+    from optincam.io.calibration import UkfNoise
+
+    cal = make_calibration()
+    rng = np.random.default_rng(11)
+    rd, truth = walk_readings(cal, rng, n_tags=2, duration_s=60.0)
+    noisy = UwbReadings(t_s=rd.t_s, tag_id=rd.tag_id,
+                        range_m=rd.range_m + rng.normal(0, 0.25, len(rd)),
+                        azimuth_rad=rd.azimuth_rad + rng.normal(0, math.radians(9), len(rd)),
+                        elevation_rad=rd.elevation_rad)
+    fixed = track_tags(noisy, cal, UwbTrackerConfig(smoother="none"))
+    adapt = track_tags(noisy, cal, UwbTrackerConfig(smoother="none", adaptive_noise=True))
+    med = np.nanmedian
+    assert med(fixed.extra["nis"]) > 4 * 2.366
+    assert med(adapt.extra["nis"][len(adapt) // 2:]) < 2.0 * 2.366
+
+    def nees(tr):
+        e = tr.xyz_world_m[:, :2] - truth[tr.extra["reading_index"], :2]
+        return np.einsum("ni,nij,nj->n", e, np.linalg.inv(tr.cov_xy_m2), e)
+
+    assert med(nees(adapt)) < 0.5 * med(nees(fixed))
+    # conservative R (readings quieter than R): identical to the fixed filter
+    loose = cal.with_(ukf=UkfNoise(R_los=tuple(4 * np.array(R_LOS)), R_nlos=R_NLOS))
+    a = track_tags(rd, loose, UwbTrackerConfig(adaptive_noise=True))
+    b = track_tags(rd, loose)
+    assert med(b.extra["nis"]) < 2.366
+    assert np.median(np.abs(a.xyz_world_m - b.xyz_world_m)) < 0.01
+    ratio = np.trace(a.cov_xy_m2, axis1=1, axis2=2) / np.trace(b.cov_xy_m2, axis1=1, axis2=2)
+    assert np.median(ratio) < 1.1 and (ratio > 1 - 1e-6).mean() > 0.95

@@ -154,12 +154,17 @@ def interval_schedule(weights: np.ndarray, start: np.ndarray, end: np.ndarray
 # -------------------------------------------------------------------- the program
 
 
-def _weights(cost: np.ndarray, c_th: float, eps: float
+def _weights(cost: np.ndarray, c_th: float, eps: float, weights: np.ndarray | None = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cost = np.asarray(cost, np.float64)
     ok = np.isfinite(cost) & (cost <= c_th)
+    if weights is not None:
+        weights = np.asarray(weights, np.float64)
+        if weights.shape != cost.shape:
+            raise ValueError(f"weights {weights.shape} do not match costs {cost.shape}")
+        ok &= np.isfinite(weights) & (weights > 0)
     vi, vj = np.nonzero(ok)
-    w = 1.0 / np.maximum(cost[vi, vj], eps)
+    w = 1.0 / np.maximum(cost[vi, vj], eps) if weights is None else weights[vi, vj]
     return vi, vj, w
 
 
@@ -248,7 +253,8 @@ def _solve_lp_first(w: np.ndarray, A: sp.csr_matrix, labels: np.ndarray | None
 
 def solve_assignment(cost: np.ndarray, start: np.ndarray, end: np.ndarray, c_th: float, *,
                      eps: float = 1e-3, formulation: Formulation = "clique",
-                     method: Method = "auto") -> Assignment:
+                     method: Method = "auto", weights: np.ndarray | None = None
+                     ) -> Assignment:
     """Solve the assignment program exactly.
 
     Args:
@@ -262,6 +268,8 @@ def solve_assignment(cost: np.ndarray, start: np.ndarray, end: np.ndarray, c_th:
         method: ``"auto"`` (decompose; DP for one-tag components; LP first, MILP for
             fractional components), ``"lp_first"`` (LP on the whole program, MILP if
             fractional), ``"milp"`` (one MILP on the whole program).
+        weights: (K, J) objective weights of the pairs instead of the paper's
+            ``1 / max(c, eps)`` (pairs whose weight is not positive are not variables).
 
     Returns:
         The optimal assignment.
@@ -271,7 +279,7 @@ def solve_assignment(cost: np.ndarray, start: np.ndarray, end: np.ndarray, c_th:
     K, J = cost.shape
     start = np.asarray(start, np.float64)
     end = np.asarray(end, np.float64)
-    vi, vj, w = _weights(cost, c_th, eps)
+    vi, vj, w = _weights(cost, c_th, eps, weights)
     V = len(vi)
     tag_of = np.full(J, -1, np.int64)
     if V == 0:

@@ -209,13 +209,17 @@ def ground_covariances(tracklets: Tracklets, default_var_m2: float) -> np.ndarra
     return cov
 
 
-def tag_arrays(tag_tracks: TagTracks, tag_id: str
+def tag_arrays(tag_tracks: TagTracks, tag_id: str, smoothed: bool | str = False
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One tag's usable outputs, time-sorted: rows with finite time, position and covariance.
 
     Args:
         tag_tracks: All tags' states.
         tag_id: The tag.
+        smoothed: Use the smoothed states (extra columns ``x_smooth_m``, ``y_smooth_m``,
+            ``cov_smooth_xx``, ``cov_smooth_xy``, ``cov_smooth_yy``) where the table has
+            them; rows without a smoothed state are then left out. Without those columns
+            the filtered states are used.
 
     Returns:
         ``(t, xy, cov, measured)``: (n,), (n, 2), (n, 2, 2), and (n,) bool: the row came
@@ -223,12 +227,41 @@ def tag_arrays(tag_tracks: TagTracks, tag_id: str
     """
     sel = tag_tracks.tag_id == tag_id
     t = tag_tracks.t_s[sel]
-    xy = tag_tracks.xyz_world_m[sel, :2]
-    cov = tag_tracks.cov_xy_m2[sel]
+    xy, cov = tag_states(tag_tracks, smoothed)
+    xy, cov = xy[sel], cov[sel]
     measured = used_mask(tag_tracks)[sel]
     good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
     order = np.argsort(t[good], kind="stable")
     return t[good][order], xy[good][order], cov[good][order], measured[good][order]
+
+
+def has_smoothed(tag_tracks: TagTracks) -> bool:
+    """Whether the table carries smoothed states (see :func:`tag_arrays`)."""
+    return all(k in tag_tracks.extra for k in _SMOOTH_KEYS)
+
+
+_SMOOTH_KEYS = ("x_smooth_m", "y_smooth_m", "cov_smooth_xx", "cov_smooth_xy", "cov_smooth_yy")
+
+
+def tag_states(tag_tracks: TagTracks, smoothed: bool | str
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) ground positions and (N, 2, 2) covariances of all rows: the smoothed ones when
+    asked for and present, else the filtered ones.
+
+    ``smoothed``: False (filtered), True (smoothed mean and covariance), or
+    ``"filtered_cov"`` / ``"mean_cov"`` (smoothed mean with the filtered covariance / the
+    average of the two covariances)."""
+    if not (smoothed and has_smoothed(tag_tracks)):
+        return tag_tracks.xyz_world_m[:, :2], tag_tracks.cov_xy_m2
+    e = tag_tracks.extra
+    xy = np.column_stack([np.asarray(e["x_smooth_m"], float), np.asarray(e["y_smooth_m"], float)])
+    a, b, c = (np.asarray(e[k], float) for k in _SMOOTH_KEYS[2:])
+    cov = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
+    if smoothed == "filtered_cov":
+        cov = np.where(np.isfinite(cov), tag_tracks.cov_xy_m2, np.nan)
+    elif smoothed == "mean_cov":
+        cov = 0.5 * (cov + tag_tracks.cov_xy_m2)
+    return xy, cov
 
 
 def used_mask(tag_tracks: TagTracks) -> np.ndarray:
@@ -289,7 +322,8 @@ class PairCosts:
 
 def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
                   min_common: int = 20, default_ground_var_m2: float = 0.1,
-                  max_interp_gap_s: float = 1.0) -> PairCosts:
+                  max_interp_gap_s: float = 1.0, smoothed: bool | str = False,
+                  max_moment_distance: float = np.inf) -> PairCosts:
     """All tag-tracklet costs of a recording (vectorised over rows, one pass per tag).
 
     Args:
@@ -302,6 +336,9 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
             a covariance.
         max_interp_gap_s: Longest interval between two tag outputs across which the tag
             state is interpolated.
+        smoothed: Use the tags' smoothed states where present (:func:`tag_arrays`).
+        max_moment_distance: Each moment's distance counts at most this much in the
+            costs (a robust mean: a few gross tag errors cannot sink a true pair).
 
     Returns:
         The costs (see :class:`PairCosts`).
@@ -314,9 +351,11 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
                          ground_covariances(tracklets, default_ground_var_m2))
     row_dist = np.full((K, R), np.nan)
     for i, tid in enumerate(tag_ids):
-        t, xy, cov, _ = tag_arrays(tag_tracks, tid)
+        t, xy, cov, _ = tag_arrays(tag_tracks, tid, smoothed)
         row_dist[i] = distances_packed(t, pack_states(xy, cov), t_rows, p_rows, u_th,
                                        max_interp_gap_s)
+    if np.isfinite(max_moment_distance):
+        row_dist = np.minimum(row_dist, max_moment_distance)  # NaN stays NaN
     valid = np.isfinite(row_dist)
     flat = (np.arange(K)[:, None] * J + row_track[None, :]).ravel()
     n_common = np.bincount(flat, weights=valid.ravel(), minlength=K * J).reshape(K, J)

@@ -60,9 +60,11 @@ from optincam.matching.costs import (
     compute_costs,
     distances_packed,
     ground_covariances,
+    has_smoothed,
     max_eig_2x2,
     pack_states,
     tag_arrays,
+    tag_states,
     used_mask,
 )
 
@@ -110,12 +112,20 @@ class MatchingConfig:
     ambiguity_ratio: float = 1.25
     ambiguity_floor: float = 1.0
     check_tracklet_rivals: bool = True
-    check_moment_ambiguity: bool = True
+    check_moment_ambiguity: bool = False
     confidence_half_moments: float = 20.0
     confidence_ref_factor: float = 3.0
     formulation: str = "clique"
     solver: str = "auto"
     online_window_s: float = 15.0
+    smoothed_tags: bool | str = True
+    max_moment_distance: float = math.inf
+    objective: str = "evidence"
+    min_evidence: float = 30.0
+    rival_margin: float | None = None
+    rival_min_common: int = 10
+    chain_gap_s: float = 1.0
+    chain_min_moments: int = 10
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -135,9 +145,60 @@ class MatchingConfig:
             raise ValueError(f"unknown formulation {self.formulation!r}")
         if self.solver not in ("auto", "lp_first", "milp"):
             raise ValueError(f"unknown solver {self.solver!r}")
+        if self.objective not in ("inverse_cost", "evidence"):
+            raise ValueError(f"unknown objective {self.objective!r}")
 
 
 # ------------------------------------------------------------------ shared judgement
+
+
+def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
+    """``n (c_th - c)``: the summed margin of a pair's moments below ``c_th`` (0 where the
+    cost is not finite)."""
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(cost), n * (c_th - cost), 0.0)
+
+
+def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
+                   gap_s: float) -> np.ndarray:
+    """Per pair, the largest evidence of a chain of the tag's plausible tracklets ending in
+    it: ``ev[i, j]`` plus the best chain of a tracklet ``p`` with ``ok[i, p]`` that ended
+    at most ``gap_s`` before ``j`` started (one person's track cut into fragments)."""
+    K, J = ev.shape
+    out = ev.copy()
+    if gap_s <= 0 or J == 0:
+        return out
+    order = np.argsort(start, kind="stable")
+    for j in order.tolist():
+        pred = ok & ((start[j] - end) > 0) & ((start[j] - end) <= gap_s)  # (K, J)
+        pred[:, j] = False
+        if pred.any():
+            best = np.where(pred, out, -np.inf).max(axis=1)
+            out[:, j] = ev[:, j] + np.maximum(best, 0.0)
+    return out
+
+
+def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingConfig,
+                 start: np.ndarray | None = None, end: np.ndarray | None = None
+                 ) -> np.ndarray | None:
+    """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
+    :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
+    ``config.chain_gap_s`` the evidence of a pair's best chain of fragments counts
+    (:func:`chain_evidence`) for that minimum."""
+    ev = evidence(cost, n, c_th)
+    ev_min = ev
+    if config.chain_gap_s > 0 and start is not None and end is not None:
+        ok = np.isfinite(cost) & (cost <= c_th) & (n >= config.chain_min_moments)
+        ev_min = np.where(ok, chain_evidence(np.where(ok, ev, 0.0), ok, start, end,
+                                             config.chain_gap_s), ev)
+    if config.objective == "inverse_cost":
+        if config.min_evidence <= 0:
+            return None
+        with np.errstate(divide="ignore"):
+            w = 1.0 / np.maximum(cost, config.objective_eps)
+    else:
+        w = ev
+    return np.where(ev_min >= config.min_evidence, w, 0.0)
 
 
 def _judge_tracklets(cost: np.ndarray, n: np.ndarray, tag_of: np.ndarray, c_th: float,
@@ -175,7 +236,7 @@ def _judge_tracklets(cost: np.ndarray, n: np.ndarray, tag_of: np.ndarray, c_th: 
 
 def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_frames: int,
                   n_cols: int, assigned: np.ndarray, min_common: int, ratio: float,
-                  floor: float) -> np.ndarray:
+                  floor: float, margin: float | None = None) -> np.ndarray:
     """Which tracklets are about as close to one tag as each assigned tracklet.
 
     Args:
@@ -214,7 +275,10 @@ def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_fr
         own = (Da.T @ V).toarray()
         theirs = (Va.T @ Dm).toarray()
         common = (Va.T @ V).toarray()
-    out = (common >= min_common) & (theirs < ratio * np.maximum(own, floor * common))
+    if margin is None:
+        out = (common >= min_common) & (theirs < ratio * np.maximum(own, floor * common))
+    else:
+        out = (common >= min_common) & (theirs - own < margin)
     out[np.arange(A), assigned] = False
     return out
 
@@ -291,10 +355,13 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     cfg = config
     pc = compute_costs(tag_tracks, tracklets, params.u_th, min_common=cfg.min_common_moments,
                        default_ground_var_m2=cfg.default_ground_var_m2,
-                       max_interp_gap_s=cfg.max_interp_gap_s)
+                       max_interp_gap_s=cfg.max_interp_gap_s,
+                       smoothed=cfg.smoothed_tags, max_moment_distance=cfg.max_moment_distance)
     asg = solve_assignment(pc.gated(params.c_th), pc.start_s, pc.end_s, params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
-                           method=cfg.solver)  # type: ignore[arg-type]
+                           method=cfg.solver,  # type: ignore[arg-type]
+                           weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
+                                                pc.start_s, pc.end_s))
     K, J = pc.cost.shape
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
     row_tag = asg.tag_of[pc.row_track]
@@ -303,7 +370,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     t_rows = tracklets.t_s
     # Tag readings still coming (valid reading near in time).
     stale = np.zeros(R, bool)
-    tag_data = [tag_arrays(tag_tracks, tid) for tid in pc.tag_ids]
+    tag_data = [tag_arrays(tag_tracks, tid, cfg.smoothed_tags) for tid in pc.tag_ids]
     for i, (t, _, cov, measured) in enumerate(tag_data):
         r = np.nonzero(row_tag == i)[0]
         if len(r):
@@ -324,8 +391,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                 continue
             valid = np.isfinite(pc.row_dist[i])
             riv = _rival_matrix(frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid],
-                                F, J, a, cfg.min_common_moments, cfg.ambiguity_ratio,
-                                cfg.ambiguity_floor)
+                                F, J, a, cfg.rival_min_common, cfg.ambiguity_ratio,
+                                cfg.ambiguity_floor, cfg.rival_margin)
             if not riv.any():
                 continue
             hits = (present @ sp.csr_matrix(riv.T.astype(np.float64))).toarray() > 0  # (F, A)
@@ -446,6 +513,9 @@ class OnlineMatcher:
     def reset(self) -> None:
         """Forget everything fed so far."""
         self.now_s = -math.inf
+        #: How long after its time a tag row arrives (fixed-lag smoothed states); moments
+        #: wait that much longer for the tag row that brackets them.
+        self.tag_lag_s = getattr(self, "tag_lag_s", 0.0)
         self._tag_index: dict[str, int] = {}
         self._tags: list[_TagState] = []
         self._slot_of: dict[int, int] = {}
@@ -595,10 +665,11 @@ class OnlineMatcher:
         base = self._row_base
         end = base + len(row_t)
         w0 = now - self.window_s
-        keep_readings = now - self.window_s - cfg.max_interp_gap_s - cfg.max_tag_gap_s
+        keep_readings = (now - self.window_s - cfg.max_interp_gap_s - cfg.max_tag_gap_s
+                         - self.tag_lag_s)
         for i, st in enumerate(self._tags):
             if st.ptr < end:
-                bound = max(st.last_t, now - cfg.max_interp_gap_s)
+                bound = max(st.last_t, now - cfg.max_interp_gap_s - self.tag_lag_s)
                 lo = st.ptr - base
                 hi = lo + int(np.searchsorted(row_t[lo:], bound, side="right"))
                 if hi > lo:
@@ -664,7 +735,10 @@ class OnlineMatcher:
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
         asg = solve_assignment(gated, self._first[cand], self._last[cand], params.c_th,
                                eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
-                               method=cfg.solver)  # type: ignore[arg-type]
+                               method=cfg.solver,  # type: ignore[arg-type]
+                               weights=pair_weights(cost[:, cand], N[:, cand], params.c_th,
+                                                    cfg, self._first[cand],
+                                                    self._last[cand]))
         self._tag_of[cand] = asg.tag_of
         conf, rival = _judge_tracklets(cost[:, cand], N[:, cand], asg.tag_of, params.c_th, cfg)
         self._conf[cand] = conf
@@ -683,8 +757,8 @@ class OnlineMatcher:
                 us = np.nonzero(used)[0]
                 col = np.cumsum(used) - 1
                 riv = _rival_matrix(fidx, col[ms], st.moments["d"], int(fidx[-1]) + 1, len(us),
-                                    col[a], cfg.min_common_moments, cfg.ambiguity_ratio,
-                                cfg.ambiguity_floor)
+                                    col[a], cfg.rival_min_common, cfg.ambiguity_ratio,
+                                    cfg.ambiguity_floor, cfg.rival_margin)
                 for k in np.nonzero(riv.any(axis=1))[0]:
                     self._rivals[int(a[k])] = us[riv[k]]
         self.stats["solves"] += 1
@@ -747,6 +821,19 @@ class OnlineMatcher:
         return names_all[row_tag], conf, reason
 
 
+def online_tag_lag(tag_tracks: TagTracks, config: MatchingConfig) -> tuple[float, bool]:
+    """(lag, use smoothed): online, smoothed tag states are used only when they are
+    fixed-lag (finite ``smooth_lag_s``); each row is then known that long after its time.
+    Otherwise the filtered states, known at once."""
+    if not (config.smoothed_tags and has_smoothed(tag_tracks)):
+        return 0.0, False
+    lag = np.asarray(tag_tracks.extra.get("smooth_lag_s", np.full(len(tag_tracks), np.inf)),
+                     float)
+    if len(lag) == 0 or not np.isfinite(lag).all():
+        return 0.0, False
+    return float(lag.max()), True
+
+
 def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | None,
                  config: MatchingConfig = MatchingConfig(), delay_s: float = 0.0,
                  window_s: float | None = None) -> Identities:
@@ -774,15 +861,25 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     if params is None:
         return _all_masked(tracklets, _R_NOCAL)
     om = OnlineMatcher(params, config, window_s)
-    # Row-local preparation only (nothing here looks across time).
+    # Row-local preparation only (nothing here looks across time). Tag rows with
+    # fixed-lag smoothed states are known ``lag`` after their time; tracklet rows once
+    # their ground position is (``ground_lag_s``).
+    tag_lag, use_smoothed = online_tag_lag(tag_tracks, config)
+    om.tag_lag_s = tag_lag
+    xy_all, cov_all = tag_states(tag_tracks, config.smoothed_tags if use_smoothed else False)
     tag_order = np.argsort(tag_tracks.t_s, kind="stable")
     tg_t = tag_tracks.t_s[tag_order]
+    tg_avail = tg_t + tag_lag
     tg_id = tag_tracks.tag_id[tag_order]
-    tg_xy = tag_tracks.xyz_world_m[tag_order, :2]
-    tg_cov = tag_tracks.cov_xy_m2[tag_order]
+    tg_xy = xy_all[tag_order]
+    tg_cov = cov_all[tag_order]
     tg_used = used_mask(tag_tracks)[tag_order]
     row_order = np.argsort(tracklets.t_s, kind="stable")
     tr_t = tracklets.t_s[row_order]
+    glag = np.asarray(tracklets.extra.get("ground_lag_s", np.zeros(R)), float)[row_order]
+    glag = np.where(np.isfinite(glag), glag, 0.0)
+    tr_avail = tr_t + glag
+    avail_order = np.argsort(tr_avail, kind="stable")
     tr_id = tracklets.track_id[row_order]
     tr_xy = tracklets.xy_world_m[row_order]
     tr_cov = ground_covariances(tracklets, config.default_ground_var_m2)[row_order]
@@ -795,15 +892,16 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     for t_f, a, b in zip(frame_t.tolist(), frame_start.tolist(), frame_end.tolist(),
                          strict=True):
         now = t_f + delay_s
-        tag_hi = int(np.searchsorted(tg_t, now, side="right"))
-        row_hi = int(np.searchsorted(tr_t, now, side="right"))
+        tag_hi = int(np.searchsorted(tg_avail, now, side="right"))
+        row_hi = int(np.searchsorted(tr_avail[avail_order], now, side="right"))
         tags = None
         if tag_hi > tag_ptr:
             s = slice(tag_ptr, tag_hi)
             tags = (tg_t[s], tg_id[s], tg_xy[s], tg_cov[s], tg_used[s])
         rows = None
         if row_hi > row_ptr:
-            s = slice(row_ptr, row_hi)
+            s = avail_order[row_ptr:row_hi]
+            s = s[np.argsort(tr_t[s], kind="stable")]
             rows = (tr_t[s], tr_id[s], tr_xy[s], tr_cov[s])
         om._update(now, tags, rows)
         tag_ptr, row_ptr = tag_hi, row_hi

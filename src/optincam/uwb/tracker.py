@@ -55,6 +55,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from optincam.io.tables import TagTracks, UwbReadings
+from optincam.uwb.smoother import FilterHistory, smooth_history
 from optincam.uwb.ukf import STATE_DIM, BatchUkf, UkfUpdate, make_pd
 
 if TYPE_CHECKING:
@@ -65,6 +66,7 @@ __all__ = [
     "TagTracker",
     "TrackingReport",
     "UwbTrackerConfig",
+    "add_smoothed_columns",
     "raw_inversion",
     "track_tags",
     "track_tags_with_report",
@@ -72,8 +74,13 @@ __all__ = [
 
 _POS = np.array([0, 2, 4])
 _EYE3 = np.eye(3)
+#: Medians of the chi-square distribution with 1 and 3 degrees of freedom.
+_CHI2_MEDIAN = {1: 0.454936, 3: 2.365974}
 _EXTRA_COLUMNS = ("vx_mps", "vy_mps", "nlos_prob", "used", "cov_max_eig_m2", "cov_zz",
-                  "segment", "reading_index")
+                  "segment", "reading_index", "nis")
+#: Extra columns of the smoothed states (see :func:`add_smoothed_columns`).
+SMOOTH_COLUMNS = ("x_smooth_m", "y_smooth_m", "cov_smooth_xx", "cov_smooth_xy",
+                  "cov_smooth_yy", "smooth_lag_s")
 
 
 @dataclass(frozen=True)
@@ -105,6 +112,28 @@ class UwbTrackerConfig:
         keep_stateless_rows: Also return rows of readings of tags without a live track
             (NaN state; default False: such rows are dropped and counted, because
             ``tag_tracks.csv`` requires finite positions).
+        smoother: ``"rts"`` (default): :func:`track_tags` also returns the
+            Rauch-Tung-Striebel smoothed states as extra columns (``x_smooth_m``,
+            ``y_smooth_m``, ``cov_smooth_xx``, ``cov_smooth_xy``, ``cov_smooth_yy``,
+            ``smooth_lag_s``; NaN on rows that did not update the filter; see
+            :mod:`optincam.uwb.smoother`); ``"none"``: filtered states only. The spec
+            columns are the filtered states either way.
+        smoother_lag_s: None (default): full smoothing over each track (offline); a number:
+            fixed-lag smoothing, each state smoothed with the readings up to this many
+            seconds after it (online with an output delay).
+        adaptive_noise: Scale each tag's R_LoS and R_NLoS (separately, by the detector's
+            decision) up where its innovations are larger than R says: after every update
+            the scale moves by a factor ``exp(+-adaptive_rate)`` towards the point where
+            the squared innovation Mahalanobis distance exceeds the chi-square median half
+            of the time (a stochastic approximation of that median; causal). The scale is
+            never below 1 (never more confident than the calibration) nor above
+            ``adaptive_max``.
+        adaptive_rate: Step of the log scale per update.
+        adaptive_max: Largest scale.
+        nlos_range_bias_m: Expected excess range of an NLoS reading (the first path is
+            delayed, never advanced), subtracted from readings the detector calls NLoS
+            (weighted by the probability in ``"soft"`` mode); default 0 (none, as the
+            paper). Needs a detector.
     """
 
     alpha: float = 1.0
@@ -121,8 +150,18 @@ class UwbTrackerConfig:
     range_only_azimuth_sd_rad: float = math.radians(45.0)
     pull_height: bool = True
     keep_stateless_rows: bool = False
+    smoother: Literal["rts", "none"] = "rts"
+    smoother_lag_s: float | None = None
+    nlos_range_bias_m: float = 0.0
+    adaptive_noise: bool = False
+    adaptive_rate: float = 0.1
+    adaptive_max: float = 100.0
 
     def __post_init__(self) -> None:
+        if self.smoother not in ("rts", "none"):
+            raise ValueError(f"smoother must be 'rts' or 'none', got {self.smoother!r}")
+        if self.smoother_lag_s is not None and not float(self.smoother_lag_s) >= 0:
+            raise ValueError(f"smoother_lag_s must be >= 0 or None, got {self.smoother_lag_s}")
         if self.sigma_mode not in ("redraw", "propagate"):
             raise ValueError(f"sigma_mode must be 'redraw' or 'propagate', got "
                              f"{self.sigma_mode!r}")
@@ -272,8 +311,9 @@ class TagTracker:
     """
 
     def __init__(self, calibration: Calibration, config: UwbTrackerConfig | None = None,
-                 nlos: NlosClassifier | None = None) -> None:
+                 nlos: NlosClassifier | None = None, record_history: bool = False) -> None:
         self.calibration = calibration
+        self.record_history = bool(record_history)
         self.config = UwbTrackerConfig() if config is None else config
         self.nlos = nlos
         c, u = self.config, calibration.ukf
@@ -299,12 +339,19 @@ class TagTracker:
         self._active = np.zeros(0, dtype=bool)
         self._segment = np.zeros(0, dtype=np.int64)
         self._n_gated = np.zeros(0, dtype=np.int64)
+        self._alpha = np.ones((0, 2))  # adaptive R scale per tag, (LoS, NLoS)
         self._counts = TrackingReport().as_dict()
+        self._history: list[FilterHistory] = []
 
     @property
     def report(self) -> TrackingReport:
         """Counts so far."""
         return TrackingReport(**self._counts)
+
+    def history(self) -> FilterHistory:
+        """The recorded filter moments of all rows returned so far (in the order returned;
+        empty unless ``record_history``)."""
+        return FilterHistory.concat(self._history)
 
     def state(self, tag_id: str) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The current filter state of a tag: ``(x (5,), P (5, 5), t_uwb_s)`` of its last
@@ -328,6 +375,7 @@ class TagTracker:
             self._active = np.concatenate([self._active, np.zeros(k, bool)])
             self._segment = np.concatenate([self._segment, np.full(k, -1, np.int64)])
             self._n_gated = np.concatenate([self._n_gated, np.zeros(k, np.int64)])
+            self._alpha = np.concatenate([self._alpha, np.ones((k, 2))])
             self._counts["n_tags"] = len(self._index)
         lut = np.array([self._index[u] for u in uniq.tolist()], dtype=np.int64)
         return lut[inv.reshape(-1)] if len(tags) else np.zeros(0, np.int64)
@@ -441,19 +489,29 @@ class TagTracker:
             has_ang = np.isfinite(az) & np.isfinite(el) & (np.abs(el) <= 0.5 * np.pi)
         cnt["n_failed"] += int((~finite_r).sum())
         cnt["n_implausible_range"] += int((finite_r & ~plausible).sum())
+        if self.config.nlos_range_bias_m and self.nlos is not None:
+            # the expected excess delay of NLoS readings (always positive)
+            w = (np.where(np.isfinite(p), p, 0.0) if self.config.nlos_mode == "soft"
+                 else g.astype(float))
+            r = np.where(plausible, np.maximum(r - self.config.nlos_range_bias_m * w, 0.05), r)
         z = np.stack([r, az, el], -1)
 
         xo = np.full((m, STATE_DIM), np.nan)
         Po = np.full((m, STATE_DIM, STATE_DIM), np.nan)
         used = np.zeros(m, dtype=bool)
         seg = np.full(m, -1, dtype=np.int64)
+        nis = np.full(m, np.nan)
+        hist = None
+        if self.record_history:
+            hist = (np.full((m, STATE_DIM), np.nan), np.full((m, STATE_DIM, STATE_DIM), np.nan))
 
         # steps: positions (in time order) grouped by rank
         by_rank = np.argsort(rank, kind="stable")
         bounds = np.flatnonzero(np.r_[True, np.diff(rank[by_rank]) != 0, True])
         for a, b in zip(bounds[:-1], bounds[1:], strict=False):
             idx = by_rank[a:b]
-            self._step(idx, t, tix, z, Rd, plausible, has_ang, xo, Po, used, seg)
+            self._step(idx, t, tix, z, Rd, plausible, has_ang, xo, Po, used, seg, hist, nis,
+                       g)
 
         stateless = seg < 0
         cnt["n_without_track"] += int(stateless.sum())
@@ -461,8 +519,18 @@ class TagTracker:
             k = ~stateless
             rows, t, xo, Po, p, g, used, seg = (rows[k], t[k], xo[k], Po[k], p[k], g[k],
                                                 used[k], seg[k])
+            nis = nis[k]
+            tix = tix[k]
+            if hist is not None:
+                hist = (hist[0][k], hist[1][k])
         cnt["n_rows"] += rows.size
-        return self._rows(rows, t, rd, xo, Po, p, g, used, seg)
+        if hist is not None:
+            self._history.append(FilterHistory(
+                t_s=t + self.calibration.clock_offset_s, tag=tix.copy(), segment=seg.copy(),
+                used=used.copy(), x=xo.copy(), P=Po.copy(), x_prior=hist[0], P_prior=hist[1]))
+        out = self._rows(rows, t, rd, xo, Po, p, g, used, seg)
+        out.extra["nis"] = np.where(used, nis, np.nan)
+        return out
 
     def _count_out_of_order(self, cand: np.ndarray, t: np.ndarray, tix: np.ndarray) -> int:
         """Readings older than an earlier one (input order) of the same tag."""
@@ -488,9 +556,23 @@ class TagTracker:
 
     def _step(self, idx: np.ndarray, t: np.ndarray, tix: np.ndarray, z: np.ndarray,
               Rd: np.ndarray, plausible: np.ndarray, has_ang: np.ndarray, xo: np.ndarray,
-              Po: np.ndarray, used: np.ndarray, seg: np.ndarray) -> None:
-        """Process one reading of each of several distinct tags (positions ``idx``)."""
+              Po: np.ndarray, used: np.ndarray, seg: np.ndarray,
+              hist: tuple[np.ndarray, np.ndarray] | None = None,
+              nis: np.ndarray | None = None, nlos_class: np.ndarray | None = None) -> None:
+        """Process one reading of each of several distinct tags (positions ``idx``).
+
+        ``hist``: where given, the (x, P) priors of the updates are stored at their rows;
+        ``nis``: the updates' squared innovation Mahalanobis distances.
+        """
         cnt, c = self._counts, self.config
+        if nis is None:
+            nis = np.full(len(t), np.nan)
+        if c.adaptive_noise:
+            # the tag's current R scale for the reading's class (LoS / NLoS)
+            cls = (np.zeros(len(idx), np.int64) if nlos_class is None
+                   else nlos_class[idx].astype(np.int64))
+            Rd = Rd.copy()
+            Rd[idx] *= self._alpha[tix[idx], cls][:, None]
         ti = tix[idx]
         tt = t[idx]
         late = tt < self._t_seen[ti]
@@ -527,10 +609,13 @@ class TagTracker:
         if upd.any():
             ui, ut = idx[upd], ti[upd]
             xp, Pp, sig = self.ukf.predict(self._x[ut], self._P[ut], tt[upd] - self._t_upd[ut])
+            if hist is not None:
+                hist[0][ui], hist[1][ui] = xp, Pp
             f3 = full[upd]
             if f3.all():  # the common case: one 3-D update for all
                 res = self.ukf.update(xp, Pp, sig, z[ui], Rd[ui][:, :, None] * _EYE3)
                 xn, Pn, accept = self._accept(res, xp, Pp, 3)
+                nis[ui] = res.mahalanobis2
             else:
                 xn, Pn = xp.copy(), Pp.copy()
                 accept = np.zeros(ui.size, dtype=bool)
@@ -546,8 +631,11 @@ class TagTracker:
                                                     Rd[rows, 0])
                     xn[mask], Pn[mask], accept[mask] = self._accept(res, xp[mask], Pp[mask],
                                                                     dims)
+                    nis[rows] = res.mahalanobis2
                 cnt["n_range_only"] += int((accept & ~f3).sum())
             xo[ui], Po[ui], seg[ui] = xn, Pn, self._segment[ut]
+            if c.adaptive_noise:
+                self._adapt(ut, cls[upd], nis[ui], f3)
             if accept.all():
                 self._x[ut], self._P[ut] = xn, Pn
                 self._t_upd[ut] = tt[upd]
@@ -581,7 +669,22 @@ class TagTracker:
             cnt["n_range_only"] += int((~has_ang[si]).sum())
             xo[si], Po[si], seg[si] = x0, P0, self._segment[st]
             used[si] = True
+            if hist is not None:
+                hist[0][si], hist[1][si] = np.nan, np.nan
         cnt["n_used"] += int(used[idx].sum())
+
+    def _adapt(self, tags: np.ndarray, cls: np.ndarray, nis: np.ndarray, full: np.ndarray
+               ) -> None:
+        """Move each tag's R scale one step towards innovation consistency (see
+        ``adaptive_noise``)."""
+        c = self.config
+        ok = np.isfinite(nis)
+        if not ok.any():
+            return
+        med = np.where(full, _CHI2_MEDIAN[3], _CHI2_MEDIAN[1])
+        step = np.where(nis > med, c.adaptive_rate, -c.adaptive_rate)
+        a = self._alpha[tags[ok], cls[ok]] * np.exp(step[ok])
+        self._alpha[tags[ok], cls[ok]] = np.clip(a, 1.0, c.adaptive_max)
 
     def _accept(self, res: UkfUpdate, xp: np.ndarray, Pp: np.ndarray, dims: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -622,8 +725,13 @@ def track_tags_with_report(readings: UwbReadings, calibration: Calibration,
                            nlos: NlosClassifier | None = None
                            ) -> tuple[TagTracks, TrackingReport]:
     """:func:`track_tags` and the counts of what it did."""
-    tracker = TagTracker(calibration, config, nlos)
+    config = UwbTrackerConfig() if config is None else config
+    smooth = config.smoother == "rts"
+    tracker = TagTracker(calibration, config, nlos, record_history=smooth)
     tracks = tracker.update(readings)
+    if smooth:
+        lag = math.inf if config.smoother_lag_s is None else float(config.smoother_lag_s)
+        tracks = add_smoothed_columns(tracks, tracker.history(), lag)
     return tracks, tracker.report
 
 
@@ -647,6 +755,30 @@ def track_tags(readings: UwbReadings, calibration: Calibration,
         One row per processed reading with a state, in time order, camera clock.
     """
     return track_tags_with_report(readings, calibration, config, nlos)[0]
+
+
+def add_smoothed_columns(tracks: TagTracks, history: FilterHistory, lag_s: float = math.inf
+                         ) -> TagTracks:
+    """``tracks`` with the RTS-smoothed ground states as extra columns.
+
+    Args:
+        tracks: Rows returned by a :class:`TagTracker` with ``record_history``.
+        history: Its :meth:`TagTracker.history` (row-aligned with ``tracks``).
+        lag_s: Smoothing lag (inf: full smoothing).
+
+    Returns:
+        A copy with the :data:`SMOOTH_COLUMNS` (NaN where a row did not update the filter).
+    """
+    if len(history) != len(tracks):
+        raise ValueError(f"history has {len(history)} rows, tracks {len(tracks)}")
+    sm = smooth_history(history, lag_s)
+    extra = dict(tracks.extra)
+    extra.update({"x_smooth_m": sm.x[:, 0], "y_smooth_m": sm.x[:, 2],
+                  "cov_smooth_xx": sm.P[:, 0, 0], "cov_smooth_xy": sm.P[:, 0, 2],
+                  "cov_smooth_yy": sm.P[:, 2, 2],
+                  "smooth_lag_s": np.full(len(tracks), float(lag_s))})
+    return TagTracks(tracks.t_s, tracks.tag_id, tracks.xyz_world_m, tracks.cov_xy_m2,
+                     tracks.nlos, extra=extra)
 
 
 def raw_inversion(readings: UwbReadings, calibration: Calibration) -> TagTracks:

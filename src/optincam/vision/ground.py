@@ -29,6 +29,7 @@ A small isotropic ``floor_sigma_m`` is added to both.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,6 +59,21 @@ class GroundConfig:
         require_sides_in_view: The foot method also needs both box sides off the left and
             right image borders.
         floor_sigma_m: Isotropic standard deviation added to every covariance.
+        smooth_head_size: Smooth each track's log head width over time before the head
+            method turns it into a depth (a constant-velocity Kalman filter on
+            ``log w_p``, then a Rauch-Tung-Striebel backward pass; see
+            :func:`smooth_log_head_width`). The per-frame box noise (a few percent of the
+            width, i.e. of the depth) averages out; the person's own head-width
+            deviation (``head_width_rel_sigma``) does not and stays in the covariance.
+        head_width_noise_rel: Per-frame relative noise of a measured head width (the
+            smoother's measurement noise, with ``head_pixel_sigma_px``).
+        head_size_accel: Acceleration noise of ``log w_p`` (per s^2): how fast a walker's
+            depth rate can change, relative to the depth.
+        head_size_gate: Head widths whose innovation exceeds this many standard deviations
+            are not used by the smoother (a wrongly paired head).
+        smooth_lag_s: None: full smoothing over each track (offline); a number: fixed
+            lag, each row smoothed with the rows up to this many seconds after it (0:
+            the causal filter; online).
     """
 
     prefer: str = "head"
@@ -71,6 +87,11 @@ class GroundConfig:
     border_margin_px: float = 2.0
     require_sides_in_view: bool = False
     floor_sigma_m: float = 0.03
+    smooth_head_size: bool = True
+    head_width_noise_rel: float = 0.06
+    head_size_accel: float = 0.3
+    head_size_gate: float = 3.5
+    smooth_lag_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.prefer not in ("head", "foot"):
@@ -87,7 +108,9 @@ def _jacobian_uv(fn: Any, uv: np.ndarray, step: float = 0.5) -> tuple[np.ndarray
 
 
 def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray, head_width_m: float,
-                          config: GroundConfig = GroundConfig()
+                          config: GroundConfig = GroundConfig(),
+                          log_width: np.ndarray | None = None,
+                          log_width_var: np.ndarray | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
     """3-D head points from head-box widths, and their ground-plane covariances.
 
@@ -96,6 +119,10 @@ def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray, head_width
         head_xyxy: (N, 4) head boxes (NaN rows give NaN).
         head_width_m: Real head width ``w_r``.
         config: Noise parameters.
+        log_width: (N,) smoothed ``log w_p`` to use instead of the boxes' own widths
+            (NaN: the box's), with ``log_width_var`` its variance (replacing the pixel
+            noise of the width).
+        log_width_var: (N,) variance of ``log_width``.
 
     Returns:
         ``(p_world, cov)``: (N, 3) head points and (N, 2, 2) covariance of their (x, y).
@@ -104,18 +131,132 @@ def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray, head_width
     uv = np.stack([(h[:, 0] + h[:, 2]) / 2, (h[:, 1] + h[:, 3]) / 2], 1)
     wp = h[:, 2] - h[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
+        rel_var = (config.head_pixel_sigma_px / wp) ** 2
+    if log_width is not None:
+        lw = np.asarray(log_width, float)
+        use = np.isfinite(lw) & (wp > 0)
+        wp = np.where(use, np.exp(np.where(use, lw, 0.0)), wp)
+        rel_var = np.where(use, np.asarray(log_width_var, float), rel_var)
+    with np.errstate(divide="ignore", invalid="ignore"):
         d = np.where(wp > 0, camera.fx * head_width_m / wp, np.nan)
     p = camera.pixel_at_depth(uv, d)
     c = camera.centre_world_m
     with np.errstate(divide="ignore", invalid="ignore"):
         a = (p - c) / d[:, None]  # dP/dd, exact: the point is linear in depth
-        var_d = d**2 * (config.head_width_rel_sigma**2 + (config.head_pixel_sigma_px / wp) ** 2)
+        var_d = d**2 * (config.head_width_rel_sigma**2 + rel_var)
     ju, jv = _jacobian_uv(lambda q: camera.pixel_at_depth(q, d), uv)
     s2 = config.head_pixel_sigma_px**2
     cov3 = (var_d[:, None, None] * a[:, :, None] * a[:, None, :]
             + s2 * (ju[:, :, None] * ju[:, None, :] + jv[:, :, None] * jv[:, None, :]))
     cov = cov3[:, :2, :2] + config.floor_sigma_m**2 * np.eye(2)
     return p, cov
+
+
+def smooth_log_head_width(track_id: np.ndarray, t_s: np.ndarray, width_px: np.ndarray,
+                          config: GroundConfig = GroundConfig()
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Per track, the smoothed log head width and its variance (see ``smooth_head_size``).
+
+    Model per track: ``l = log w_p`` with constant velocity, white acceleration of standard
+    deviation ``head_size_accel``; measurements with standard deviation
+    ``hypot(head_width_noise_rel, head_pixel_sigma_px / w_p)``; the first measurement starts
+    the filter with zero velocity of standard deviation ``2 head_size_accel`` (per s).
+    Measurements beyond ``head_size_gate`` standard deviations of the prediction are
+    skipped. Then the RTS backward pass (full, or over ``smooth_lag_s``).
+
+    Args:
+        track_id: (N,) track of each row.
+        t_s: (N,) row times.
+        width_px: (N,) head widths (NaN or <= 0: no measurement).
+        config: Settings.
+
+    Returns:
+        ``(l, var)``: (N,) smoothed log widths and variances (NaN on rows without a head).
+    """
+    n = len(t_s)
+    out = np.full(n, np.nan)
+    var_out = np.full(n, np.nan)
+    w = np.asarray(width_px, float)
+    ok = np.isfinite(w) & (w > 0) & np.isfinite(t_s)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return out, var_out
+    idx = idx[np.lexsort((t_s[idx], track_id[idx]))]
+    tid, t = track_id[idx], np.asarray(t_s, float)[idx]
+    z = np.log(w[idx])
+    r = config.head_width_noise_rel**2 + (config.head_pixel_sigma_px / w[idx]) ** 2
+    first = np.r_[True, tid[1:] != tid[:-1]]
+    start = np.maximum.accumulate(np.where(first, np.arange(len(idx)), 0))
+    rank = np.arange(len(idx)) - start
+    m = len(idx)
+    xf = np.zeros((m, 2))
+    Pf = np.zeros((m, 2, 2))
+    xp = np.zeros((m, 2))
+    Pp = np.zeros((m, 2, 2))
+    dt_next = np.zeros(m)
+    qa = config.head_size_accel**2
+    by_rank = np.argsort(rank, kind="stable")
+    bounds = np.flatnonzero(np.r_[True, np.diff(rank[by_rank]) != 0, True])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=False):
+        i = by_rank[a:b]
+        if rank[i[0]] == 0:
+            xp[i, 0], xp[i, 1] = z[i], 0.0
+            Pp[i] = 0.0
+            Pp[i, 0, 0] = 1e6
+            Pp[i, 1, 1] = 4.0 * qa
+        else:
+            j = i - 1
+            dt = t[i] - t[j]
+            dt_next[j] = dt
+            xp[i, 0] = xf[j, 0] + dt * xf[j, 1]
+            xp[i, 1] = xf[j, 1]
+            P = Pf[j]
+            p00 = P[:, 0, 0] + 2 * dt * P[:, 0, 1] + dt * dt * P[:, 1, 1] + qa * dt**4 / 4
+            p01 = P[:, 0, 1] + dt * P[:, 1, 1] + qa * dt**3 / 2
+            p11 = P[:, 1, 1] + qa * dt * dt
+            Pp[i, 0, 0], Pp[i, 0, 1], Pp[i, 1, 0], Pp[i, 1, 1] = p00, p01, p01, p11
+        S = Pp[i, 0, 0] + r[i]
+        y = z[i] - xp[i, 0]
+        use = (y * y <= config.head_size_gate**2 * S) | (rank[i] == 0)
+        k0 = np.where(use, Pp[i, 0, 0] / S, 0.0)
+        k1 = np.where(use, Pp[i, 1, 0] / S, 0.0)
+        xf[i, 0] = xp[i, 0] + k0 * y
+        xf[i, 1] = xp[i, 1] + k1 * y
+        Pf[i, 0, 0] = (1 - k0) * Pp[i, 0, 0]
+        Pf[i, 0, 1] = Pf[i, 1, 0] = (1 - k0) * Pp[i, 0, 1]
+        Pf[i, 1, 1] = Pp[i, 1, 1] - k1 * Pp[i, 0, 1]
+    last = np.r_[first[1:], True]
+    lag = math.inf if config.smooth_lag_s is None else float(config.smooth_lag_s)
+    xs, Ps = xf.copy(), Pf.copy()
+    if lag > 0:
+        # gains C_k = Pf_k F^T Pp_{k+1}^-1 for rows with a successor
+        C = np.zeros((m, 2, 2))
+        k = np.flatnonzero(~last)
+        if len(k):
+            F = np.zeros((len(k), 2, 2))
+            F[:, 0, 0] = F[:, 1, 1] = 1.0
+            F[:, 0, 1] = dt_next[k]
+            C[k] = Pf[k] @ np.swapaxes(F, 1, 2) @ np.linalg.inv(Pp[k + 1])
+        end = np.flatnonzero(last)[np.cumsum(first) - 1]
+        if math.isinf(lag):
+            cur = end.copy()
+        else:
+            key = (np.cumsum(first) - 1) * (float(np.ptp(t)) + lag + 1.0) + (t - t.min())
+            cur = np.minimum(np.searchsorted(key, key + lag, side="right") - 1, end)
+        xs, Ps = xf[cur].copy(), Pf[cur].copy()
+        ar = np.arange(m)
+        while True:
+            sel = np.flatnonzero(cur > ar)
+            if len(sel) == 0:
+                break
+            i = cur[sel] - 1
+            Ci = C[i]
+            xs[sel] = xf[i] + (Ci @ (xs[sel] - xp[i + 1])[:, :, None])[:, :, 0]
+            Ps[sel] = Pf[i] + Ci @ (Ps[sel] - Pp[i + 1]) @ np.swapaxes(Ci, 1, 2)
+            cur[sel] = i
+    out[idx] = xs[:, 0]
+    var_out[idx] = np.maximum(Ps[:, 0, 0], 1e-8)
+    return out, var_out
 
 
 def foot_ground_positions(camera: CameraModel, xyxy: np.ndarray,
@@ -178,7 +319,9 @@ def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | No
         config: Options.
 
     Returns:
-        A copy of ``tracklets`` with the ground fields filled.
+        A copy of ``tracklets`` with the ground fields filled, and the extra column
+        ``ground_lag_s``: how long after a row's time its ground position is known (0:
+        causal; inf: smoothed over the whole track, offline).
     """
     cam: CameraModel
     if isinstance(camera, CameraModel):
@@ -209,7 +352,11 @@ def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | No
     head_ok = np.zeros(n, bool)
     if has_head.any():
         idx = np.flatnonzero(has_head)
-        p, c = head_ground_positions(cam, heads[idx], head_width_m, config)
+        lw = lw_var = None
+        if config.smooth_head_size:
+            lw, lw_var = smooth_log_head_width(tracklets.track_id[idx], tracklets.t_s[idx],
+                                               heads[idx, 2] - heads[idx, 0], config)
+        p, c = head_ground_positions(cam, heads[idx], head_width_m, config, lw, lw_var)
         z_min = config.head_z_min_m
         if tag_height_m is not None:
             z_min = max(z_min, tag_height_m - config.head_below_tag_m)
@@ -228,6 +375,9 @@ def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | No
         foot_ok[idx[~good]] = False
         foot_xy[idx] = fxy
         foot_cov[idx] = fcov
+    lag = 0.0
+    if config.smooth_head_size:
+        lag = math.inf if config.smooth_lag_s is None else float(config.smooth_lag_s)
     if config.prefer == "head":
         use_head, use_foot = head_ok, foot_ok & ~head_ok
     else:
@@ -238,5 +388,7 @@ def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | No
     if use_foot.any():
         xy[use_foot], cov[use_foot] = foot_xy[use_foot], foot_cov[use_foot]
         method[use_foot] = "foot"
+    extra = dict(tracklets.extra)
+    extra["ground_lag_s"] = np.full(n, lag)
     return dataclasses.replace(tracklets, xy_world_m=xy, ground_cov_m2=cov,
-                               ground_method=method)
+                               ground_method=method, extra=extra)

@@ -17,7 +17,7 @@ head units) and ``synthetic = True``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -44,6 +44,12 @@ class PairingConfig:
         synthesize_bodies: Heads without a person box become persons of their own.
         body_height_heads: Synthetic box height in head heights (head top to feet).
         body_width_heads: Synthetic box width in head widths.
+        learn_proportions: The trackers (:mod:`~optincam.vision.tracking`) replace the two
+            proportions above by the medians over the recording's paired real person
+            boxes (offline: all frames; online: the frames so far), once at least
+            ``min_pairs_to_learn`` pairs were seen: the detector's own box proportions,
+            whatever they are.
+        min_pairs_to_learn: Pairs needed before learnt proportions are used.
     """
 
     upper_fraction: float = 0.35
@@ -59,6 +65,8 @@ class PairingConfig:
     synthesize_bodies: bool = True
     body_height_heads: float = 7.5
     body_width_heads: float = 2.5
+    learn_proportions: bool = True
+    min_pairs_to_learn: int = 30
 
 
 @dataclass(frozen=True)
@@ -165,6 +173,56 @@ def synthetic_person_boxes(heads_xyxy: np.ndarray, config: PairingConfig = Pairi
     half_w = config.body_width_heads * (h[:, 2] - h[:, 0]) / 2
     height = config.body_height_heads * (h[:, 3] - h[:, 1])
     return np.stack([cx - half_w, h[:, 1], cx + half_w, h[:, 1] + height], 1)
+
+
+class BodyProportions:
+    """Running medians of the person-box / head-box height and width ratios of real pairs.
+
+    Args:
+        config: Defaults and the minimum number of pairs.
+    """
+
+    def __init__(self, config: PairingConfig = PairingConfig()) -> None:
+        self.config = config
+        self._h: list[np.ndarray] = []
+        self._w: list[np.ndarray] = []
+        self._n = 0
+        self._cached: tuple[float, float] | None = None
+
+    def add(self, pairs: PairedPersons) -> None:
+        """Learn from one frame's real (not synthetic) person boxes with a head."""
+        m = ~pairs.synthetic & np.isfinite(pairs.head_xyxy).all(1)
+        if not m.any():
+            return
+        b, h = pairs.xyxy[m], pairs.head_xyxy[m]
+        hh, hw = h[:, 3] - h[:, 1], h[:, 2] - h[:, 0]
+        ok = (hh > 0) & (hw > 0)
+        if not ok.any():
+            return
+        self._h.append((b[ok, 3] - b[ok, 1]) / hh[ok])
+        self._w.append((b[ok, 2] - b[ok, 0]) / hw[ok])
+        self._n += int(ok.sum())
+        self._cached = None
+
+    def ratios(self) -> tuple[float, float]:
+        """(height, width) ratios: the medians, or the config's until enough pairs."""
+        c = self.config
+        if self._n < c.min_pairs_to_learn:
+            return c.body_height_heads, c.body_width_heads
+        if self._cached is None:
+            self._cached = (float(np.median(np.concatenate(self._h))),
+                            float(np.median(np.concatenate(self._w))))
+        return self._cached
+
+    def resynthesise(self, pairs: PairedPersons) -> PairedPersons:
+        """``pairs`` with its synthetic boxes rebuilt with the current ratios."""
+        if not pairs.synthetic.any():
+            return pairs
+        hr, wr = self.ratios()
+        cfg = replace(self.config, body_height_heads=hr, body_width_heads=wr)
+        xyxy = pairs.xyxy.copy()
+        xyxy[pairs.synthetic] = synthetic_person_boxes(pairs.head_xyxy[pairs.synthetic], cfg)
+        return replace(pairs, xyxy=xyxy)
 
 
 def pair_heads(persons_xyxy: np.ndarray, person_scores: np.ndarray, heads_xyxy: np.ndarray,

@@ -27,14 +27,18 @@ import numpy as np
 
 from optincam.io.tables import Detections, Frames, Tracklets
 from optincam.vision.detectors import Detector, SavedDetections
-from optincam.vision.pairing import PairingConfig, pair_heads
+from optincam.vision.kalman_tracker import KalmanPersonTracker, KalmanTrackerParams
+from optincam.vision.pairing import BodyProportions, PairedPersons, PairingConfig, pair_heads
 
 
 @dataclass(frozen=True)
 class PersonTrackerConfig:
-    """OC-SORT and pairing parameters.
+    """Tracker and pairing parameters.
 
     Attributes:
+        method: ``"kalman"`` (default): the scale-aware Kalman tracker of
+            :mod:`~optincam.vision.kalman_tracker` (keeps people at different depths apart
+            where their boxes overlap); ``"ocsort"``: OC-SORT (Roboflow ``trackers``).
         lost_track_s: How long a track without detections is kept, seconds (OC-SORT's
             default: 30 frames at 30 fps).
         min_hits: Consecutive matches before OC-SORT confirms a track (gives it an id).
@@ -45,8 +49,17 @@ class PersonTrackerConfig:
         delta_t: Frames back for OC-SORT's velocity estimate.
         frame_rate_hz: Nominal frame rate for OC-SORT's Kalman steps; None: from the
             frames' times (10 Hz for a single frame).
-        backfill: Offline only: rows of a track before its confirmation get its id.
+        backfill: Offline: rows of a track before its confirmation get its id (False:
+            online, see ``causal_delay_s``).
         pairing: Head-to-person pairing geometry.
+        kalman: Further parameters of the Kalman tracker.
+        interpolate_gaps_s: Frames a track missed between two of its rows at most this
+            far apart get interpolated rows (see :func:`interpolate_gaps`; offline, or
+            online within ``causal_delay_s``); 0: none.
+        causal_delay_s: Online (``backfill`` False): how long after a frame its rows may
+            still be completed: rows of a track from before its confirmation keep the id
+            if it was confirmed within this delay, and gaps closed within it are
+            interpolated (0: strictly causal).
     """
 
     lost_track_s: float = 1.0
@@ -58,8 +71,14 @@ class PersonTrackerConfig:
     frame_rate_hz: float | None = None
     backfill: bool = True
     pairing: PairingConfig = field(default_factory=PairingConfig)
+    method: str = "kalman"
+    kalman: KalmanTrackerParams = field(default_factory=KalmanTrackerParams)
+    interpolate_gaps_s: float = 1.0
+    causal_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.method not in ("kalman", "ocsort"):
+            raise ValueError(f"method must be 'kalman' or 'ocsort', got {self.method!r}")
         if not self.lost_track_s >= 0:
             raise ValueError(f"lost_track_s must be >= 0, got {self.lost_track_s}")
         if self.min_hits < 1:
@@ -98,10 +117,20 @@ class PersonTracker:
         self.reset()
 
     def reset(self) -> None:
-        """Forget all tracks; ids start again at 0 (a new OC-SORT instance)."""
+        """Forget all tracks; ids start again at 0 (a new tracker instance)."""
+        c = self.config
+        self._next_key = 0
+        self.key_to_id: dict[int, int] = {}
+        self._last_t: float | None = None
+        self._proportions = BodyProportions(c.pairing)
+        if c.method == "kalman":
+            self._kalman: KalmanPersonTracker | None = KalmanPersonTracker(
+                c.kalman, c.lost_track_s, c.min_hits, c.score_threshold)
+            self.key_to_id = self._kalman.key_to_id
+            return
+        self._kalman = None
         from trackers import OCSORTTracker
 
-        c = self.config
         self._tracker = OCSORTTracker(
             lost_track_buffer=int(round(c.lost_track_s * 30.0)),
             frame_rate=self.frame_rate_hz,
@@ -111,20 +140,24 @@ class PersonTracker:
             high_conf_det_threshold=c.score_threshold,
             delta_t=c.delta_t,
         )
-        self._next_key = 0
-        self.key_to_id: dict[int, int] = {}
-        self._last_t: float | None = None
 
     # ------------------------------------------------------------------ core step
-    def _step(self, t_s: float, xyxy: np.ndarray, scores: np.ndarray) -> _StepResult:
-        import supervision as sv
-
+    def _step(self, t_s: float, xyxy: np.ndarray, scores: np.ndarray,
+              synthetic: np.ndarray | None = None, heads: np.ndarray | None = None
+              ) -> _StepResult:
         n = len(xyxy)
         if not math.isfinite(t_s):
             raise ValueError(f"frame time must be finite, got {t_s}")
         if self._last_t is not None and not t_s > self._last_t:
             raise ValueError(f"frame times must increase: {t_s} after {self._last_t}")
         self._last_t = float(t_s)
+        if self._kalman is not None:
+            out = self._kalman.step(float(t_s), np.asarray(xyxy, float).reshape(-1, 4),
+                                    np.asarray(scores, float).reshape(-1), heads,
+                                    None if synthetic is None else np.asarray(synthetic) > 0)
+            return _StepResult(key=out.key, track_id=out.track_id)
+        import supervision as sv
+
         dets = sv.Detections(xyxy=xyxy.astype(np.float64).reshape(-1, 4),
                              confidence=scores.astype(np.float64))
         with warnings.catch_warnings():
@@ -187,7 +220,7 @@ class PersonTracker:
         """
         xyxy, sc, heads = self._inputs(persons_xyxy, scores, heads_xyxy)
         syn = np.zeros(len(xyxy)) if synthetic is None else np.asarray(synthetic, float)
-        res = self._step(t_s, xyxy, sc)
+        res = self._step(t_s, xyxy, sc, syn, heads)
         m = res.track_id >= 0
         return _rows(frame, t_s, res.track_id[m], xyxy[m], sc[m], heads[m], syn[m])
 
@@ -203,17 +236,25 @@ class PersonTracker:
         Returns:
             As :meth:`update`.
         """
-        pp = _pair(dets, self.config.pairing)
+        pp = _pair_persons(dets, self.config.pairing)
+        if self.config.pairing.learn_proportions:
+            self._proportions.add(pp)
+            pp = self._proportions.resynthesise(pp)
         if frame is None:
             frame = int(dets.frame[0]) if len(dets) else 0
-        return self.update(frame, t_s, pp[0], pp[1], pp[2], pp[3])
+        return self.update(frame, t_s, pp.xyxy, pp.score, pp.head_xyxy,
+                           pp.synthetic.astype(float))
+
+
+def _pair_persons(dets: Detections, config: PairingConfig) -> PairedPersons:
+    is_head = dets.is_head
+    return pair_heads(dets.xyxy[~is_head], dets.score[~is_head], dets.xyxy[is_head],
+                      dets.score[is_head], config)
 
 
 def _pair(dets: Detections, config: PairingConfig
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    is_head = dets.is_head
-    pp = pair_heads(dets.xyxy[~is_head], dets.score[~is_head], dets.xyxy[is_head],
-                    dets.score[is_head], config)
+    pp = _pair_persons(dets, config)
     return pp.xyxy, pp.score, pp.head_xyxy, pp.synthetic.astype(float)
 
 
@@ -312,11 +353,25 @@ def track_detections(detections: Detections, frames: Frames,
     tracker = PersonTracker(config, frame_rate_hz=_frame_rate(frames, config))
     saved = SavedDetections(detections)
     keys, rows = [], []
-    for f, t in zip(frames.frame.tolist(), frames.t_s.tolist(), strict=True):
-        d = saved.detect(None, f)
-        xyxy, sc, heads, syn = _pair(d, config.pairing)
-        res = tracker._step(t, xyxy, sc)
-        m = res.key >= 0 if config.backfill else res.track_id >= 0
+    paired = [_pair_persons(saved.detect(None, f), config.pairing)
+              for f in frames.frame.tolist()]
+    learn = config.pairing.learn_proportions
+    props = BodyProportions(config.pairing)
+    if learn and config.backfill:  # offline: the whole recording's proportions
+        for pp in paired:
+            props.add(pp)
+    confirmed_at: dict[int, float] = {}
+    for f, t, pp in zip(frames.frame.tolist(), frames.t_s.tolist(), paired, strict=True):
+        if learn:
+            if not config.backfill:  # causal: the frames so far
+                props.add(pp)
+            pp = props.resynthesise(pp)
+        xyxy, sc, heads, syn = pp.xyxy, pp.score, pp.head_xyxy, pp.synthetic.astype(float)
+        res = tracker._step(t, xyxy, sc, syn, heads)
+        if len(tracker.key_to_id) > len(confirmed_at):
+            for k in list(tracker.key_to_id)[len(confirmed_at):]:
+                confirmed_at[int(k)] = float(t)
+        m = res.key >= 0
         if m.any():
             keys.append(res.key[m])
             rows.append(_rows(f, t, res.track_id[m], xyxy[m], sc[m], heads[m], syn[m]))
@@ -325,9 +380,80 @@ def track_detections(detections: Detections, frames: Frames,
     out = Tracklets.concat(rows)
     key = np.concatenate(keys)
     final = np.array([tracker.key_to_id.get(int(k), -1) for k in key], np.int64)
+    if not config.backfill:
+        # causal: a row carries its id only once known, within causal_delay_s
+        known = np.array([confirmed_at.get(int(k), math.inf) for k in key])
+        final = np.where(known <= out.t_s + config.causal_delay_s + 1e-9, final, -1)
     out = _with_ids(out, final).select(final >= 0)
+    if config.interpolate_gaps_s > 0 and (config.backfill or config.causal_delay_s > 0):
+        limit = None if config.backfill else config.causal_delay_s
+        out = interpolate_gaps(out, frames, config.interpolate_gaps_s, limit)
     order = np.lexsort((out.track_id, out.frame))
     return out.select(order)
+
+
+def interpolate_gaps(tracklets: Tracklets, frames: Frames, max_gap_s: float,
+                     causal_delay_s: float | None = None) -> Tracklets:
+    """Rows for the frames a track missed between two of its rows.
+
+    For every gap of a track between two rows at most ``max_gap_s`` apart, each missing
+    frame of ``frames`` gets a row with the box interpolated linearly in time between the
+    two rows; with ``causal_delay_s`` only the frames at most that long before the row
+    that closes the gap (a decision delayed by that much knows it). Such rows carry no
+    measurement: no head box (so no ground position is made from them), score the lower
+    of the two, ``synthetic = 1`` and the extra column ``interpolated = 1`` (0 on all
+    other rows).
+
+    Args:
+        tracklets: Tracked rows (with ids).
+        frames: The recording's frames.
+        max_gap_s: Longest gap bridged, seconds.
+
+    Returns:
+        The rows plus the interpolated ones (unsorted).
+    """
+    extra = dict(tracklets.extra)
+    extra["interpolated"] = np.zeros(len(tracklets))
+    base = Tracklets(tracklets.frame, tracklets.t_s, tracklets.track_id, tracklets.xyxy,
+                     tracklets.score, tracklets.xy_world_m, tracklets.head_xyxy,
+                     tracklets.ground_method, tracklets.ground_cov_m2, extra)
+    if len(tracklets) < 2 or len(frames) < 2:
+        return base
+    fr_all = np.asarray(frames.frame, np.int64)
+    t_all = np.asarray(frames.t_s, float)
+    pos = {int(f): i for i, f in enumerate(fr_all.tolist())}
+    order = np.lexsort((tracklets.frame, tracklets.track_id))
+    tid, fr, ts = tracklets.track_id[order], tracklets.frame[order], tracklets.t_s[order]
+    same = tid[1:] == tid[:-1]
+    a = np.flatnonzero(same & (ts[1:] - ts[:-1] <= max_gap_s + 1e-9))
+    if len(a) == 0:
+        return base
+    new_rows: list[tuple[int, int, float]] = []  # (row a, row b, frame index into frames)
+    for i in a.tolist():
+        ia, ib = pos.get(int(fr[i])), pos.get(int(fr[i + 1]))
+        if ia is None or ib is None or ib - ia < 2:
+            continue
+        for q in range(ia + 1, ib):
+            new_rows.append((order[i], order[i + 1], q))
+    if not new_rows:
+        return base
+    ra, rb, q = (np.array(v) for v in zip(*new_rows, strict=True))
+    if causal_delay_s is not None:
+        k = tracklets.t_s[rb] <= t_all[q] + causal_delay_s + 1e-9
+        ra, rb, q = ra[k], rb[k], q[k]
+        if len(q) == 0:
+            return base
+    t = t_all[q]
+    w = ((t - tracklets.t_s[ra]) / (tracklets.t_s[rb] - tracklets.t_s[ra]))[:, None]
+    xyxy = tracklets.xyxy[ra] + w * (tracklets.xyxy[rb] - tracklets.xyxy[ra])
+    n = len(q)
+    add_extra = {k: np.full(n, np.nan) for k in tracklets.extra}
+    add_extra["synthetic"] = np.ones(n)
+    add_extra["interpolated"] = np.ones(n)
+    add = Tracklets(frame=fr_all[q], t_s=t, track_id=tracklets.track_id[ra], xyxy=xyxy,
+                    score=np.minimum(tracklets.score[ra], tracklets.score[rb]),
+                    xy_world_m=np.full((n, 2), np.nan), extra=add_extra)
+    return Tracklets.concat([base, add])
 
 
 def _with_ids(t: Tracklets, ids: np.ndarray) -> Tracklets:

@@ -1,0 +1,194 @@
+"""The scale-aware Kalman tracker, gap interpolation, causal delays, learnt body
+proportions, and the smoothing of head sizes for ground positions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from optincam.geometry import CameraModel
+from optincam.io.tables import Detections, Frames, Tracklets
+from optincam.vision.ground import GroundConfig, ground_positions, smooth_log_head_width
+from optincam.vision.kalman_tracker import KalmanPersonTracker, KalmanTrackerParams
+from optincam.vision.pairing import BodyProportions, PairingConfig, pair_heads
+from optincam.vision.tracking import (
+    PersonTrackerConfig,
+    interpolate_gaps,
+    track_detections,
+)
+
+FPS = 10.0
+
+
+def person(cx: float, top: float, head_w: float, body_h_heads: float = 8.0
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """(person box, head box) of a person whose head is ``head_w`` pixels wide."""
+    hh = 1.2 * head_w
+    head = np.array([cx - head_w / 2, top, cx + head_w / 2, top + hh])
+    h = body_h_heads * hh
+    box = np.array([cx - 1.4 * head_w, top, cx + 1.4 * head_w, top + h])
+    return box, head
+
+
+def run(tracker: KalmanPersonTracker, frames: list[list[tuple[np.ndarray, np.ndarray]]]
+        ) -> list[np.ndarray]:
+    """Track frames of (box, head) lists; returns per frame the keys of the inputs."""
+    out = []
+    for k, dets in enumerate(frames):
+        b = np.array([d[0] for d in dets]).reshape(-1, 4)
+        h = np.array([d[1] for d in dets]).reshape(-1, 4)
+        res = tracker.step(k / FPS, b, np.full(len(b), 0.9), h)
+        out.append(res.key)
+    return out
+
+
+def test_people_crossing_at_different_depths_keep_their_tracks():
+    """A near person (big head) walks right, a far one (small head) left; their boxes
+    overlap for several frames. IoU cannot tell them apart, the head size can."""
+    frames = []
+    for k in range(40):
+        near = person(200 + 8.0 * k, 100, 30.0)
+        far = person(520 - 8.0 * k, 110, 18.0)
+        frames.append([near, far])
+    keys = run(KalmanPersonTracker(), frames)
+    near_keys = {int(k[0]) for k in keys}
+    far_keys = {int(k[1]) for k in keys}
+    assert len(near_keys) == 1 and len(far_keys) == 1 and near_keys != far_keys
+
+
+def test_a_contested_association_cuts_rather_than_risking_a_swap():
+    """Two people of the same size meet at the same place: their tracks are ended (new
+    keys after the meeting), never continued onto the other person."""
+    frames = []
+    for k in range(40):
+        a = person(200 + 8.0 * k, 100, 24.0)
+        b = person(520 - 8.0 * k, 100, 24.0)
+        frames.append([a, b])
+    keys = run(KalmanPersonTracker(), frames)
+    before = (int(keys[5][0]), int(keys[5][1]))
+    after = (int(keys[35][0]), int(keys[35][1]))
+    # after the meeting person A is never tracked under B's old key and vice versa
+    assert after[0] != before[1] and after[1] != before[0]
+    no_cut = KalmanPersonTracker(KalmanTrackerParams(contest_margin=None))
+    keys2 = run(no_cut, frames)
+    assert len({int(k[0]) for k in keys2}) <= len({int(k[0]) for k in keys})
+
+
+def test_missed_frames_keep_the_track_and_long_misses_end_it():
+    frames = [[person(200 + 5.0 * k, 100, 24.0)] for k in range(40)]
+    for k in (10, 11, 12):
+        frames[k] = []
+    tr = KalmanPersonTracker(lost_track_s=1.0)
+    keys = run(tr, frames)
+    assert {int(k[0]) for k in keys if len(k)} == {int(keys[0][0])}
+    short = KalmanPersonTracker(lost_track_s=0.2)
+    keys = run(short, frames)
+    assert keys[13][0] != keys[9][0]
+
+
+def test_tentative_tracks_need_min_hits_and_ids_count_up():
+    tr = KalmanPersonTracker(min_hits=3)
+    outs = []
+    for k in range(5):
+        b, h = person(200 + 5.0 * k, 100, 24.0)
+        outs.append(tr.step(k / FPS, b[None], np.array([0.9]), h[None]).track_id[0])
+    assert outs[:2] == [-1, -1] and outs[2] == 0 and outs[4] == 0
+    with pytest.raises(ValueError, match="increase"):
+        tr.step(0.1, np.zeros((0, 4)), np.zeros(0))
+
+
+def _detections(frames: list[list[tuple[np.ndarray, np.ndarray]]], drop_heads=()) -> Detections:
+    parts = []
+    for f, dets in enumerate(frames):
+        for i, (b, h) in enumerate(dets):
+            parts.append(Detections(frame=[f], class_name=["person"], xyxy=[b], score=[0.9]))
+            if (f, i) not in drop_heads:
+                parts.append(Detections(frame=[f], class_name=["head"], xyxy=[h], score=[0.9]))
+    return Detections.concat(parts)
+
+
+def test_offline_gaps_are_interpolated_and_online_only_within_the_delay():
+    frames = [[person(200 + 5.0 * k, 100, 24.0)] for k in range(30)]
+    for k in (10, 11, 12, 13):
+        frames[k] = []
+    dets = _detections(frames)
+    fr = Frames(frame=np.arange(30), t_s=np.arange(30) / FPS)
+    off = track_detections(dets, fr)
+    assert len(np.unique(off.track_id)) == 1
+    assert len(off) == 30  # every frame, the 4 missed ones interpolated
+    interp = off.extra["interpolated"] > 0
+    assert interp.sum() == 4 and np.isnan(off.head_xyxy[interp]).all()
+    np.testing.assert_allclose(off.xyxy[off.frame == 11],
+                               [person(200 + 55.0, 100, 24.0)[0]], atol=1e-6)
+    causal = track_detections(dets, fr, PersonTrackerConfig(backfill=False))
+    assert causal.extra.get("interpolated", np.zeros(1)).sum() == 0
+    assert len(causal) == 30 - 4 - 2  # missed frames, and the first two (unconfirmed)
+    delayed = track_detections(dets, fr, PersonTrackerConfig(backfill=False,
+                                                             causal_delay_s=0.25))
+    # the two unconfirmed rows (confirmed 0.2 s later) and the last 2 missed frames
+    # (their gap closed within 0.25 s) come back
+    assert len(delayed) == 30 - 2
+    assert set(delayed.frame[delayed.extra["interpolated"] > 0].tolist()) == {12, 13}
+
+
+def test_interpolate_gaps_respects_the_longest_gap():
+    t = np.array([0.0, 0.1, 0.9, 1.0])
+    tr = Tracklets(frame=np.array([0, 1, 9, 10]), t_s=t, track_id=np.zeros(4, int),
+                   xyxy=np.tile([0.0, 0, 10, 20], (4, 1)), score=np.ones(4),
+                   xy_world_m=np.zeros((4, 2)))
+    fr = Frames(frame=np.arange(11), t_s=np.arange(11) / FPS)
+    assert len(interpolate_gaps(tr, fr, 1.0)) == 11
+    assert len(interpolate_gaps(tr, fr, 0.5)) == 4
+
+
+def test_synthetic_boxes_use_the_learnt_body_proportions():
+    props = BodyProportions(PairingConfig(min_pairs_to_learn=3))
+    assert props.ratios() == (7.5, 2.5)
+    for k in range(4):
+        b, h = person(100 + 50 * k, 50, 20.0, body_h_heads=9.0)
+        props.add(pair_heads(b[None], [0.9], h[None], [0.9]))
+    hr, wr = props.ratios()
+    assert hr == pytest.approx(9.0) and wr == pytest.approx(2.8)
+    b, h = person(400, 60, 20.0, body_h_heads=9.0)
+    lone = pair_heads(np.zeros((0, 4)), np.zeros(0), h[None], [0.9])
+    assert lone.synthetic.all()
+    fixed = props.resynthesise(lone)
+    np.testing.assert_allclose(fixed.xyxy[0], b, atol=1e-6)
+
+
+def _camera() -> CameraModel:
+    return CameraModel(K=np.array([[800.0, 0, 480], [0, 800, 270], [0, 0, 1]]),
+                       dist=np.zeros(5), R=np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+                       t=np.array([0, 1.7, 0.0]), image_size=(960, 540))
+
+
+def test_head_size_smoothing_cuts_the_depth_noise_and_is_causal_at_lag_zero():
+    rng = np.random.default_rng(0)
+    cam = _camera()
+    n = 100
+    t = np.arange(n) / FPS
+    depth = 5.0 + 0.8 * t / 10  # walking slowly away
+    w_true = cam.fx * 0.16 / depth
+    w = w_true * (1 + 0.06 * rng.standard_normal(n))
+    cx = 480 + 20 * np.sin(t)
+    top = np.full(n, 200.0)
+    heads = np.column_stack([cx - w / 2, top, cx + w / 2, top + 1.2 * w])
+    boxes = np.column_stack([cx - 1.4 * w, top, cx + 1.4 * w, top + 9 * w])
+    tr = Tracklets(frame=np.arange(n), t_s=t, track_id=np.zeros(n, int), xyxy=boxes,
+                   score=np.ones(n), xy_world_m=np.full((n, 2), np.nan), head_xyxy=heads)
+    raw = ground_positions(tr, cam, None, 0.16, GroundConfig(smooth_head_size=False))
+    sm = ground_positions(tr, cam, None, 0.16)
+    truth = cam.pixel_at_depth(np.column_stack([cx, top + 0.6 * w]), depth)[:, :2]
+    e_raw = np.linalg.norm(raw.xy_world_m - truth, axis=1)
+    e_sm = np.linalg.norm(sm.xy_world_m - truth, axis=1)
+    assert np.sqrt(np.mean(e_sm**2)) < 0.5 * np.sqrt(np.mean(e_raw**2))
+    assert np.isinf(sm.extra["ground_lag_s"]).all()
+    assert (raw.extra["ground_lag_s"] == 0).all()
+    # lag 0: the first 60 rows do not depend on what comes after
+    cfg = GroundConfig(smooth_lag_s=0.0)
+    a, va = smooth_log_head_width(tr.track_id, t, w, cfg)
+    b, vb = smooth_log_head_width(tr.track_id[:60], t[:60], w[:60], cfg)
+    np.testing.assert_allclose(a[:60], b)
+    np.testing.assert_allclose(va[:60], vb)
+    full, vfull = smooth_log_head_width(tr.track_id, t, w, GroundConfig())
+    assert (vfull <= va + 1e-12).all()
