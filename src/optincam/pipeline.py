@@ -457,13 +457,18 @@ def render_masked_frames(images: list[np.ndarray], frames: Frames, identities: I
                          progress: Progress | None = None) -> dict:
     """``masking.render_masked`` over frames already in memory, encoding in a writer
     thread: the same ``masked.mp4`` and ``masked_frames.csv``, the same summary keys."""
-    from optincam.masking.masker import open_writer, revealed_boxes_by_frame
+    from optincam.masking.masker import (
+        hidden_boxes_by_frame,
+        open_writer,
+        revealed_boxes_by_frame,
+    )
 
     n_total = len(frames)
     fps = frames.fps if n_total >= 2 else 10.0
     if not (math.isfinite(fps) and fps > 0):
         fps = 10.0
     lookup = revealed_boxes_by_frame(identities)
+    hidden = hidden_boxes_by_frame(identities)
     t1 = time.perf_counter()
     q: queue.Queue = queue.Queue(maxsize=PREFETCH_FRAMES)
     errors: list[BaseException] = []
@@ -490,7 +495,7 @@ def render_masked_frames(images: list[np.ndarray], frames: Frames, identities: I
                 thread.start()
             boxes = lookup(int(frames.frame[i]))
             n_boxes += len(boxes)
-            q.put(masker.composite(img, background, boxes))
+            q.put(masker.composite(img, background, boxes, hidden(int(frames.frame[i]))))
             if errors:
                 raise errors[0]
             written += 1
