@@ -38,7 +38,7 @@ Every scene is then run through ``optincam.pipeline.run_recording`` from its
 ``detections.csv`` (offline, and online at each delay) and scored with
 ``evaluation.metrics.evaluate_identities``.
 
-    .venv/bin/python benchmarks/identification.py [--seeds 3] [--seconds 60] [--workers 2]
+    .venv/bin/python benchmarks/identification.py [--seeds 5] [--seconds 60] [--workers 2]
 
 Ends with ``name: value`` lines.
 """
@@ -179,7 +179,7 @@ def _job(args: tuple) -> tuple[tuple[int, int], dict]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=3, help="scenes per case (default 3)")
+    p.add_argument("--seeds", type=int, default=5, help="scenes per case (default 5)")
     p.add_argument("--seconds", type=float, default=60.0, help="scene length (default 60)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--budget", type=int, default=240,

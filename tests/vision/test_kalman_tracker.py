@@ -113,22 +113,26 @@ def test_offline_gaps_are_interpolated_and_online_only_within_the_delay():
         frames[k] = []
     dets = _detections(frames)
     fr = Frames(frame=np.arange(30), t_s=np.arange(30) / FPS)
-    off = track_detections(dets, fr)
+    off = track_detections(dets, fr, PersonTrackerConfig(interpolate_gaps_s=1.0))
     assert len(np.unique(off.track_id)) == 1
     assert len(off) == 30  # every frame, the 4 missed ones interpolated
     interp = off.extra["interpolated"] > 0
     assert interp.sum() == 4 and np.isnan(off.head_xyxy[interp]).all()
     np.testing.assert_allclose(off.xyxy[off.frame == 11],
                                [person(200 + 55.0, 100, 24.0)[0]], atol=1e-6)
-    causal = track_detections(dets, fr, PersonTrackerConfig(backfill=False))
+    causal = track_detections(dets, fr, PersonTrackerConfig(backfill=False,
+                                                            interpolate_gaps_s=1.0))
     assert causal.extra.get("interpolated", np.zeros(1)).sum() == 0
     assert len(causal) == 30 - 4 - 2  # missed frames, and the first two (unconfirmed)
     delayed = track_detections(dets, fr, PersonTrackerConfig(backfill=False,
-                                                             causal_delay_s=0.25))
+                                                             causal_delay_s=0.25,
+                                                             interpolate_gaps_s=1.0))
     # the two unconfirmed rows (confirmed 0.2 s later) and the last 2 missed frames
     # (their gap closed within 0.25 s) come back
     assert len(delayed) == 30 - 2
     assert set(delayed.frame[delayed.extra["interpolated"] > 0].tolist()) == {12, 13}
+    # the default bridges blinks (0.3 s), not this 0.5 s gap
+    assert len(track_detections(dets, fr)) == 26
 
 
 def test_interpolate_gaps_respects_the_longest_gap():

@@ -3,10 +3,29 @@
 :func:`match` works on a whole recording; :class:`OnlineMatcher` (and its driver
 :func:`match_online`) decides frame by frame, causally, as a live system would.
 
-Both compute the costs of :mod:`optincam.matching.costs`, solve the program of
+Both compute the costs of :mod:`optincam.matching.costs` (by default on the tags'
+smoothed states where the tag tracks carry them: Rauch-Tung-Striebel offline, fixed-lag
+over the output delay online; ``smoothed_tags``), solve the program of
 :mod:`optincam.matching.assignment`, and then reveal a tracklet row (``tag_id`` set) only if
 all of the following hold; otherwise the row is masked (``tag_id == ""``) and the
-``mask_reason`` column says why (the first rule that failed):
+``mask_reason`` column says why (the first rule that failed).
+
+Evidence (beyond the paper, ``objective="evidence"``, ``min_evidence``). A pair's
+*evidence* is ``n (c_th - c)``: the summed margin of its ``n`` valid moments below
+``c_th`` (``c`` their mean distance). The program maximises the total evidence of the
+assignment instead of the paper's ``sum 1 / c``: ``1 / c`` does not grow with the moments,
+so it prefers many short fragments (each a chance fit) over the one long tracklet of the
+carrier. A pair is a variable only if its evidence is at least ``min_evidence``: a short
+tracklet that happens to stay near a tag for two seconds is not enough to reveal anyone
+(on the simulator, wrong pairs with 20-50 moments reach ``c <= c_th`` about as often as
+true ones). One person's track is often cut into fragments (the tracker ends a track where
+its association is contested); a fragment may then count the evidence of its best *chain*
+for that minimum: fragments of the same tag, each with ``c <= c_th`` and at least
+``chain_min_moments`` moments, each starting at most ``chain_gap_s`` after the previous one
+ended (:func:`chain_evidence`). Its own cost still has to pass ``c_th`` and the rival rules
+below still compare it with every other tracklet present.
+
+The rules:
 
 ``no_calibration``
     The matching thresholds (``params``) are missing.
@@ -24,11 +43,12 @@ all of the following hold; otherwise the row is masked (``tag_id == ""``) and th
     floor: two costs that are both small are both plausible, whatever their ratio).
 ``tracklet_rival``
     Another tracklet in the same frame is about as close to the assigned tag: over the
-    moments when both have a valid distance to that tag (at least ``min_common_moments``),
+    moments when both have a valid distance to that tag (at least ``rival_min_common``),
     its mean distance is below ``ambiguity_ratio * max(m, ambiguity_floor)``, ``m`` this
-    tracklet's mean. (Someone walking right beside the carrier: we cannot tell who
-    carries the tag.)
-``moment_ambiguous``
+    tracklet's mean (or, with ``rival_margin`` set, its summed distance exceeds this
+    tracklet's by less than that margin). (Someone walking right beside the carrier: we
+    cannot tell who carries the tag.)
+``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
     ``d`` the assigned tag's (tag states at the frame time interpolated, or held from the
@@ -94,7 +114,9 @@ class MatchingConfig:
             rules. Default 1.0 (the paper's d_th: a correct pair's distances are of
             order 1).
         check_tracklet_rivals: Apply the ``tracklet_rival`` rule. Default True.
-        check_moment_ambiguity: Apply the ``moment_ambiguous`` rule. Default True.
+        check_moment_ambiguity: Apply the ``moment_ambiguous`` rule. Default False (on the
+            simulator it masked a tenth of the carriers' frames without preventing any
+            misidentification: the tracklet-level rules already decide).
         confidence_half_moments: Moments at which the evidence factor of the confidence
             is 1/2. Default 20.
         confidence_ref_factor: The alternative cost in the confidence is capped at this
@@ -102,6 +124,23 @@ class MatchingConfig:
         formulation: ``"clique"`` or ``"pairwise"`` rows for the overlap constraint.
         solver: ``"auto"``, ``"lp_first"`` or ``"milp"`` (see ``solve_assignment``).
         online_window_s: Length of the online sliding window, seconds. Default 15.
+        smoothed_tags: Use the tags' smoothed states where the tag tracks carry them
+            (extra columns ``x_smooth_m`` ...; online only fixed-lag ones, fed when
+            known). ``"filtered_cov"`` / ``"mean_cov"``: smoothed means with the filtered
+            / the averaged covariance. Default True.
+        max_moment_distance: Each moment's distance counts at most this much in the
+            costs (robust mean). Default inf (the paper's plain mean).
+        objective: ``"evidence"`` (default; see the module docstring) or
+            ``"inverse_cost"`` (the paper's ``sum 1 / c``).
+        min_evidence: Least evidence ``n (c_th - c)`` of a pair (chain) to be a variable.
+            Default 30 (e.g. 60 moments at cost 1.0, 150 at 1.3). 0: the paper's rule.
+        rival_margin: None (default): the ratio form of ``tracklet_rival``; a number: the
+            evidence form (see the module docstring).
+        rival_min_common: Fewest common moments for a ``tracklet_rival`` comparison.
+            Default 10.
+        chain_gap_s: Longest gap between two fragments of a chain. Default 1.0 s; 0: no
+            chains.
+        chain_min_moments: Fewest moments of a fragment in a chain. Default 10.
     """
 
     min_common_moments: int = 20
@@ -147,6 +186,15 @@ class MatchingConfig:
             raise ValueError(f"unknown solver {self.solver!r}")
         if self.objective not in ("inverse_cost", "evidence"):
             raise ValueError(f"unknown objective {self.objective!r}")
+        for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if int(self.rival_min_common) < 1 or int(self.chain_min_moments) < 1:
+            raise ValueError("rival_min_common and chain_min_moments must be >= 1")
+        if self.rival_margin is not None and not float(self.rival_margin) >= 0:
+            raise ValueError(f"rival_margin must be >= 0 or None, got {self.rival_margin}")
+        if self.smoothed_tags not in (True, False, "filtered_cov", "mean_cov"):
+            raise ValueError(f"unknown smoothed_tags {self.smoothed_tags!r}")
 
 
 # ------------------------------------------------------------------ shared judgement
@@ -497,13 +545,18 @@ class OnlineMatcher:
         params: The calibrated thresholds; None masks everyone.
         config: Settings (``online_window_s`` is the default window).
         window_s: Window length, seconds (default ``config.online_window_s``).
+        tag_lag_s: How long after its time a tag row arrives (fixed-lag smoothed states):
+            a tracklet row waits that much longer for the tag row that brackets it.
     """
 
     def __init__(self, params: MatchingParams | None,
-                 config: MatchingConfig = MatchingConfig(), window_s: float | None = None
-                 ) -> None:
+                 config: MatchingConfig = MatchingConfig(), window_s: float | None = None,
+                 tag_lag_s: float = 0.0) -> None:
         self.params = params
         self.config = config
+        self.tag_lag_s = float(tag_lag_s)
+        if not self.tag_lag_s >= 0:
+            raise ValueError("tag_lag_s must be >= 0")
         self.window_s = float(config.online_window_s if window_s is None else window_s)
         if not (self.window_s > 0):
             raise ValueError("window_s must be positive")
@@ -513,9 +566,6 @@ class OnlineMatcher:
     def reset(self) -> None:
         """Forget everything fed so far."""
         self.now_s = -math.inf
-        #: How long after its time a tag row arrives (fixed-lag smoothed states); moments
-        #: wait that much longer for the tag row that brackets them.
-        self.tag_lag_s = getattr(self, "tag_lag_s", 0.0)
         self._tag_index: dict[str, int] = {}
         self._tags: list[_TagState] = []
         self._slot_of: dict[int, int] = {}
@@ -860,12 +910,11 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     R = len(tracklets)
     if params is None:
         return _all_masked(tracklets, _R_NOCAL)
-    om = OnlineMatcher(params, config, window_s)
     # Row-local preparation only (nothing here looks across time). Tag rows with
     # fixed-lag smoothed states are known ``lag`` after their time; tracklet rows once
     # their ground position is (``ground_lag_s``).
     tag_lag, use_smoothed = online_tag_lag(tag_tracks, config)
-    om.tag_lag_s = tag_lag
+    om = OnlineMatcher(params, config, window_s, tag_lag_s=tag_lag)
     xy_all, cov_all = tag_states(tag_tracks, config.smoothed_tags if use_smoothed else False)
     tag_order = np.argsort(tag_tracks.t_s, kind="stable")
     tg_t = tag_tracks.t_s[tag_order]

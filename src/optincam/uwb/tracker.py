@@ -35,9 +35,19 @@ state, in time order): ``t_s`` on the camera clock (``t_uwb + clock_offset_s``),
 ``xyz_world_m``, ``cov_xy_m2``, ``nlos`` (detector decision, 0 without a detector) and the
 extra columns ``vx_mps``, ``vy_mps``, ``nlos_prob`` (NaN without a detector), ``used``
 (0/1), ``cov_max_eig_m2`` (largest eigenvalue of the xy covariance), ``cov_zz``,
-``segment`` (track number of the tag, from 0) and ``reading_index`` (row of the input
-readings). Readings of a tag without a live track (failed rounds before its first valid
-reading or after its track ended) have no state: they are counted
+``segment`` (track number of the tag, from 0), ``reading_index`` (row of the input
+readings) and ``nis`` (the update's squared innovation Mahalanobis distance; NaN where
+the reading was not used). :func:`track_tags` also adds the Rauch-Tung-Striebel smoothed
+states (``x_smooth_m``, ``y_smooth_m``, ``cov_smooth_xx``, ``cov_smooth_xy``,
+``cov_smooth_yy``, ``smooth_lag_s``; :mod:`optincam.uwb.smoother`) unless
+``smoother="none"``; the spec columns are the filtered states either way.
+
+Beyond the paper (both off by default): ``adaptive_noise`` scales each tag's R up where its
+innovations say R is too small (``optincam run`` turns it on), and ``nlos_range_bias_m``
+subtracts an expected NLoS excess range.
+
+Readings of a tag without a live track (failed rounds before its first valid reading or
+after its track ended) have no state: they are counted
 (``n_without_track``) and dropped, or, with ``keep_stateless_rows``, returned with NaN
 state and covariance, ``cov_max_eig_m2 = inf`` and ``segment = -1``.
 

@@ -96,6 +96,12 @@ class GroundConfig:
     def __post_init__(self) -> None:
         if self.prefer not in ("head", "foot"):
             raise ValueError(f"prefer must be 'head' or 'foot', got {self.prefer!r}")
+        if not (self.head_width_noise_rel > 0 and self.head_size_accel > 0
+                and self.head_size_gate > 0):
+            raise ValueError("head_width_noise_rel, head_size_accel and head_size_gate must "
+                             "be positive")
+        if self.smooth_lag_s is not None and not self.smooth_lag_s >= 0:
+            raise ValueError("smooth_lag_s must be >= 0 or None")
 
 
 def _jacobian_uv(fn: Any, uv: np.ndarray, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:

@@ -97,6 +97,16 @@ class KalmanTrackerParams:
     max_coast_velocity_s: float = 0.5
     contest_margin: float | None = 4.0
 
+    def __post_init__(self) -> None:
+        for name in ("gate_chi2", "head_pos_sigma_px", "head_pos_sigma_rel",
+                     "head_log_size_sigma", "body_pos_sigma_rel", "body_log_size_sigma",
+                     "accel_rel", "log_size_accel", "init_velocity_rel",
+                     "init_log_size_velocity"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.contest_margin is not None and not self.contest_margin >= 0:
+            raise ValueError("contest_margin must be >= 0 or None")
+
 
 @dataclass
 class StepOutput:

@@ -1,17 +1,29 @@
-"""Person tracking: OC-SORT (Roboflow ``trackers``) over person boxes, heads carried along.
+"""Person tracking over person boxes, heads carried along.
+
+Two trackers (``PersonTrackerConfig.method``):
+
+* ``"kalman"`` (default): the scale-aware head-space Kalman tracker of
+  :mod:`~optincam.vision.kalman_tracker`: it keeps people at different depths apart where
+  their boxes overlap, and ends a track rather than continue it through a contested
+  association (pure fragments; the matcher chains fragments of one tag).
+* ``"ocsort"``: OC-SORT (Roboflow ``trackers``) on the person boxes. After OC-SORT's
+  update, every OC-SORT tracklet updated in this frame is matched back to the input box it
+  was updated with (its last observation is that box, exactly), and so to the input's
+  score, head box and flags; it runs in timestamp mode and ``lost_track_s`` is the time a
+  lost track is kept.
 
 :class:`PersonTracker` is the online tracker: one ``update`` per frame with that frame's
-(paired) person boxes, returning the tracked rows of the frame. After OC-SORT's update,
-every OC-SORT tracklet updated in this frame is matched back to the input box it was
-updated with (its last observation is that box, exactly), and so to the input's score,
-head box and flags. Each OC-SORT tracklet also gets a key of ours, which lets the offline
-:func:`track_detections` give a track's id to its rows from before OC-SORT confirmed it
-(``backfill``), and lets both report the rows of an already confirmed track that OC-SORT
-itself returns with id -1 for ``min_hits`` frames after a miss.
+(paired) person boxes, returning the tracked rows of the frame. Each track also gets a key
+of ours, which lets the offline :func:`track_detections` give a track's id to its rows from
+before it was confirmed (``backfill``), and online with an output delay to the rows
+confirmed within it (``causal_delay_s``). Offline (and online within the delay) the frames a
+track missed are filled by interpolation (:func:`interpolate_gaps`). Synthetic person boxes
+(a head alone) use the recording's own person-to-head box proportions
+(:class:`~optincam.vision.pairing.BodyProportions`; offline the whole recording's, online
+those seen so far).
 
-Track ids are OC-SORT's (0, 1, 2, ... in order of confirmation); a new tracker (``reset``)
-starts again at 0. OC-SORT runs in timestamp mode (``t_s`` of each frame), so an uneven
-frame rate or dropped frames are handled; ``lost_track_s`` is the time a lost track is kept.
+Track ids are 0, 1, 2, ... in order of confirmation; a new tracker (``reset``) starts again
+at 0.
 """
 
 from __future__ import annotations
@@ -55,7 +67,9 @@ class PersonTrackerConfig:
         kalman: Further parameters of the Kalman tracker.
         interpolate_gaps_s: Frames a track missed between two of its rows at most this
             far apart get interpolated rows (see :func:`interpolate_gaps`; offline, or
-            online within ``causal_delay_s``); 0: none.
+            online within ``causal_delay_s``); 0: none. Default 0.3 s: a missed detection
+            or two, not an occlusion (a box interpolated through an occlusion shows the
+            occluder).
         causal_delay_s: Online (``backfill`` False): how long after a frame its rows may
             still be completed: rows of a track from before its confirmation keep the id
             if it was confirmed within this delay, and gaps closed within it are
@@ -73,12 +87,14 @@ class PersonTrackerConfig:
     pairing: PairingConfig = field(default_factory=PairingConfig)
     method: str = "kalman"
     kalman: KalmanTrackerParams = field(default_factory=KalmanTrackerParams)
-    interpolate_gaps_s: float = 1.0
+    interpolate_gaps_s: float = 0.3
     causal_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.method not in ("kalman", "ocsort"):
             raise ValueError(f"method must be 'kalman' or 'ocsort', got {self.method!r}")
+        if not (self.interpolate_gaps_s >= 0 and self.causal_delay_s >= 0):
+            raise ValueError("interpolate_gaps_s and causal_delay_s must be >= 0")
         if not self.lost_track_s >= 0:
             raise ValueError(f"lost_track_s must be >= 0, got {self.lost_track_s}")
         if self.min_hits < 1:
