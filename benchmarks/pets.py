@@ -66,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--track-threshold", type=float,
                     default=PersonTrackerConfig.score_threshold)
     ap.add_argument("--lost-track-s", type=float, default=PersonTrackerConfig.lost_track_s)
+    ap.add_argument("--method", choices=("kalman", "ocsort"),
+                    default=PersonTrackerConfig.method, help="person tracker")
     ap.add_argument("--calib-frames", type=int, nargs="+",
                     default=[0, 100, 200, 300, 400, 500, 600, 700])
     args = ap.parse_args(argv)
@@ -102,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     dets = detect_video(det, frames, video)
     t_det = time.perf_counter() - t0
     cfg = PersonTrackerConfig(score_threshold=args.track_threshold,
-                              lost_track_s=args.lost_track_s, frame_rate_hz=FPS)
+                              lost_track_s=args.lost_track_s, frame_rate_hz=FPS,
+                              method=args.method)
     t0 = time.perf_counter()
     tracks = track_detections(dets, frames, cfg)
     t_trk = time.perf_counter() - t0

@@ -113,18 +113,19 @@ def test_offline_gaps_are_interpolated_and_online_only_within_the_delay():
         frames[k] = []
     dets = _detections(frames)
     fr = Frames(frame=np.arange(30), t_s=np.arange(30) / FPS)
-    off = track_detections(dets, fr, PersonTrackerConfig(interpolate_gaps_s=1.0))
+    off = track_detections(dets, fr,
+                           PersonTrackerConfig(method="kalman", interpolate_gaps_s=1.0))
     assert len(np.unique(off.track_id)) == 1
     assert len(off) == 30  # every frame, the 4 missed ones interpolated
     interp = off.extra["interpolated"] > 0
     assert interp.sum() == 4 and np.isnan(off.head_xyxy[interp]).all()
     np.testing.assert_allclose(off.xyxy[off.frame == 11],
                                [person(200 + 55.0, 100, 24.0)[0]], atol=1e-6)
-    causal = track_detections(dets, fr, PersonTrackerConfig(backfill=False,
+    causal = track_detections(dets, fr, PersonTrackerConfig(method="kalman", backfill=False,
                                                             interpolate_gaps_s=1.0))
     assert causal.extra.get("interpolated", np.zeros(1)).sum() == 0
     assert len(causal) == 30 - 4 - 2  # missed frames, and the first two (unconfirmed)
-    delayed = track_detections(dets, fr, PersonTrackerConfig(backfill=False,
+    delayed = track_detections(dets, fr, PersonTrackerConfig(method="kalman", backfill=False,
                                                              causal_delay_s=0.25,
                                                              interpolate_gaps_s=1.0))
     # the two unconfirmed rows (confirmed 0.2 s later) and the last 2 missed frames

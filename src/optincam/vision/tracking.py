@@ -48,9 +48,12 @@ class PersonTrackerConfig:
     """Tracker and pairing parameters.
 
     Attributes:
-        method: ``"kalman"`` (default): the scale-aware Kalman tracker of
+        method: ``"ocsort"`` (default): OC-SORT (Roboflow ``trackers``), the paper's
+            tracker; ``"kalman"``: the scale-aware Kalman tracker of
             :mod:`~optincam.vision.kalman_tracker` (keeps people at different depths apart
-            where their boxes overlap); ``"ocsort"``: OC-SORT (Roboflow ``trackers``).
+            where their boxes overlap). On the real PETS video OC-SORT is far better
+            (MOTA 0.81 / IDF1 0.55 against 0.66 / 0.37: ``benchmarks/pets.py --method``),
+            so it is the default until the Kalman tracker is shown better on real video.
         lost_track_s: How long a track without detections is kept, seconds (OC-SORT's
             default: 30 frames at 30 fps).
         min_hits: Consecutive matches before OC-SORT confirms a track (gives it an id).
@@ -85,7 +88,7 @@ class PersonTrackerConfig:
     frame_rate_hz: float | None = None
     backfill: bool = True
     pairing: PairingConfig = field(default_factory=PairingConfig)
-    method: str = "kalman"
+    method: str = "ocsort"
     kalman: KalmanTrackerParams = field(default_factory=KalmanTrackerParams)
     interpolate_gaps_s: float = 0.3
     causal_delay_s: float = 0.0
