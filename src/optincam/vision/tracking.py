@@ -48,12 +48,15 @@ class PersonTrackerConfig:
     """Tracker and pairing parameters.
 
     Attributes:
-        method: ``"ocsort"`` (default): OC-SORT (Roboflow ``trackers``), the paper's
-            tracker; ``"kalman"``: the scale-aware Kalman tracker of
+        method: ``"kalman"`` (default): the scale-aware Kalman tracker of
             :mod:`~optincam.vision.kalman_tracker` (keeps people at different depths apart
-            where their boxes overlap). On the real PETS video OC-SORT is far better
-            (MOTA 0.81 / IDF1 0.55 against 0.66 / 0.37: ``benchmarks/pets.py --method``),
-            so it is the default until the Kalman tracker is shown better on real video.
+            where their boxes overlap); ``"ocsort"``: OC-SORT (Roboflow ``trackers``), the
+            paper's tracker. OC-SORT tracks the real PETS video better (MOTA 0.81 / IDF1
+            0.55 against 0.66 / 0.37: ``benchmarks/pets.py --method``), but its identity
+            switches between people in crowds carry a matched tag onto the wrong person:
+            on the simulator's crowds the matcher then misidentified up to 32% offline
+            (``benchmarks/identification.py``) against at most 1.8% with this tracker.
+            Privacy first: the Kalman tracker is the default.
         lost_track_s: How long a track without detections is kept, seconds (OC-SORT's
             default: 30 frames at 30 fps).
         min_hits: Consecutive matches before OC-SORT confirms a track (gives it an id).
@@ -88,7 +91,7 @@ class PersonTrackerConfig:
     frame_rate_hz: float | None = None
     backfill: bool = True
     pairing: PairingConfig = field(default_factory=PairingConfig)
-    method: str = "ocsort"
+    method: str = "kalman"
     kalman: KalmanTrackerParams = field(default_factory=KalmanTrackerParams)
     interpolate_gaps_s: float = 0.3
     causal_delay_s: float = 0.0
