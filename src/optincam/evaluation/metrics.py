@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from optincam.geometry.boxes import box_iou
 from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets
 
 
@@ -51,14 +52,7 @@ class EvaluationConfig:
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """IoU of boxes ``a`` (N, 4) against ``b`` (M, 4) -> (N, M)."""
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    wh = np.clip(rb - lt, 0, None)
-    inter = wh[..., 0] * wh[..., 1]
-    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
-    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    return box_iou(a, b)
 
 
 def match_boxes_per_frame(frames_a: np.ndarray, boxes_a: np.ndarray, frames_b: np.ndarray,
