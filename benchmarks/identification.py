@@ -36,7 +36,8 @@ used seeds below 100.
 
 Every scene is then run through ``optincam.pipeline.run_recording`` from its
 ``detections.csv`` (offline, and online at each delay) and scored with
-``evaluation.metrics.evaluate_identities``.
+``evaluation.metrics.evaluate_identities`` (run boxes matched to people by person box or head
+box, see its module docstring).
 
     .venv/bin/python benchmarks/identification.py [--seeds 5] [--seconds 60] [--workers 2]
 
@@ -65,7 +66,7 @@ from optincam.calibration.camera_track import (
 from optincam.calibration.noise import NoiseTuningConfig, tune_noise
 from optincam.calibration.pose import PoseFitConfig
 from optincam.config import RunConfig
-from optincam.evaluation.metrics import evaluate_identities
+from optincam.evaluation.metrics import EvaluationConfig, evaluate_identities
 from optincam.io.calibration import Calibration
 from optincam.io.tables import GroundTruth
 from optincam.pipeline import run_recording
@@ -165,9 +166,11 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
         rc = replace(base, online=replace(base.online, delay_s=delay))
         res = run_recording(rec, rec / "calibration.json", work / f"run_{seed}_{name}",
                             online=online, config=rc, write_video=False)
-        ev = evaluate_identities(res.identities, gt)
+        ev = evaluate_identities(res.identities, gt, tracklets=res.tracklets)
+        box = evaluate_identities(res.identities, gt, EvaluationConfig(match_heads=False))
         out[name] = {"recall": ev["recall"], "mis": ev["misidentification_rate"],
-                     "leak": ev["leak_rate"], "fps": res.summary["fps_all_stages"]}
+                     "leak": ev["leak_rate"], "fps": res.summary["fps_all_stages"],
+                     "recall_box": box["recall"], "mis_box": box["misidentification_rate"]}
     return out
 
 
@@ -230,6 +233,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"min_recall_{label}: {min(rec):.4f}")
         print(f"max_mis_{label}: {max(mis):.4f}")
         print(f"max_leak_{label}: {max(leak):.4f}")
+        # The same runs scored by person boxes alone (session 1's figures were these).
+        print(f"mean_recall_{label}_person_boxes_only: "
+              f"{np.mean([mean(mode, 'recall_box', n, k) for n, k in CASES]):.4f}")
+        print(f"max_mis_{label}_person_boxes_only: "
+              f"{max(mean(mode, 'mis_box', n, k) for n, k in CASES):.4f}")
     for d in DELAYS:
         r = np.mean([mean(f"online_{d:g}", "recall", n, k) for n, k in CASES])
         m = np.mean([mean(f"online_{d:g}", "mis", n, k) for n, k in CASES])

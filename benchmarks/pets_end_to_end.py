@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         print(describe("offline run", offline, wall_off))
         results = {}
         for mode, res in (("online", online), ("offline", offline)):
-            ev = evaluate_identities(res.identities, gt)
+            ev = evaluate_identities(res.identities, gt, tracklets=res.tracklets)
             results[mode] = ev
             per_tag = ", ".join(f"{t} {v['recall']:.3f} ({v['frames']} frames)"
                                 for t, v in ev["per_tag"].items())

@@ -153,7 +153,8 @@ def make_identities(tag_tracks: TagTracks, tracklets: Tracklets, calibration: Ca
     if online:
         return match_online(tag_tracks, tracklets, calibration.matching, config.matching,
                             delay_s=config.online.delay_s, window_s=config.online.window_s)
-    return match(tag_tracks, tracklets, calibration.matching, config.matching)
+    return match(tag_tracks, tracklets, calibration.matching, config.matching,
+                 camera_xy_m=calibration.camera.centre_world_m[:2])
 
 
 def run_recording(recording_dir: str | Path, calibration: Calibration | str | Path,

@@ -120,3 +120,40 @@ def test_leak_counts_only_visible_and_revealed_pixels():
     unsafe = evaluate_identities(run, gt, EvaluationConfig(leak_coverage=0.2, dilate_frac=0,
                                                            dilate_px=0, hide_occluders=False))
     assert unsafe["counts"]["leaked_people"] == ["f"]
+
+
+def test_head_boxes_match_a_synthetic_full_body_box_to_its_person():
+    # Person a is mostly hidden: its ground-truth box is the visible head and shoulders,
+    # the run's box (made from the head) covers the whole body: person IoU 1/3.
+    gt = GroundTruth(frame=[0, 0], person_id=["a", "b"],
+                     xyxy=[[0.0, 0.0, 10.0, 10.0], B], tag_id=["tag0", ""],
+                     xy_world_m=np.zeros((2, 2)),
+                     extra={"head_x1": np.array([3.0, 53.0]), "head_y1": np.array([0.0, 0.0]),
+                            "head_x2": np.array([7.0, 57.0]), "head_y2": np.array([4.0, 4.0]),
+                            "head_visible": np.array([1.0, 1.0])})
+    run = ids([0, 0], [[0.0, 0.0, 10.0, 30.0], B], ["tag0", ""])
+    heads = np.array([[3.2, 0.1, 7.1, 4.0], [53.0, 0.0, 57.0, 4.0]])
+    trk = Tracklets(frame=[0, 0], t_s=[0.0, 0.0], track_id=[0, 1], xyxy=run.xyxy,
+                    score=np.ones(2), xy_world_m=np.zeros((2, 2)), head_xyxy=heads)
+    without = evaluate_identities(run, gt)
+    assert without["recall"] == 0.0
+    assert without["counts"]["misidentified_no_person"] == 1
+    with_heads = evaluate_identities(run, gt, tracklets=trk)
+    assert with_heads["recall"] == 1.0 and with_heads["misidentification_rate"] == 0.0
+    # A head that is hidden in the ground truth does not match.
+    gt.extra["head_visible"][:] = 0.2
+    assert evaluate_identities(run, gt, tracklets=trk)["recall"] == 0.0
+
+
+def test_head_matching_does_not_pair_a_box_with_someone_elses_head():
+    gt = GroundTruth(frame=[0, 0], person_id=["a", "b"], xyxy=[A, B], tag_id=["tag0", ""],
+                     xy_world_m=np.zeros((2, 2)),
+                     extra={"head_x1": np.array([2.0, 52.0]), "head_y1": np.array([0.0, 0.0]),
+                            "head_x2": np.array([8.0, 58.0]), "head_y2": np.array([5.0, 5.0])})
+    # The revealed row's box is far from a, and its head is b's head: it is b.
+    run = ids([0], [[40.0, 0.0, 62.0, 30.0]], ["tag0"])
+    trk = Tracklets(frame=[0], t_s=[0.0], track_id=[0], xyxy=run.xyxy, score=np.ones(1),
+                    xy_world_m=np.zeros((1, 2)), head_xyxy=np.array([[52.0, 0.0, 58.0, 5.0]]))
+    r = evaluate_identities(run, gt, tracklets=trk)
+    assert r["recall"] == 0.0
+    assert r["counts"]["misidentified_other_person"] == 1

@@ -154,3 +154,35 @@ def test_typical_size_is_fast():
     assert time.perf_counter() - t0 < 1.0
     assert pc.cost.shape == (5, 200)
     assert pc.row_dist.shape == (5, len(sc.tracklets))
+
+
+def test_depth_scale_fit_removes_a_constant_head_width_bias():
+    """A person whose head is 10% narrower than the calibrated average is placed 10%
+    too far along every viewing ray: a fitted per-pair scale removes that bias (and
+    only for head-width rows), with the prior keeping it near 1 when evidence is thin."""
+    rng = np.random.default_rng(5)
+    t = np.round(np.arange(0.0, 20.0, 0.1), 6)
+    cam = np.array([0.0, -4.0])
+    true = np.column_stack([np.sin(0.3 * t) * 2.0, 3.0 + 0.1 * t])
+    tt = tags(t, "A", true + rng.normal(0, 0.05, true.shape), np.eye(2) * 0.05 ** 2)
+    biased = cam + 1.1 * (true - cam)
+    tr = tracklet(t, 1, biased, np.eye(2) * 0.05 ** 2)
+    tr = Tracklets(frame=tr.frame, t_s=tr.t_s, track_id=tr.track_id, xyxy=tr.xyxy,
+                   score=tr.score, xy_world_m=tr.xy_world_m, ground_cov_m2=tr.ground_cov_m2,
+                   ground_method=np.full(len(t), "head", object))
+    plain = compute_costs(tt, tr, 1.5)
+    fitted = compute_costs(tt, tr, 1.5, camera_xy_m=cam, scale_sd=0.1)
+    assert plain.cost[0, 0] > 5.0
+    assert fitted.cost[0, 0] < 1.5
+    # No camera, or no prior width: the paper's costs.
+    np.testing.assert_allclose(compute_costs(tt, tr, 1.5, scale_sd=0.1).cost, plain.cost)
+    np.testing.assert_allclose(compute_costs(tt, tr, 1.5, camera_xy_m=cam).cost, plain.cost)
+    # Foot-point rows are not depth-scaled.
+    foot = Tracklets(frame=tr.frame, t_s=tr.t_s, track_id=tr.track_id, xyxy=tr.xyxy,
+                     score=tr.score, xy_world_m=tr.xy_world_m, ground_cov_m2=tr.ground_cov_m2,
+                     ground_method=np.full(len(t), "foot", object))
+    np.testing.assert_allclose(
+        compute_costs(tt, foot, 1.5, camera_xy_m=cam, scale_sd=0.1).cost, plain.cost)
+    # A tight prior keeps the scale near 1.
+    tight = compute_costs(tt, tr, 1.5, camera_xy_m=cam, scale_sd=0.005)
+    assert tight.cost[0, 0] > 0.8 * plain.cost[0, 0]

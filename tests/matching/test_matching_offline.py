@@ -261,3 +261,24 @@ def test_solvers_agree(solver):
     ref = match(sc.tag_tracks, sc.tracklets, PARAMS)
     ids = match(sc.tag_tracks, sc.tracklets, PARAMS, MatchingConfig(solver=solver))
     np.testing.assert_array_equal(ids.tag_id, ref.tag_id)
+
+
+def test_a_chain_links_only_a_fragment_that_starts_where_the_last_one_ended():
+    """Two fragments of the same tag, the second within ``chain_gap_s`` of the first but
+    starting 3 m from where the first one's last position was (the first track's end
+    drifted onto someone else): no chain, so the short second fragment alone is too weak;
+    without the spatial gate it is chained."""
+    rng = np.random.default_rng(21)
+    tu = uwb_times(0, 30)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.3), 0.05))})
+    t1, t2 = frame_times(0.0, 10.0), frame_times(10.5, 12.5)
+    xy1 = noisy(rng, walk(t1, vx=0.3), 0.1)
+    xy1[-1] += np.array([0.0, 3.0])
+    xy2 = noisy(rng, walk(t2, vx=0.3), 0.1)
+    tr = track_table({1: (t1, xy1), 2: (t2, xy2)})
+    gated = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0, min_common_moments=10))
+    open_ = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0, min_common_moments=10,
+                                                  chain_jump_m=np.inf))
+    assert (gated.tag_id[tr.track_id == 1] == "A").mean() > 0.9
+    assert (gated.tag_id[tr.track_id == 2] == "").all()
+    assert (open_.tag_id[tr.track_id == 2] == "A").all()

@@ -226,3 +226,39 @@ def test_lagged_ground_positions_wait_for_their_lag(scene):
     other = match_online(scene.tag_tracks, moved, PARAMS, cfg, delay_s=delay)
     keep = tr0.t_s + delay <= T
     np.testing.assert_array_equal(other.tag_id[keep], full.tag_id[keep])
+
+
+def test_online_chains_are_gated_by_where_the_last_fragment_ended():
+    """As offline: a short fragment that starts within ``chain_gap_s`` of a matched one
+    is chained only if it starts where that one ended."""
+    rng = np.random.default_rng(22)
+    tu = np.arange(0.0, 30.0 + 1e-9, 0.2)
+    xy_tag = np.column_stack([0.3 * tu, np.zeros_like(tu)]) + rng.normal(0, 0.05, (len(tu), 2))
+    n = len(tu)
+    tags = TagTracks(t_s=tu, tag_id=np.full(n, "A", object),
+                     xyz_world_m=np.column_stack([xy_tag, np.ones(n)]),
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * 0.15 ** 2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+    t1 = np.round(np.arange(0.0, 10.0 + 1e-9, 0.1), 6)
+    t2 = np.round(np.arange(10.5, 12.5 + 1e-9, 0.1), 6)
+
+    def rows(far: float) -> Tracklets:
+        xy1 = np.column_stack([0.3 * t1, np.zeros_like(t1)]) + rng.normal(0, 0.1, (len(t1), 2))
+        xy1[-1] += np.array([0.0, far])
+        xy2 = np.column_stack([0.3 * t2, np.zeros_like(t2)]) + rng.normal(0, 0.1, (len(t2), 2))
+        t = np.concatenate([t1, t2])
+        m = len(t)
+        return Tracklets(frame=np.round(t * 10).astype(int), t_s=t,
+                         track_id=np.r_[np.ones(len(t1), int), np.full(len(t2), 2)],
+                         xyxy=np.tile([10.0, 10.0, 50.0, 120.0], (m, 1)), score=np.ones(m),
+                         xy_world_m=np.vstack([xy1, xy2]),
+                         ground_cov_m2=np.broadcast_to(np.eye(2) * 0.04, (m, 2, 2)).copy())
+
+    params = MatchingParams(c_th=1.5, u_th=1.5)
+    cfg = MatchingConfig(chain_gap_s=1.0, min_common_moments=10)
+    near, far = rows(0.0), rows(3.0)
+    ids_near = match_online(tags, near, params, cfg)
+    ids_far = match_online(tags, far, params, cfg)
+    late2 = (near.track_id == 2) & (near.t_s >= 11.5)  # enough own moments to be admissible
+    assert (ids_near.tag_id[late2] == "A").all()
+    assert (ids_far.tag_id[far.track_id == 2] == "").all()

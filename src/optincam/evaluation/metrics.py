@@ -3,7 +3,12 @@
 Definitions (the paper's, Sec. V-C, made precise):
 
 - Boxes of a run (``identities.csv``) are matched to ground-truth people frame by frame by
-  optimal assignment on IoU (at least ``iou_threshold``).
+  optimal assignment on IoU (at least ``iou_threshold``). Where the run's tracklets and the
+  ground truth both have a head box (and the head is at least half visible), the head
+  boxes' IoU counts too (the larger of the two): in a crowd most people are seen by their
+  head alone, and a person box made from a head covers the whole body while the
+  ground-truth box covers only its visible part, so person boxes alone would call many
+  correct boxes "nobody".
 - **Recall**: over the frames where an opt-in person (a ground-truth person with a tag)
   appears, the fraction where the box matched to them is revealed with *their* tag.
 - **Misidentification rate**: over revealed boxes, the fraction whose matched person is not
@@ -35,6 +40,8 @@ class EvaluationConfig:
 
     Attributes:
         iou_threshold: Least IoU for a run box to be matched to a ground-truth box.
+        match_heads: Where the run's tracklets and the ground truth have head boxes, a
+            head-box IoU also matches (:func:`match_boxes_per_frame`).
         leak_coverage: Least covered fraction of a non-consenting person's box for a leak.
         dilate_frac: Dilation of revealed boxes (fraction of box size per side), as masked.
         dilate_px: Extra dilation in pixels per side.
@@ -43,6 +50,7 @@ class EvaluationConfig:
     """
 
     iou_threshold: float = 0.5
+    match_heads: bool = True
     leak_coverage: float = 0.5
     dilate_frac: float = 0.05
     dilate_px: float = 4.0
@@ -56,8 +64,15 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def match_boxes_per_frame(frames_a: np.ndarray, boxes_a: np.ndarray, frames_b: np.ndarray,
-                          boxes_b: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
+                          boxes_b: np.ndarray, iou_threshold: float = 0.5,
+                          heads_a: np.ndarray | None = None, heads_b: np.ndarray | None = None
+                          ) -> np.ndarray:
     """Optimal one-to-one IoU matching, frame by frame.
+
+    With head boxes on both sides, a pair's overlap is the larger of its person-box IoU
+    and its head-box IoU (where both heads are known): in a crowd most people are seen by
+    their head alone, and a person box synthesised from a head covers the whole body
+    while a ground-truth box covers its visible part only.
 
     Args:
         frames_a: (N,) frame of each box of ``a``.
@@ -65,10 +80,13 @@ def match_boxes_per_frame(frames_a: np.ndarray, boxes_a: np.ndarray, frames_b: n
         frames_b: (M,) frame of each box of ``b``.
         boxes_b: (M, 4) boxes.
         iou_threshold: Least IoU of a match.
+        heads_a: (N, 4) head boxes of ``a`` (NaN rows: none), or None.
+        heads_b: (M, 4) head boxes of ``b`` (NaN rows: none), or None.
 
     Returns:
         (N,) index into ``b`` of each ``a`` box's match, -1 where unmatched.
     """
+    use_heads = heads_a is not None and heads_b is not None
     out = np.full(len(frames_a), -1, dtype=np.int64)
     if len(frames_a) == 0 or len(frames_b) == 0:
         return out
@@ -81,6 +99,13 @@ def match_boxes_per_frame(frames_a: np.ndarray, boxes_a: np.ndarray, frames_b: n
             continue
         ib = order_b[lo:hi]
         iou = iou_matrix(boxes_a[ia], boxes_b[ib])
+        if use_heads:
+            ha, hb = heads_a[ia], heads_b[ib]  # type: ignore[index]
+            oka, okb = np.isfinite(ha).all(1), np.isfinite(hb).all(1)
+            if oka.any() and okb.any():
+                hi_ = np.zeros_like(iou)
+                hi_[np.ix_(oka, okb)] = iou_matrix(ha[oka], hb[okb])
+                iou = np.maximum(iou, hi_)
         r, c = linear_sum_assignment(-iou)
         ok = iou[r, c] >= iou_threshold
         out[ia[r[ok]]] = ib[c[ok]]
@@ -132,20 +157,55 @@ def _leak_coverage(box: np.ndarray, nearer: np.ndarray, revealed: np.ndarray,
     return float(in_rev.any(axis=1).mean())
 
 
+def gt_head_boxes(gt: GroundTruth, min_visible: float = 0.5) -> np.ndarray | None:
+    """(N, 4) ground-truth head boxes (extra columns ``head_x1`` ...; NaN rows where the
+    head is less than ``min_visible`` visible, column ``head_visible``), or None."""
+    keys = ("head_x1", "head_y1", "head_x2", "head_y2")
+    if not all(k in gt.extra for k in keys):
+        return None
+    h = np.column_stack([np.asarray(gt.extra[k], float) for k in keys])
+    if "head_visible" in gt.extra:
+        vis = np.asarray(gt.extra["head_visible"], float)
+        h[~(vis >= min_visible)] = np.nan
+    return h
+
+
+def identity_head_boxes(identities: Identities, tracklets: Tracklets) -> np.ndarray:
+    """(N, 4) the head box of each identity row, from the tracklet row of the same frame and
+    track (NaN where none)."""
+    out = np.full((len(identities), 4), np.nan)
+    if len(tracklets) == 0 or len(identities) == 0:
+        return out
+    key_t = tracklets.frame.astype(np.int64) * (1 << 32) + tracklets.track_id.astype(np.int64)
+    key_i = identities.frame.astype(np.int64) * (1 << 32) + identities.track_id.astype(np.int64)
+    order = np.argsort(key_t, kind="stable")
+    pos = np.clip(np.searchsorted(key_t[order], key_i), 0, len(order) - 1)
+    hit = key_t[order][pos] == key_i
+    out[hit] = tracklets.head_xyxy[order[pos[hit]]]
+    return out
+
+
 def evaluate_identities(identities: Identities, gt: GroundTruth,
-                        config: EvaluationConfig = EvaluationConfig()) -> dict:
+                        config: EvaluationConfig = EvaluationConfig(),
+                        tracklets: Tracklets | None = None) -> dict:
     """Recall, misidentification and leak figures of a run against ground truth.
 
     Args:
         identities: The run's identities.
         gt: Ground truth of the same recording.
         config: Evaluation settings.
+        tracklets: The run's tracklets: their head boxes then also match identity rows
+            to ground-truth people (see :func:`match_boxes_per_frame`) where the ground
+            truth has head boxes.
 
     Returns:
         A JSON-ready dict with overall figures, per-tag recall and counts.
     """
+    heads_gt = gt_head_boxes(gt) if config.match_heads else None
+    heads_id = identity_head_boxes(identities, tracklets) \
+        if tracklets is not None and heads_gt is not None else None
     match = match_boxes_per_frame(gt.frame, gt.xyxy, identities.frame, identities.xyxy,
-                                  config.iou_threshold)
+                                  config.iou_threshold, heads_gt, heads_id)
     carrier = gt.tag_id != ""
     got_tag = np.where(match >= 0, identities.tag_id[np.clip(match, 0, None)], "")
     correct = carrier & (match >= 0) & (got_tag == gt.tag_id)
@@ -264,11 +324,12 @@ def evaluate_run(run_dir: str | Path, gt_path: str | Path,
     run_dir, gt_path = Path(run_dir), Path(gt_path)
     gt = GroundTruth.from_csv(gt_path)
     identities = Identities.from_csv(run_dir / "identities.csv")
-    result: dict = {"identification": evaluate_identities(identities, gt, config)}
     tracklets_path = run_dir / "tracklets.csv"
-    if tracklets_path.is_file():
+    tracklets = Tracklets.from_csv(tracklets_path) if tracklets_path.is_file() else None
+    result: dict = {"identification": evaluate_identities(identities, gt, config, tracklets)}
+    if tracklets is not None:
         result["ground_positions"] = evaluate_ground_positions(
-            Tracklets.from_csv(tracklets_path), gt, config.iou_threshold)
+            tracklets, gt, config.iou_threshold)
     tags_gt = gt_path.parent / "tags_gt.csv"
     tracks_path = run_dir / "tag_tracks.csv"
     if tags_gt.is_file() and tracks_path.is_file():

@@ -169,6 +169,81 @@ def distances_packed(t_tag: np.ndarray, p_tag: np.ndarray, t_rows: np.ndarray,
     return np.where(certain & (det > 0) & (a > 0), d, np.nan)
 
 
+def moment_terms(t_tag: np.ndarray, p_tag: np.ndarray, t_rows: np.ndarray,
+                 p_rows: np.ndarray, o_rows: np.ndarray, v_rows: np.ndarray, u_th: float,
+                 max_gap_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quadratic terms of the squared Mahalanobis distance under a depth scale.
+
+    A row's ground position at depth scale ``s`` is ``o + s v`` (a head-width position:
+    ``o`` the camera centre's ground point, ``v`` the row's position minus it; any other
+    row: ``o`` its position, ``v = 0``). With ``x`` the tag's interpolated position and
+    ``W`` the inverse of the summed covariances, ``D^2(s) = c - 2 s b + s^2 a``.
+
+    Args:
+        t_tag, p_tag: The tag's sorted output times (n,) and packed states (n, 5).
+        t_rows: (m,) row times.
+        p_rows: (m, 5) packed row positions and covariances (NaN position: none).
+        o_rows: (m, 2) offsets ``o``.
+        v_rows: (m, 2) scale directions ``v``.
+        u_th: Largest admissible eigenvalue of the tag covariance, m^2.
+        max_gap_s: See :func:`interpolate_packed`.
+
+    Returns:
+        ``(a, b, c)``: (m,) each, NaN where the moment is not valid.
+    """
+    q, _ = interpolate_packed(t_tag, p_tag, t_rows, max_gap_s)
+    a, b, c = q[:, 2], q[:, 3], q[:, 4]
+    half = 0.5 * (a - c)
+    with np.errstate(invalid="ignore"):
+        certain = 0.5 * (a + c) + np.sqrt(half * half + b * b) <= u_th
+    a = a + p_rows[:, 2]
+    b = b + p_rows[:, 3]
+    c = c + p_rows[:, 4]
+    det = a * c - b * b
+    ok = certain & (det > 0) & (a > 0) & np.isfinite(p_rows[:, :2]).all(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w11, w12, w22 = c / det, -b / det, a / det
+    ex = q[:, 0] - o_rows[:, 0]
+    ey = q[:, 1] - o_rows[:, 1]
+    vx, vy = v_rows[:, 0], v_rows[:, 1]
+    with np.errstate(invalid="ignore"):
+        ta = w11 * vx * vx + 2 * w12 * vx * vy + w22 * vy * vy
+        tb = w11 * vx * ex + w12 * (vx * ey + vy * ex) + w22 * vy * ey
+        tc = w11 * ex * ex + 2 * w12 * ex * ey + w22 * ey * ey
+    nan = np.nan
+    return np.where(ok, ta, nan), np.where(ok, tb, nan), np.where(ok, tc, nan)
+
+
+def scale_rows(tracklets: Tracklets, camera_xy_m: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``(o, v)`` of :func:`moment_terms` for every row: head-width rows scale about the
+    camera centre's ground point, all others (and all rows without a camera) do not."""
+    xy = tracklets.xy_world_m
+    o = np.array(xy, dtype=np.float64, copy=True)
+    v = np.zeros_like(o)
+    if camera_xy_m is not None and tracklets.ground_method is not None:
+        head = np.asarray(tracklets.ground_method == "head", bool)
+        o[head] = np.asarray(camera_xy_m, float)[:2]
+        v[head] = xy[head] - o[head]
+    return o, v
+
+
+def fit_scales(a_sum: np.ndarray, b_sum: np.ndarray, scale_sd: float) -> np.ndarray:
+    """Per pair, the depth scale minimising ``sum D^2(s) + (s - 1)^2 / scale_sd^2``
+    (clipped to 1 +- 3 ``scale_sd``); 1 where ``scale_sd`` is 0."""
+    if scale_sd <= 0:
+        return np.ones_like(a_sum)
+    k = 1.0 / scale_sd ** 2
+    s = (b_sum + k) / (a_sum + k)
+    return np.clip(s, 1.0 - 3.0 * scale_sd, 1.0 + 3.0 * scale_sd)
+
+
+def scaled_distances(a: np.ndarray, b: np.ndarray, c: np.ndarray, s: np.ndarray
+                     ) -> np.ndarray:
+    """``D(s) = sqrt(c - 2 s b + s^2 a)`` (NaN stays NaN)."""
+    return np.sqrt(np.maximum(c - 2.0 * s * b + s * s * a, 0.0))
+
+
 def moment_distances(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
                      t_rows: np.ndarray, xy_rows: np.ndarray, cov_rows: np.ndarray,
                      u_th: float, max_gap_s: float, hold_s: float = 0.0) -> np.ndarray:
@@ -323,7 +398,8 @@ class PairCosts:
 def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
                   min_common: int = 20, default_ground_var_m2: float = 0.1,
                   max_interp_gap_s: float = 1.0, smoothed: bool | str = False,
-                  max_moment_distance: float = np.inf) -> PairCosts:
+                  max_moment_distance: float = np.inf, camera_xy_m: np.ndarray | None = None,
+                  scale_sd: float = 0.0) -> PairCosts:
     """All tag-tracklet costs of a recording (vectorised over rows, one pass per tag).
 
     Args:
@@ -339,6 +415,11 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
         smoothed: Use the tags' smoothed states where present (:func:`tag_arrays`).
         max_moment_distance: Each moment's distance counts at most this much in the
             costs (a robust mean: a few gross tag errors cannot sink a true pair).
+        camera_xy_m: (2,) the camera centre's ground point; with ``scale_sd`` > 0 each
+            pair fits a depth scale of its head-width positions (:func:`fit_scales`):
+            a person's head is wider or narrower than the calibrated average by a
+            constant factor, which moves all their positions along the viewing rays.
+        scale_sd: Prior standard deviation of that scale (0: no fit, the paper's costs).
 
     Returns:
         The costs (see :class:`PairCosts`).
@@ -350,10 +431,21 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
     p_rows = pack_states(tracklets.xy_world_m,
                          ground_covariances(tracklets, default_ground_var_m2))
     row_dist = np.full((K, R), np.nan)
+    fit = camera_xy_m is not None and scale_sd > 0
+    o_rows, v_rows = scale_rows(tracklets, camera_xy_m if fit else None)
     for i, tid in enumerate(tag_ids):
         t, xy, cov, _ = tag_arrays(tag_tracks, tid, smoothed)
-        row_dist[i] = distances_packed(t, pack_states(xy, cov), t_rows, p_rows, u_th,
-                                       max_interp_gap_s)
+        if not fit:
+            row_dist[i] = distances_packed(t, pack_states(xy, cov), t_rows, p_rows, u_th,
+                                           max_interp_gap_s)
+            continue
+        a, b, c = moment_terms(t, pack_states(xy, cov), t_rows, p_rows, o_rows, v_rows,
+                               u_th, max_interp_gap_s)
+        ok = np.isfinite(a)
+        a_sum = np.bincount(row_track[ok], weights=a[ok], minlength=J)
+        b_sum = np.bincount(row_track[ok], weights=b[ok], minlength=J)
+        scale = fit_scales(a_sum, b_sum, scale_sd)
+        row_dist[i] = scaled_distances(a, b, c, scale[row_track])
     if np.isfinite(max_moment_distance):
         row_dist = np.minimum(row_dist, max_moment_distance)  # NaN stays NaN
     valid = np.isfinite(row_dist)

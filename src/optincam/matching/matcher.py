@@ -141,6 +141,13 @@ class MatchingConfig:
         chain_gap_s: Longest gap between two fragments of a chain. Default 1.0 s; 0: no
             chains.
         chain_min_moments: Fewest moments of a fragment in a chain. Default 10.
+        scale_sd: Offline: prior standard deviation of a per-pair depth scale of the
+            head-width ground positions fitted in the costs (``costs.fit_scales``).
+            Default 0: no fit (measured: it lets wrong pairs fit as well as true ones,
+            see docs/RESULTS.md).
+        chain_jump_m, chain_speed_mps: A fragment continues another in a chain only if
+            it starts within ``chain_jump_m + chain_speed_mps * gap`` of where the other
+            ended (ground positions). Defaults 1.0 m and 1.5 m/s; inf: no gate.
     """
 
     min_common_moments: int = 20
@@ -165,6 +172,9 @@ class MatchingConfig:
     rival_min_common: int = 10
     chain_gap_s: float = 1.0
     chain_min_moments: int = 10
+    scale_sd: float = 0.0
+    chain_jump_m: float = 1.0
+    chain_speed_mps: float = 1.5
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -189,6 +199,9 @@ class MatchingConfig:
         for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("scale_sd", "chain_jump_m", "chain_speed_mps"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if int(self.rival_min_common) < 1 or int(self.chain_min_moments) < 1:
             raise ValueError("rival_min_common and chain_min_moments must be >= 1")
         if self.rival_margin is not None and not float(self.rival_margin) >= 0:
@@ -208,17 +221,29 @@ def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
 
 
 def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
-                   gap_s: float) -> np.ndarray:
+                   gap_s: float, first_xy: np.ndarray | None = None,
+                   last_xy: np.ndarray | None = None, jump_m: float = math.inf,
+                   speed_mps: float = 0.0) -> np.ndarray:
     """Per pair, the largest evidence of a chain of the tag's plausible tracklets ending in
     it: ``ev[i, j]`` plus the best chain of a tracklet ``p`` with ``ok[i, p]`` that ended
-    at most ``gap_s`` before ``j`` started (one person's track cut into fragments)."""
+    at most ``gap_s`` before ``j`` started (one person's track cut into fragments) and,
+    with ``first_xy`` / ``last_xy`` (each tracklet's first and last ground position),
+    whose last position lies within ``jump_m + speed_mps * gap`` of ``j``'s first one (a
+    track continues where it stopped; a tracklet without positions links nothing)."""
     K, J = ev.shape
     out = ev.copy()
     if gap_s <= 0 or J == 0:
         return out
+    gated = first_xy is not None and last_xy is not None and math.isfinite(jump_m)
     order = np.argsort(start, kind="stable")
     for j in order.tolist():
-        pred = ok & ((start[j] - end) > 0) & ((start[j] - end) <= gap_s)  # (K, J)
+        gap = start[j] - end
+        near = (gap > 0) & (gap <= gap_s)
+        if gated and near.any():
+            d = np.linalg.norm(last_xy - first_xy[j], axis=1)  # type: ignore[operator,index]
+            with np.errstate(invalid="ignore"):
+                near &= d <= jump_m + speed_mps * gap
+        pred = ok & near[None, :]  # (K, J)
         pred[:, j] = False
         if pred.any():
             best = np.where(pred, out, -np.inf).max(axis=1)
@@ -226,19 +251,42 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     return out
 
 
+def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(J, 2) first and (J, 2) last finite ground position of each tracklet (NaN: none)."""
+    first = np.full((n_tracks, 2), np.nan)
+    last = np.full((n_tracks, 2), np.nan)
+    ok = np.isfinite(tracklets.xy_world_m).all(1)
+    r = np.flatnonzero(ok)
+    if len(r) == 0:
+        return first, last
+    order = r[np.lexsort((tracklets.t_s[r], row_track[r]))]
+    col = row_track[order]
+    is_first = np.r_[True, col[1:] != col[:-1]]
+    is_last = np.r_[col[1:] != col[:-1], True]
+    first[col[is_first]] = tracklets.xy_world_m[order[is_first]]
+    last[col[is_last]] = tracklets.xy_world_m[order[is_last]]
+    return first, last
+
+
 def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingConfig,
-                 start: np.ndarray | None = None, end: np.ndarray | None = None
+                 start: np.ndarray | None = None, end: np.ndarray | None = None,
+                 first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None
                  ) -> np.ndarray | None:
     """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
     :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
     ``config.chain_gap_s`` the evidence of a pair's best chain of fragments counts
-    (:func:`chain_evidence`) for that minimum."""
+    (:func:`chain_evidence`, gated by ``config.chain_jump_m`` and
+    ``config.chain_speed_mps`` where first and last ground positions are given) for that
+    minimum."""
     ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
         ok = np.isfinite(cost) & (cost <= c_th) & (n >= config.chain_min_moments)
         ev_min = np.where(ok, chain_evidence(np.where(ok, ev, 0.0), ok, start, end,
-                                             config.chain_gap_s), ev)
+                                             config.chain_gap_s, first_xy, last_xy,
+                                             config.chain_jump_m, config.chain_speed_mps),
+                          ev)
     if config.objective == "inverse_cost":
         if config.min_evidence <= 0:
             return None
@@ -382,7 +430,8 @@ def _valid_reading_times(t: np.ndarray, cov: np.ndarray, measured: np.ndarray, u
 
 
 def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | None,
-          config: MatchingConfig = MatchingConfig()) -> Identities:
+          config: MatchingConfig = MatchingConfig(),
+          camera_xy_m: np.ndarray | None = None) -> Identities:
     """Match a whole recording (offline): who is shown in every tracklet row.
 
     Args:
@@ -390,6 +439,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         tracklets: Tracked people with ground positions.
         params: The calibrated thresholds ``c_th``, ``u_th``; None masks everyone.
         config: Further settings.
+        camera_xy_m: (2,) the camera centre's ground point, for the depth-scale fit
+            (``config.scale_sd``); None: no fit.
 
     Returns:
         One identity row per tracklet row, in the same order, with an extra column
@@ -404,12 +455,15 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     pc = compute_costs(tag_tracks, tracklets, params.u_th, min_common=cfg.min_common_moments,
                        default_ground_var_m2=cfg.default_ground_var_m2,
                        max_interp_gap_s=cfg.max_interp_gap_s,
-                       smoothed=cfg.smoothed_tags, max_moment_distance=cfg.max_moment_distance)
+                       smoothed=cfg.smoothed_tags, max_moment_distance=cfg.max_moment_distance,
+                       camera_xy_m=camera_xy_m, scale_sd=cfg.scale_sd)
     asg = solve_assignment(pc.gated(params.c_th), pc.start_s, pc.end_s, params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                            method=cfg.solver,  # type: ignore[arg-type]
                            weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
-                                                pc.start_s, pc.end_s))
+                                                pc.start_s, pc.end_s,
+                                                *end_positions(tracklets, pc.row_track,
+                                                               len(pc.track_ids))))
     K, J = pc.cost.shape
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
     row_tag = asg.tag_of[pc.row_track]
@@ -572,6 +626,8 @@ class OnlineMatcher:
         self._slot_track = np.zeros(64, np.int64)
         self._first = np.zeros(64)
         self._last = np.zeros(64)
+        self._first_xy = np.full((64, 2), np.nan)
+        self._last_xy = np.full((64, 2), np.nan)
         self._n_slots = 0
         self._S = np.zeros((0, 64))
         self._N = np.zeros((0, 64), np.int64)
@@ -600,6 +656,11 @@ class OnlineMatcher:
                            ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False)):
             old = getattr(self, name)
             arr = np.full(new, fill, old.dtype)
+            arr[:cap] = old
+            setattr(self, name, arr)
+        for name in ("_first_xy", "_last_xy"):
+            old = getattr(self, name)
+            arr = np.full((new, 2), np.nan)
             arr[:cap] = old
             setattr(self, name, arr)
         for name in ("_S", "_N"):
@@ -705,6 +766,12 @@ class OnlineMatcher:
             raise ValueError("tracklet rows out of time order")
         self._last_row_t = float(t[-1])
         slots = self._slots(track_id, t)
+        fin = np.flatnonzero(np.isfinite(xy).all(1))
+        if len(fin):
+            self._last_xy[slots[fin]] = xy[fin]  # rows in time order: the last one stays
+            rev = fin[::-1]
+            unset = ~np.isfinite(self._first_xy[slots[rev], 0])
+            self._first_xy[slots[rev[unset]]] = xy[rev[unset]]  # the first one stays
         self._rows.append(t=t, slot=slots, p=pack_states(xy, cov))
 
     def _advance(self, now: float) -> None:
@@ -788,7 +855,8 @@ class OnlineMatcher:
                                method=cfg.solver,  # type: ignore[arg-type]
                                weights=pair_weights(cost[:, cand], N[:, cand], params.c_th,
                                                     cfg, self._first[cand],
-                                                    self._last[cand]))
+                                                    self._last[cand], self._first_xy[cand],
+                                                    self._last_xy[cand]))
         self._tag_of[cand] = asg.tag_of
         conf, rival = _judge_tracklets(cost[:, cand], N[:, cand], asg.tag_of, params.c_th, cfg)
         self._conf[cand] = conf
