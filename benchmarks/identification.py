@@ -40,6 +40,7 @@ Every scene is then run through ``optincam.pipeline.run_recording`` from its
 box, see its module docstring).
 
     .venv/bin/python benchmarks/identification.py [--seeds 5] [--seconds 60] [--workers 2]
+        [--config run_config.json]
 
 Ends with ``name: value`` lines.
 """
@@ -147,7 +148,8 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
 
 
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
-             delays: tuple[float, ...] = DELAYS, budget: int = 240) -> dict[str, dict]:
+             delays: tuple[float, ...] = DELAYS, budget: int = 240,
+             config_path: str | None = None) -> dict[str, dict]:
     """Simulate one scene and its walk, calibrate, run offline and online at each delay."""
     rng = np.random.default_rng(seed)
     cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds)
@@ -160,7 +162,7 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
     calib.to_json(rec / "calibration.json")
     gt = GroundTruth.from_csv(rec / "gt.csv")
     out: dict[str, dict] = {"calibration": info}
-    base = RunConfig()
+    base = RunConfig.from_json(config_path) if config_path else RunConfig()
     modes = [("offline", False, 0.0)] + [(f"online_{d:g}", True, d) for d in delays]
     for name, online, delay in modes:
         rc = replace(base, online=replace(base.online, delay_s=delay))
@@ -175,9 +177,9 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
 
 
 def _job(args: tuple) -> tuple[tuple[int, int], dict]:
-    n, k, seed, seconds, tmp, budget = args
+    n, k, seed, seconds, tmp, budget, config_path = args
     with tempfile.TemporaryDirectory(dir=tmp) as work:
-        return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget)
+        return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget, config_path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,11 +190,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget", type=int, default=240,
                    help="CMA-ES evaluations of the R tuning (default 240)")
     p.add_argument("--json", type=Path, default=None, help="also write all figures here")
+    p.add_argument("--config", type=str, default=None,
+                   help="a run configuration file (as for optincam run --config)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget)
+        cfg = str(Path(args.config).resolve()) if args.config else None
+        jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg)
                 for n, k in CASES for s in range(args.seeds)]
         if args.workers > 1:
             from multiprocessing import get_context
