@@ -175,8 +175,6 @@ class MatchingConfig:
     scale_sd: float = 0.0
     chain_jump_m: float = 1.0
     chain_speed_mps: float = 1.5
-    rival_z: float | None = None
-    evidence_ref: float | None = None
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -281,9 +279,7 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     (:func:`chain_evidence`, gated by ``config.chain_jump_m`` and
     ``config.chain_speed_mps`` where first and last ground positions are given) for that
     minimum."""
-    ev = evidence(cost, n, c_th if config.evidence_ref is None else config.evidence_ref)
-    with np.errstate(invalid="ignore"):
-        ev = np.where(cost <= c_th, ev, 0.0)
+    ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
         ok = np.isfinite(cost) & (cost <= c_th) & (n >= config.chain_min_moments)
@@ -336,8 +332,7 @@ def _judge_tracklets(cost: np.ndarray, n: np.ndarray, tag_of: np.ndarray, c_th: 
 
 def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_frames: int,
                   n_cols: int, assigned: np.ndarray, min_common: int, ratio: float,
-                  floor: float, margin: float | None = None, z: float | None = None
-                  ) -> np.ndarray:
+                  floor: float, margin: float | None = None) -> np.ndarray:
     """Which tracklets are about as close to one tag as each assigned tracklet.
 
     Args:
@@ -376,9 +371,7 @@ def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_fr
         own = (Da.T @ V).toarray()
         theirs = (Va.T @ Dm).toarray()
         common = (Va.T @ V).toarray()
-    if z is not None:
-        out = (common >= min_common) & (theirs - own < z * np.sqrt(common))
-    elif margin is None:
+    if margin is None:
         out = (common >= min_common) & (theirs < ratio * np.maximum(own, floor * common))
     else:
         out = (common >= min_common) & (theirs - own < margin)
@@ -501,7 +494,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             valid = np.isfinite(pc.row_dist[i])
             riv = _rival_matrix(frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid],
                                 F, J, a, cfg.rival_min_common, cfg.ambiguity_ratio,
-                                cfg.ambiguity_floor, cfg.rival_margin, cfg.rival_z)
+                                cfg.ambiguity_floor, cfg.rival_margin)
             if not riv.any():
                 continue
             hits = (present @ sp.csr_matrix(riv.T.astype(np.float64))).toarray() > 0  # (F, A)
@@ -883,7 +876,7 @@ class OnlineMatcher:
                 col = np.cumsum(used) - 1
                 riv = _rival_matrix(fidx, col[ms], st.moments["d"], int(fidx[-1]) + 1, len(us),
                                     col[a], cfg.rival_min_common, cfg.ambiguity_ratio,
-                                    cfg.ambiguity_floor, cfg.rival_margin, cfg.rival_z)
+                                    cfg.ambiguity_floor, cfg.rival_margin)
                 for k in np.nonzero(riv.any(axis=1))[0]:
                     self._rivals[int(a[k])] = us[riv[k]]
         self.stats["solves"] += 1
