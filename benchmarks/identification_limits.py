@@ -1,0 +1,182 @@
+"""Where identification recall is lost on the simulator: the run against idealised inputs.
+
+For the scenes of ``benchmarks/identification.py`` (same cases and calibration: true
+geometry, noise and NLoS detector tuned on the scene's own walk), but other seeds
+(``3000 + 97 n + 13 k + s``), the offline run is compared with runs where one input is
+made ideal, everything else unchanged:
+
+``run``
+    The pipeline as it is (offline; RTS-smoothed tag states).
+``filtered_tags``
+    Offline matching on the filtered (causal) tag states, as online uses.
+``true_nlos``
+    The NLoS detector replaced by the simulator's own labels (``UwbReadings.nlos_true``).
+``true_tags``
+    The tag tracks replaced by the true tag positions plus N(0, 0.3 m) noise per axis
+    (covariance 0.3^2), at the tag's own reading times.
+``tracklet_oracle``
+    No matcher: every tracklet of at least 20 rows is revealed with the tag of the
+    person most of its rows belong to (boxes matched as in the evaluation). The recall
+    this reaches is the most a tracklet-level matcher could get from these tracklets;
+    its misidentification comes from tracklets that switch people.
+
+Each prints ``recall_<variant>`` and ``mis_<variant>`` (means over all scenes) and
+``max_mis_<variant>`` (largest per-case mean).
+
+    .venv/bin/python benchmarks/identification_limits.py [--seeds 2] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from identification import CASES, true_geometry_calibration  # noqa: E402
+from optincam.config import RunConfig  # noqa: E402
+from optincam.evaluation.metrics import (  # noqa: E402
+    evaluate_identities,
+    gt_head_boxes,
+    match_boxes_per_frame,
+)
+from optincam.io.calibration import Calibration  # noqa: E402
+from optincam.io.recording import load_recording  # noqa: E402
+from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets  # noqa: E402
+from optincam.pipeline import (  # noqa: E402
+    load_nlos_detector,
+    make_identities,
+    make_tag_tracks,
+    make_tracklets,
+)
+from optincam.sim import SceneConfig, simulate, simulate_calibration_walk  # noqa: E402
+from optincam.sim.scene import TagTruth  # noqa: E402
+
+VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle")
+
+
+class _TrueNlos:
+    """An 'NLoS detector' that returns the simulator's labels (a feature column)."""
+
+    feature_names = ["__nlos_true"]
+    threshold = 0.5
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return np.asarray(X[:, 0], float)
+
+
+def tracklet_oracle(tracklets: Tracklets, gt: GroundTruth, min_rows: int = 20) -> Identities:
+    """Every tracklet of ``min_rows`` rows or more revealed with its majority person's tag."""
+    m = match_boxes_per_frame(tracklets.frame, tracklets.xyxy, gt.frame, gt.xyxy, 0.5,
+                              tracklets.head_xyxy, gt_head_boxes(gt))
+    pid = np.where(m >= 0, gt.person_id[np.maximum(m, 0)], "")
+    tag_of_row = np.where(m >= 0, gt.tag_id[np.maximum(m, 0)], "")
+    tag = np.full(len(tracklets), "", dtype=object)
+    for tid in np.unique(tracklets.track_id):
+        r = np.flatnonzero(tracklets.track_id == tid)
+        p = pid[r][pid[r] != ""]
+        if len(r) < min_rows or len(p) == 0:
+            continue
+        major = Counter(p.tolist()).most_common(1)[0][0]
+        tag[r] = tag_of_row[r][pid[r] == major][0]
+    return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
+                      xyxy=tracklets.xyxy, tag_id=tag,
+                      confidence=np.where(tag != "", 1.0, 0.0))
+
+
+def true_tag_tracks(truth: TagTruth, rng: np.random.Generator, sd_m: float = 0.3
+                    ) -> TagTracks:
+    n = len(truth)
+    xyz = truth.xyz_world_m + np.column_stack([rng.normal(0, sd_m, (n, 2)), np.zeros(n)])
+    return TagTracks(t_s=truth.t_s, tag_id=truth.tag_id, xyz_world_m=xyz,
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * sd_m ** 2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+
+
+def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float]]]:
+    n_people, n_tags, seed, seconds, tmp = args
+    rng = np.random.default_rng(seed)
+    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds)
+    scene = simulate(cfg, rng)
+    walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
+    with tempfile.TemporaryDirectory(dir=tmp) as work:
+        rec_dir = Path(work) / "rec"
+        scene.write(rec_dir, video=False)
+        calib, _ = true_geometry_calibration(walk, scene.calibration, rng,
+                                             rec_dir / "nlos_model.json")
+        calib.to_json(rec_dir / "calibration.json")
+        calib = Calibration.from_json(rec_dir / "calibration.json")
+        rec = load_recording(rec_dir)
+        gt = GroundTruth.from_csv(rec_dir / "gt.csv")
+        truth = TagTruth.from_csv(rec_dir / "tags_gt.csv")
+        detector = load_nlos_detector(calib)
+    run = RunConfig()
+    tracklets = make_tracklets(rec, calib, run)
+    tags = make_tag_tracks(rec, calib, run, detector)
+    out: dict[str, tuple[float, float]] = {}
+
+    def score(ids: Identities) -> tuple[float, float]:
+        ev = evaluate_identities(ids, gt, tracklets=tracklets)
+        return float(ev["recall"]), float(ev["misidentification_rate"])
+
+    out["run"] = score(make_identities(tags, tracklets, calib, run, False))
+    unsmoothed = replace(run, matching=replace(run.matching, smoothed_tags=False))
+    out["filtered_tags"] = score(make_identities(tags, tracklets, calib, unsmoothed, False))
+    u = rec.uwb
+    feats = dict(u.features)
+    feats["__nlos_true"] = np.nan_to_num(np.asarray(u.nlos_true, float))
+    rec_true = replace(rec, uwb=replace(u, features=feats))
+    tags_nlos = make_tag_tracks(rec_true, calib, run, _TrueNlos())
+    out["true_nlos"] = score(make_identities(tags_nlos, tracklets, calib, run, False))
+    out["true_tags"] = score(make_identities(true_tag_tracks(truth, rng), tracklets, calib,
+                                             run, False))
+    out["tracklet_oracle"] = score(tracklet_oracle(tracklets, gt))
+    return (n_people, n_tags), out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=2, help="scenes per case (default 2)")
+    p.add_argument("--seconds", type=float, default=60.0, help="scene length (default 60)")
+    p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        jobs = [(n, k, 3000 + 97 * n + 13 * k + s, args.seconds, tmp)
+                for n, k in CASES for s in range(args.seeds)]
+        if args.workers > 1:
+            from multiprocessing import get_context
+
+            with get_context("spawn").Pool(args.workers) as pool:
+                results = pool.map(run_case, jobs, chunksize=1)
+        else:
+            results = [run_case(j) for j in jobs]
+    by_case: dict[tuple[int, int], list[dict]] = {}
+    for key, r in results:
+        by_case.setdefault(key, []).append(r)
+    print("| people | tags | " + " | ".join(VARIANTS) + " |")
+    print("| --- | --- | " + " | ".join("---" for _ in VARIANTS) + " |")
+    for (n, k), rs in by_case.items():
+        cells = [f"{np.mean([r[v][0] for r in rs]):.2f} / {np.mean([r[v][1] for r in rs]):.1%}"
+                 for v in VARIANTS]
+        print(f"| {n} | {k} | " + " | ".join(cells) + " |")
+    for v in VARIANTS:
+        rec = [r[v][0] for rs in by_case.values() for r in rs]
+        mis = [r[v][1] for rs in by_case.values() for r in rs]
+        case_mis = [np.mean([r[v][1] for r in rs]) for rs in by_case.values()]
+        print(f"recall_{v}: {np.mean(rec):.4f}")
+        print(f"mis_{v}: {np.mean(mis):.4f}")
+        print(f"max_mis_{v}: {max(case_mis):.4f}")
+    print(f"seconds: {time.perf_counter() - t0:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
