@@ -49,6 +49,7 @@ from optincam.io.tables import Frames
 from optincam.sim.pets import calibrate_from_points, calibration_points, read_gt
 from optincam.vision.detectors import YoloxDetector
 from optincam.vision.ground import GroundConfig, ground_positions
+from optincam.vision.kalman_tracker import KalmanTrackerParams
 from optincam.vision.tracking import PersonTrackerConfig, detect_video, track_detections
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -68,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lost-track-s", type=float, default=PersonTrackerConfig.lost_track_s)
     ap.add_argument("--method", choices=("kalman", "ocsort"),
                     default=PersonTrackerConfig.method, help="person tracker")
+    ap.add_argument("--contest-margin", type=float,
+                    default=KalmanTrackerParams.contest_margin,
+                    help="the Kalman tracker's contest margin (see vision/kalman_tracker.py)")
     ap.add_argument("--calib-frames", type=int, nargs="+",
                     default=[0, 100, 200, 300, 400, 500, 600, 700])
     args = ap.parse_args(argv)
@@ -105,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     t_det = time.perf_counter() - t0
     cfg = PersonTrackerConfig(score_threshold=args.track_threshold,
                               lost_track_s=args.lost_track_s, frame_rate_hz=FPS,
-                              method=args.method)
+                              method=args.method,
+                              kalman=KalmanTrackerParams(contest_margin=args.contest_margin))
     t0 = time.perf_counter()
     tracks = track_detections(dets, frames, cfg)
     t_trk = time.perf_counter() - t0
