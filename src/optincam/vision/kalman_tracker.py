@@ -83,12 +83,12 @@ class KalmanTrackerParams:
             change of the frame's joint assignment that undoes it would cost, in the
             negative log-likelihood ``d^2 + log det S``) is below this is contested:
             its track ends there (a pure fragment rather than a possible identity
-            switch). None: never. Default 2.0 (4.0 until 2026-12: 2.0 gives longer
-            fragments; measured on the real PETS video, MOTA 0.668 / IDF1 0.385 / 82
-            identity switches against 0.663 / 0.370 / 90, and on the simulator's held-out
-            crowds offline recall 0.57 against 0.53 with misidentification <= 1.4%
-            against <= 0.8% per case: ``benchmarks/pets.py``,
-            ``benchmarks/identification.py``).
+            switch). None: never. Default 4.0. Measured with 2.0 (longer fragments):
+            PETS MOTA 0.668 / IDF1 0.385 against 0.663 / 0.370 and held-out simulated
+            crowds offline recall 0.57 against 0.53, but misidentification rose: on the
+            PETS video with simulated tags online 8.0% against 3.5%
+            (``benchmarks/pets_end_to_end.py``), on other simulated seeds up to 6.1% per
+            case against 1.5% (``benchmarks/identification_limits.py``). Privacy first.
     """
 
     low_score_threshold: float = 0.35
@@ -105,7 +105,7 @@ class KalmanTrackerParams:
     init_velocity_rel: float = 0.8
     init_log_size_velocity: float = 0.3
     max_coast_velocity_s: float = 0.5
-    contest_margin: float | None = 2.0
+    contest_margin: float | None = 4.0
 
     def __post_init__(self) -> None:
         for name in ("gate_chi2", "head_pos_sigma_px", "head_pos_sigma_rel",
