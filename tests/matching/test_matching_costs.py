@@ -10,6 +10,7 @@ import pytest
 from optincam.io.tables import TagTracks, Tracklets
 from optincam.matching.costs import (
     compute_costs,
+    finite_difference_velocity,
     interpolate_states,
     mahalanobis_2d,
     max_eig_2x2,
@@ -186,3 +187,47 @@ def test_depth_scale_fit_removes_a_constant_head_width_bias():
     # A tight prior keeps the scale near 1.
     tight = compute_costs(tt, tr, 1.5, camera_xy_m=cam, scale_sd=0.005)
     assert tight.cost[0, 0] > 0.8 * plain.cost[0, 0]
+
+
+def test_finite_difference_velocity_central_and_causal():
+    t = np.round(np.arange(0.0, 5.0, 0.1), 6)
+    xy = np.column_stack([2.0 * t, np.sin(t)])
+    g = np.zeros(len(t), np.int64)
+    v = finite_difference_velocity(t, xy, g, 0.5)
+    inside = (t >= 0.5 - 1e-9) & (t <= t[-1] - 0.5 + 1e-9)
+    assert np.isnan(v[~inside]).all()
+    np.testing.assert_allclose(v[inside, 0], 2.0, atol=1e-9)
+    # central difference of sin over +-0.5: sin(0.5)/0.5 * cos(t)
+    np.testing.assert_allclose(v[inside, 1], np.sin(0.5) / 0.5 * np.cos(t[inside]),
+                               atol=1e-6)
+    vc = finite_difference_velocity(t, xy, g, 0.5, causal=True)
+    assert np.isnan(vc[t < 1.0 - 1e-9]).all() and np.isfinite(vc[t >= 1.0]).all()
+    # two groups never mix
+    g2 = (t >= 2.5).astype(np.int64)
+    v2 = finite_difference_velocity(t, xy, g2, 0.5)
+    assert np.isnan(v2[(t > 2.0 + 1e-9) & (t < 3.0 - 1e-9)]).all()
+
+
+def test_velocity_term_tells_apart_a_person_the_biased_tag_sits_next_to():
+    """The tag's position is biased 0.6 m towards a bystander walking north, while its
+    carrier walks east: positions alone favour the bystander near the crossing; the
+    velocity term picks the carrier."""
+    t = np.round(np.arange(0.0, 6.0, 0.1), 6)
+    carrier = np.column_stack([0.8 * (t - 3.0), np.zeros_like(t)])
+    bystander = np.column_stack([np.full_like(t, 0.0), 0.8 * (t - 3.0) + 0.6])
+    tag_xy = carrier + np.array([0.0, 0.6])  # NLoS-like bias towards the bystander's side
+    tt = tags(t, "A", tag_xy, np.eye(2) * 0.3 ** 2)
+    near = (t > 2.5) & (t < 3.5)
+    tr = Tracklets.concat([tracklet(t[near], 1, carrier[near], np.eye(2) * 0.2 ** 2),
+                           tracklet(t[near], 2, bystander[near], np.eye(2) * 0.2 ** 2)])
+    # velocities need the tracks beyond the crossing window
+    full = Tracklets.concat([tracklet(t, 1, carrier, np.eye(2) * 0.2 ** 2),
+                             tracklet(t, 2, bystander, np.eye(2) * 0.2 ** 2)])
+    pos = compute_costs(tt, tr, 5.0)
+    assert pos.cost[0, 1] <= pos.cost[0, 0]  # positions alone: the bystander is as close
+    vel = compute_costs(tt, full, 5.0, velocity_sd_mps=0.3, velocity_half_s=0.5)
+    sel = np.isin(np.arange(len(full)), np.flatnonzero((full.t_s > 2.5) & (full.t_s < 3.5)))
+    d = vel.row_dist[0]
+    mean_car = np.nanmean(d[sel & (full.track_id == 1)])
+    mean_by = np.nanmean(d[sel & (full.track_id == 2)])
+    assert mean_car < mean_by

@@ -110,7 +110,8 @@ def test_running_sums_equal_costs_recomputed_on_the_window():
                      np.broadcast_to(np.eye(2) * 0.02, (2 * n, 2, 2)).copy(),
                      np.zeros(2 * n, np.int64))
     window = 6.0
-    om = OnlineMatcher(PARAMS, MatchingConfig(), window_s=window)
+    # (velocities: offline central differences, online causal ones; positions only here)
+    om = OnlineMatcher(PARAMS, MatchingConfig(velocity_sd_mps=None), window_s=window)
     tr = sc.tracklets
     prev = -np.inf
     for now in (3.0, 7.4, 12.0, 16.6):
@@ -262,3 +263,22 @@ def test_online_chains_are_gated_by_where_the_last_fragment_ended():
     late2 = (near.track_id == 2) & (near.t_s >= 11.5)  # enough own moments to be admissible
     assert (ids_near.tag_id[late2] == "A").all()
     assert (ids_far.tag_id[far.track_id == 2] == "").all()
+
+
+def test_online_velocities_are_causal_and_exact_on_straight_walks():
+    """A tracklet walking at constant velocity gets exactly that velocity once it has
+    ``2 velocity_half_s`` of history (NaN before), from rows up to each row only."""
+    cfg = MatchingConfig(velocity_half_s=0.5, online_velocity=True)
+    om = OnlineMatcher(PARAMS, cfg)
+    t = np.round(np.arange(0.0, 3.0, 0.1), 6)
+    xy = np.column_stack([0.8 * t + 1.0, -0.3 * t])
+    v = np.vstack([om._row_velocities(t[k:k + 1], np.zeros(1, np.int64), xy[k:k + 1])
+                   for k in range(len(t))])
+    early = t < 1.0 - 1e-9
+    assert np.isnan(v[early]).all()
+    np.testing.assert_allclose(v[~early], np.tile([0.8, -0.3], ((~early).sum(), 1)),
+                               atol=1e-9)
+
+    # off by default online: no velocities at all
+    off = OnlineMatcher(PARAMS, MatchingConfig(velocity_half_s=0.5))
+    assert np.isnan(off._row_velocities(t, np.zeros(len(t), np.int64), xy)).all()

@@ -165,8 +165,60 @@ def distances_packed(t_tag: np.ndarray, p_tag: np.ndarray, t_rows: np.ndarray,
     c = c + p_rows[:, 4]
     det = a * c - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
-        d = np.sqrt((c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det)
+        d2 = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+        if p_tag.shape[1] >= 8 and p_rows.shape[1] >= 8:
+            # velocities (columns 5, 6) with a per-axis variance each (column 7): the
+            # distance is the root mean of the position and velocity terms per dimension
+            var_v = q[:, 7] + p_rows[:, 7]
+            dv2 = ((q[:, 5] - p_rows[:, 5]) ** 2 + (q[:, 6] - p_rows[:, 6]) ** 2) / var_v
+            d2 = np.where(np.isfinite(dv2), 0.5 * (d2 + dv2), d2)
+        d = np.sqrt(d2)
     return np.where(certain & (det > 0) & (a > 0), d, np.nan)
+
+
+def finite_difference_velocity(t: np.ndarray, xy: np.ndarray, group: np.ndarray,
+                               half_s: float, causal: bool = False) -> np.ndarray:
+    """Velocities of sampled tracks by a finite difference over ``+-half_s`` (or, causal,
+    over the ``2 half_s`` before), NaN where the window leaves the track's samples.
+
+    Args:
+        t: (n,) sample times.
+        xy: (n, 2) positions (NaN rows are skipped).
+        group: (n,) which track each sample belongs to.
+        half_s: Half-width of the difference window, seconds.
+        causal: Look back only.
+
+    Returns:
+        (n, 2) velocities.
+    """
+    out = np.full((len(t), 2), np.nan)
+    ok = np.isfinite(xy).all(1) & np.isfinite(t)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0 or half_s <= 0:
+        return out
+    order = idx[np.lexsort((t[idx], group[idx]))]
+    g = group[order]
+    bounds = np.flatnonzero(np.r_[True, g[1:] != g[:-1], True])
+    for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
+        r = order[lo:hi]
+        tt = t[r]
+        if len(r) < 2:
+            continue
+        t_hi = tt if causal else tt + half_s
+        t_lo = tt - (2.0 * half_s if causal else half_s)
+        inside = (t_lo >= tt[0]) & (t_hi <= tt[-1])
+        if not inside.any():
+            continue
+        p_hi = np.column_stack([np.interp(t_hi, tt, xy[r, k]) for k in range(2)])
+        p_lo = np.column_stack([np.interp(t_lo, tt, xy[r, k]) for k in range(2)])
+        v = (p_hi - p_lo) / (2.0 * half_s)
+        out[r[inside]] = v[inside]
+    return out
+
+
+def with_velocity(packed: np.ndarray, velocity: np.ndarray, var_mps2: float) -> np.ndarray:
+    """Packed states with velocity columns 5, 6 and their per-axis variance column 7."""
+    return np.column_stack([packed, velocity, np.full(len(packed), var_mps2)])
 
 
 def moment_terms(t_tag: np.ndarray, p_tag: np.ndarray, t_rows: np.ndarray,
@@ -399,7 +451,8 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
                   min_common: int = 20, default_ground_var_m2: float = 0.1,
                   max_interp_gap_s: float = 1.0, smoothed: bool | str = False,
                   max_moment_distance: float = np.inf, camera_xy_m: np.ndarray | None = None,
-                  scale_sd: float = 0.0) -> PairCosts:
+                  scale_sd: float = 0.0, velocity_sd_mps: float | None = None,
+                  velocity_half_s: float = 0.5) -> PairCosts:
     """All tag-tracklet costs of a recording (vectorised over rows, one pass per tag).
 
     Args:
@@ -433,10 +486,19 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
     row_dist = np.full((K, R), np.nan)
     fit = camera_xy_m is not None and scale_sd > 0
     o_rows, v_rows = scale_rows(tracklets, camera_xy_m if fit else None)
+    use_v = velocity_sd_mps is not None and not fit
+    if use_v:
+        var_half = 0.5 * float(velocity_sd_mps) ** 2
+        p_rows = with_velocity(p_rows, finite_difference_velocity(
+            t_rows, tracklets.xy_world_m, row_track, velocity_half_s), var_half)
     for i, tid in enumerate(tag_ids):
         t, xy, cov, _ = tag_arrays(tag_tracks, tid, smoothed)
         if not fit:
-            row_dist[i] = distances_packed(t, pack_states(xy, cov), t_rows, p_rows, u_th,
+            p_tag = pack_states(xy, cov)
+            if use_v:
+                p_tag = with_velocity(p_tag, finite_difference_velocity(
+                    t, xy, np.zeros(len(t), np.int64), velocity_half_s), var_half)
+            row_dist[i] = distances_packed(t, p_tag, t_rows, p_rows, u_th,
                                            max_interp_gap_s)
             continue
         a, b, c = moment_terms(t, pack_states(xy, cov), t_rows, p_rows, o_rows, v_rows,

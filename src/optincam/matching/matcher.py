@@ -145,6 +145,22 @@ class MatchingConfig:
             head-width ground positions fitted in the costs (``costs.fit_scales``).
             Default 0: no fit (measured: it lets wrong pairs fit as well as true ones,
             see docs/RESULTS.md).
+        velocity_sd_mps: Beyond the paper: each moment also compares velocities. The
+            tag's and the tracklet's ground velocities are finite differences of their
+            positions over ``+-velocity_half_s`` (offline; online the ``2
+            velocity_half_s`` before the moment, causal), and the moment's distance
+            becomes ``sqrt((D_pos^2 + D_vel^2) / 2)``, ``D_vel`` the velocity difference
+            over this per-axis standard deviation (the root mean over the four
+            dimensions keeps costs on the paper's scale, so ``c_th`` keeps its
+            meaning). A moment without both velocities keeps ``D_pos``. Two people
+            side by side are told apart by where they go, and a biased UWB position
+            (NLoS) biases its velocity much less. Default 0.4 m/s (the spread of true
+            pairs on the simulator is 0.25 m/s per axis at 1 s); None: positions only.
+        velocity_half_s: Half-width of the velocity difference. Default 1.0 s.
+        online_velocity: Use the velocity term online too. Default False: the causal
+            velocities of the filtered tag states are too noisy (on the simulator's
+            development seeds online recall fell from 0.171 to 0.152 with it; offline
+            it rose from 0.512 to 0.583 at lower misidentification).
         chain_jump_m, chain_speed_mps: A fragment continues another in a chain only if
             it starts within ``chain_jump_m + chain_speed_mps * gap`` of where the other
             ended (ground positions). Defaults 1.0 m and 1.5 m/s; inf: no gate.
@@ -175,6 +191,9 @@ class MatchingConfig:
     scale_sd: float = 0.0
     chain_jump_m: float = 1.0
     chain_speed_mps: float = 1.5
+    velocity_sd_mps: float | None = 0.4
+    velocity_half_s: float = 1.0
+    online_velocity: bool = False
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -199,6 +218,10 @@ class MatchingConfig:
         for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.velocity_sd_mps is not None and not float(self.velocity_sd_mps) > 0:
+            raise ValueError(f"velocity_sd_mps must be > 0 or None, got {self.velocity_sd_mps}")
+        if not float(self.velocity_half_s) > 0:
+            raise ValueError(f"velocity_half_s must be > 0, got {self.velocity_half_s}")
         for name in ("scale_sd", "chain_jump_m", "chain_speed_mps"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -456,7 +479,9 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                        default_ground_var_m2=cfg.default_ground_var_m2,
                        max_interp_gap_s=cfg.max_interp_gap_s,
                        smoothed=cfg.smoothed_tags, max_moment_distance=cfg.max_moment_distance,
-                       camera_xy_m=camera_xy_m, scale_sd=cfg.scale_sd)
+                       camera_xy_m=camera_xy_m, scale_sd=cfg.scale_sd,
+                       velocity_sd_mps=cfg.velocity_sd_mps,
+                       velocity_half_s=cfg.velocity_half_s)
     asg = solve_assignment(pc.gated(params.c_th), pc.start_s, pc.end_s, params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                            method=cfg.solver,  # type: ignore[arg-type]
@@ -563,7 +588,7 @@ class _TagState:
     """One tag in the online matcher: its readings, and its moments in the window."""
 
     def __init__(self) -> None:
-        self.readings = _Columns({"t": (np.float64, ()), "p": (np.float64, (5,))})
+        self.readings = _Columns({"t": (np.float64, ()), "p": (np.float64, (8,))})
         self.valid_t = _Columns({"t": (np.float64, ())})
         self.moments = _Columns({"t": (np.float64, ()), "slot": (np.int64, ()),
                                  "d": (np.float64, ())})
@@ -632,9 +657,10 @@ class OnlineMatcher:
         self._S = np.zeros((0, 64))
         self._N = np.zeros((0, 64), np.int64)
         self._rows = _Columns({"t": (np.float64, ()), "slot": (np.int64, ()),
-                               "p": (np.float64, (5,))})
+                               "p": (np.float64, (8,))})
         self._row_base = 0
         self._last_row_t = -math.inf
+        self._hist: dict[int, tuple[list[float], list[float], list[float]]] = {}
         self._dirty = False
         self._tag_of = np.full(64, -1, np.int64)
         self._conf = np.zeros(64)
@@ -752,7 +778,8 @@ class OnlineMatcher:
             st = self._tags[i]
             if t[sel[0]] < st.last_t:
                 raise ValueError(f"tag {tid!r}: rows out of time order")
-            st.readings.append(t=t[sel], p=pack_states(xy[sel], cov[sel]))
+            st.readings.append(t=t[sel], p=self._with_velocity(
+                pack_states(xy[sel], cov[sel]), self._tag_velocities(st, t[sel], xy[sel])))
             ok = measured[sel] & (max_eig_2x2(cov[sel]) <= u_th)
             st.valid_t.append(t=t[sel][ok])
 
@@ -772,7 +799,58 @@ class OnlineMatcher:
             rev = fin[::-1]
             unset = ~np.isfinite(self._first_xy[slots[rev], 0])
             self._first_xy[slots[rev[unset]]] = xy[rev[unset]]  # the first one stays
-        self._rows.append(t=t, slot=slots, p=pack_states(xy, cov))
+        self._rows.append(t=t, slot=slots, p=self._with_velocity(
+            pack_states(xy, cov), self._row_velocities(t, slots, xy)))
+
+    @property
+    def _velocity_sd(self) -> float | None:
+        cfg = self.config
+        return cfg.velocity_sd_mps if cfg.online_velocity else None
+
+    def _with_velocity(self, packed: np.ndarray, v: np.ndarray) -> np.ndarray:
+        sd = self._velocity_sd
+        var = 0.5 * float(sd) ** 2 if sd is not None else np.nan
+        return np.column_stack([packed, v, np.full(len(packed), var)])
+
+    def _row_velocities(self, t: np.ndarray, slots: np.ndarray, xy: np.ndarray
+                        ) -> np.ndarray:
+        """Causal velocities of new rows (time-sorted): each row's ground position less
+        its tracklet's position ``2 velocity_half_s`` earlier (interpolated between that
+        tracklet's earlier rows), over that time; NaN without such history."""
+        out = np.full((len(t), 2), np.nan)
+        if self._velocity_sd is None:
+            return out
+        span = 2.0 * self.config.velocity_half_s
+        for k in np.flatnonzero(np.isfinite(xy).all(1)).tolist():
+            h = self._hist.setdefault(int(slots[k]), ([], [], []))
+            ht, hx, hy = h
+            tk = float(t[k])
+            t0 = tk - span
+            if ht and ht[0] <= t0:
+                out[k, 0] = (xy[k, 0] - np.interp(t0, ht, hx)) / span
+                out[k, 1] = (xy[k, 1] - np.interp(t0, ht, hy)) / span
+            ht.append(tk)
+            hx.append(float(xy[k, 0]))
+            hy.append(float(xy[k, 1]))
+            while len(ht) > 2 and ht[1] <= t0:  # keep one sample at or before t0
+                del ht[0], hx[0], hy[0]
+        return out
+
+    def _tag_velocities(self, st: _TagState, t: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """Causal velocities of a tag's new readings (as :meth:`_row_velocities`)."""
+        out = np.full((len(t), 2), np.nan)
+        if self._velocity_sd is None or len(t) == 0:
+            return out
+        span = 2.0 * self.config.velocity_half_s
+        old = st.readings
+        all_t = np.concatenate([old["t"], t])
+        all_x = np.concatenate([old["p"][:, 0], xy[:, 0]])
+        all_y = np.concatenate([old["p"][:, 1], xy[:, 1]])
+        t0 = t - span
+        ok = t0 >= all_t[0]
+        out[ok, 0] = (xy[ok, 0] - np.interp(t0[ok], all_t, all_x)) / span
+        out[ok, 1] = (xy[ok, 1] - np.interp(t0[ok], all_t, all_y)) / span
+        return out
 
     def _advance(self, now: float) -> None:
         """Make the moments that became decidable, and drop those that left the window."""
