@@ -17,6 +17,13 @@ covariance (a configurable isotropic default where the tracklet gives none). The
 pair is the mean of ``D`` over its valid moments; pairs with fewer than ``min_common``
 valid moments are inadmissible (too young to judge: a privacy rule, not only a statistical
 one).
+
+Beyond the paper (``velocity_sd_mps``, the matcher's default offline): when both the tag
+and the tracklet row have a ground velocity (finite differences of their positions,
+:func:`finite_difference_velocity`), a moment's distance is
+``sqrt((D_pos^2 + D_vel^2) / 2)``, ``D_vel`` the velocity difference over a per-axis
+standard deviation: the root mean over the four dimensions keeps the cost on the
+position-only scale. Moments without both velocities keep ``D_pos``.
 """
 
 from __future__ import annotations
