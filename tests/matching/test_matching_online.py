@@ -279,6 +279,8 @@ def test_online_velocities_are_causal_and_exact_on_straight_walks():
     np.testing.assert_allclose(v[~early], np.tile([0.8, -0.3], ((~early).sum(), 1)),
                                atol=1e-9)
 
-    # off by default online: no velocities at all
-    off = OnlineMatcher(PARAMS, MatchingConfig(velocity_half_s=0.5))
+    # by default ("auto") only with tag states smoothed over at least velocity_half_s
+    off = OnlineMatcher(PARAMS, MatchingConfig(velocity_half_s=0.5), tag_lag_s=0.2)
     assert np.isnan(off._row_velocities(t, np.zeros(len(t), np.int64), xy)).all()
+    on = OnlineMatcher(PARAMS, MatchingConfig(velocity_half_s=0.5), tag_lag_s=0.5)
+    assert np.isfinite(on._row_velocities(t, np.zeros(len(t), np.int64), xy)[-1]).all()

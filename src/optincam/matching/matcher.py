@@ -157,10 +157,13 @@ class MatchingConfig:
             (NLoS) biases its velocity much less. Default 0.4 m/s (the spread of true
             pairs on the simulator is 0.25 m/s per axis at 1 s); None: positions only.
         velocity_half_s: Half-width of the velocity difference. Default 1.0 s.
-        online_velocity: Use the velocity term online too. Default False: the causal
-            velocities of the filtered tag states are too noisy (on the simulator's
-            development seeds online recall fell from 0.171 to 0.152 with it; offline
-            it rose from 0.512 to 0.583 at lower misidentification).
+        online_velocity: Use the velocity term online too: True, False, or ``"auto"``
+            (default): only when the tag states are fixed-lag smoothed over at least
+            ``velocity_half_s`` (an output delay of that much or more). The causal
+            velocities of filtered tag states are too noisy: on the simulator's
+            development seeds, at delay 0 online recall fell from 0.171 to 0.152 with
+            them; at delay 2 s (smoothed) it rose from 0.304 to 0.347 with less
+            misidentification (offline: 0.512 to 0.583).
         chain_jump_m, chain_speed_mps: A fragment continues another in a chain only if
             it starts within ``chain_jump_m + chain_speed_mps * gap`` of where the other
             ended (ground positions). Defaults 1.0 m and 1.5 m/s; inf: no gate.
@@ -193,7 +196,7 @@ class MatchingConfig:
     chain_speed_mps: float = 1.5
     velocity_sd_mps: float | None = 0.4
     velocity_half_s: float = 1.0
-    online_velocity: bool = False
+    online_velocity: bool | str = "auto"
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -218,6 +221,9 @@ class MatchingConfig:
         for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.online_velocity not in (True, False, "auto"):
+            raise ValueError(f"online_velocity must be true, false or 'auto', got "
+                             f"{self.online_velocity!r}")
         if self.velocity_sd_mps is not None and not float(self.velocity_sd_mps) > 0:
             raise ValueError(f"velocity_sd_mps must be > 0 or None, got {self.velocity_sd_mps}")
         if not float(self.velocity_half_s) > 0:
@@ -805,7 +811,10 @@ class OnlineMatcher:
     @property
     def _velocity_sd(self) -> float | None:
         cfg = self.config
-        return cfg.velocity_sd_mps if cfg.online_velocity else None
+        on = cfg.online_velocity
+        if on == "auto":
+            on = self.tag_lag_s >= cfg.velocity_half_s
+        return cfg.velocity_sd_mps if on else None
 
     def _with_velocity(self, packed: np.ndarray, v: np.ndarray) -> np.ndarray:
         sd = self._velocity_sd
