@@ -231,3 +231,25 @@ def test_velocity_term_tells_apart_a_person_the_biased_tag_sits_next_to():
     mean_car = np.nanmean(d[sel & (full.track_id == 1)])
     mean_by = np.nanmean(d[sel & (full.track_id == 2)])
     assert mean_car < mean_by
+
+
+def test_no_velocity_across_a_dropout():
+    """A track that stops for 3 s and resumes 5 m away: no velocity is made from windows
+    that span the dropout (central or causal), and the others stay exact."""
+    t = np.r_[np.round(np.arange(0.0, 3.0, 0.1), 6), np.round(np.arange(6.0, 9.0, 0.1), 6)]
+    xy = np.column_stack([0.5 * t + np.where(t >= 6.0, 5.0, 0.0), np.zeros_like(t)])
+    g = np.zeros(len(t), np.int64)
+    for causal in (False, True):
+        v = finite_difference_velocity(t, xy, g, 0.5, causal=causal, max_gap_s=1.0)
+        ok = np.isfinite(v).all(1)
+        assert ok.any()
+        np.testing.assert_allclose(v[ok, 0], 0.5, atol=1e-9)
+        # windows reaching into the dropout have no velocity
+        lo = t - (1.0 if causal else 0.5)
+        hi = t if causal else t + 0.5
+        into = (hi > 2.9 + 1e-9) & (lo < 6.0 - 1e-9)
+        assert not (ok & into).any()
+        assert (ok & ~into & (lo >= 0) & (hi <= t[-1])).sum() > 20
+    # without the guard the dropout leaks a 5 m jump into the velocity
+    v = finite_difference_velocity(t, xy, g, 0.5, max_gap_s=np.inf)
+    assert np.nanmax(v[:, 0]) > 1.0

@@ -184,9 +184,12 @@ def distances_packed(t_tag: np.ndarray, p_tag: np.ndarray, t_rows: np.ndarray,
 
 
 def finite_difference_velocity(t: np.ndarray, xy: np.ndarray, group: np.ndarray,
-                               half_s: float, causal: bool = False) -> np.ndarray:
+                               half_s: float, causal: bool = False,
+                               max_gap_s: float = 1.0) -> np.ndarray:
     """Velocities of sampled tracks by a finite difference over ``+-half_s`` (or, causal,
-    over the ``2 half_s`` before), NaN where the window leaves the track's samples.
+    over the ``2 half_s`` before), NaN where the window leaves the track's samples or
+    spans a gap between two samples longer than ``max_gap_s`` (no velocity across a
+    dropout).
 
     Args:
         t: (n,) sample times.
@@ -194,6 +197,7 @@ def finite_difference_velocity(t: np.ndarray, xy: np.ndarray, group: np.ndarray,
         group: (n,) which track each sample belongs to.
         half_s: Half-width of the difference window, seconds.
         causal: Look back only.
+        max_gap_s: Longest gap between samples inside a window.
 
     Returns:
         (n, 2) velocities.
@@ -213,7 +217,7 @@ def finite_difference_velocity(t: np.ndarray, xy: np.ndarray, group: np.ndarray,
             continue
         t_hi = tt if causal else tt + half_s
         t_lo = tt - (2.0 * half_s if causal else half_s)
-        inside = (t_lo >= tt[0]) & (t_hi <= tt[-1])
+        inside = (t_lo >= tt[0]) & (t_hi <= tt[-1]) & ~spans_gap(tt, t_lo, t_hi, max_gap_s)
         if not inside.any():
             continue
         p_hi = np.column_stack([np.interp(t_hi, tt, xy[r, k]) for k in range(2)])
@@ -221,6 +225,24 @@ def finite_difference_velocity(t: np.ndarray, xy: np.ndarray, group: np.ndarray,
         v = (p_hi - p_lo) / (2.0 * half_s)
         out[r[inside]] = v[inside]
     return out
+
+
+def spans_gap(t: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray, max_gap_s: float
+              ) -> np.ndarray:
+    """(m,) bool: the interval ``[t_lo, t_hi]`` overlaps a gap between consecutive sorted
+    samples ``t`` longer than ``max_gap_s``."""
+    if len(t) < 2:
+        return np.zeros(len(t_lo), bool)
+    big = np.diff(t) > max_gap_s  # gap k lies between t[k] and t[k + 1]
+    if not big.any():
+        return np.zeros(len(t_lo), bool)
+    cum = np.r_[0, np.cumsum(big)]
+    # gaps k with t[k + 1] > t_lo and t[k] < t_hi
+    k_first = np.searchsorted(t, t_lo, side="right") - 1  # the gap starting at or before
+    k_last = np.searchsorted(t, t_hi, side="left")  # gaps k < k_last start before t_hi
+    k_first = np.clip(k_first, 0, len(big))
+    k_last = np.clip(k_last, 0, len(big))
+    return cum[k_last] - cum[k_first] > 0
 
 
 def with_velocity(packed: np.ndarray, velocity: np.ndarray, var_mps2: float) -> np.ndarray:
@@ -497,14 +519,16 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
     if use_v:
         var_half = 0.5 * float(velocity_sd_mps) ** 2
         p_rows = with_velocity(p_rows, finite_difference_velocity(
-            t_rows, tracklets.xy_world_m, row_track, velocity_half_s), var_half)
+            t_rows, tracklets.xy_world_m, row_track, velocity_half_s,
+            max_gap_s=max_interp_gap_s), var_half)
     for i, tid in enumerate(tag_ids):
         t, xy, cov, _ = tag_arrays(tag_tracks, tid, smoothed)
         if not fit:
             p_tag = pack_states(xy, cov)
             if use_v:
                 p_tag = with_velocity(p_tag, finite_difference_velocity(
-                    t, xy, np.zeros(len(t), np.int64), velocity_half_s), var_half)
+                    t, xy, np.zeros(len(t), np.int64), velocity_half_s,
+                    max_gap_s=max_interp_gap_s), var_half)
             row_dist[i] = distances_packed(t, p_tag, t_rows, p_rows, u_th,
                                            max_interp_gap_s)
             continue

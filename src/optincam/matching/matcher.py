@@ -83,6 +83,7 @@ from optincam.matching.costs import (
     has_smoothed,
     max_eig_2x2,
     pack_states,
+    spans_gap,
     tag_arrays,
     tag_states,
     used_mask,
@@ -835,7 +836,9 @@ class OnlineMatcher:
             ht, hx, hy = h
             tk = float(t[k])
             t0 = tk - span
-            if ht and ht[0] <= t0:
+            if ht and ht[0] <= t0 and not spans_gap(
+                    np.array([*ht, tk]), np.array([t0]), np.array([tk]),
+                    self.config.max_interp_gap_s)[0]:
                 out[k, 0] = (xy[k, 0] - np.interp(t0, ht, hx)) / span
                 out[k, 1] = (xy[k, 1] - np.interp(t0, ht, hy)) / span
             ht.append(tk)
@@ -856,7 +859,7 @@ class OnlineMatcher:
         all_x = np.concatenate([old["p"][:, 0], xy[:, 0]])
         all_y = np.concatenate([old["p"][:, 1], xy[:, 1]])
         t0 = t - span
-        ok = t0 >= all_t[0]
+        ok = (t0 >= all_t[0]) & ~spans_gap(all_t, t0, t, self.config.max_interp_gap_s)
         out[ok, 0] = (xy[ok, 0] - np.interp(t0[ok], all_t, all_x)) / span
         out[ok, 1] = (xy[ok, 1] - np.interp(t0[ok], all_t, all_y)) / span
         return out
