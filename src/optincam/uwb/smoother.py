@@ -167,29 +167,58 @@ def smooth_history(h: FilterHistory, lag_s: float = math.inf) -> SmoothedStates:
         xpn[bad] = 0.0
         Ppn[bad] = 0.0
 
-    chain_end = np.flatnonzero(last)[chain]  # (m,) index of the last row of the chain
-    if math.isinf(lag_s):
-        # backward pass, all chains at once, by distance from the chain's end
-        dist = chain_end - np.arange(m)
-        sx, sP = x.copy(), P.copy()
-        for d in range(1, int(dist.max()) + 1):
-            i = np.flatnonzero(dist == d)
-            sx[i], sP[i] = _back_step(x[i], P[i], C[i], xpn[i], Ppn[i], sx[i + 1], sP[i + 1])
-    else:
-        # from the last row j of the chain with t_j <= t_k + lag, backwards to k
-        cur = np.minimum(_last_within(t, chain, lag_s), chain_end)
-        sx, sP = x[cur].copy(), P[cur].copy()
-        ar = np.arange(m)
-        while True:
-            sel = np.flatnonzero(cur > ar)
-            if len(sel) == 0:
-                break
-            i = cur[sel] - 1
-            sx[sel], sP[sel] = _back_step(x[i], P[i], C[i], xpn[i], Ppn[i], sx[sel], sP[sel])
-            cur[sel] = i
+    sx, sP = rts_backward(t, chain, x, P, C, xpn, Ppn, lag_s)
     xs[rows] = sx
     Ps[rows] = make_pd(sP)
     return SmoothedStates(xs, Ps, float(lag_s))
+
+
+def rts_backward(t: np.ndarray, chain: np.ndarray, x: np.ndarray, P: np.ndarray,
+                 C: np.ndarray, x_prior_next: np.ndarray, P_prior_next: np.ndarray,
+                 lag_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Batched Rauch-Tung-Striebel backward pass, full or fixed-lag, for any state size.
+
+    Rows are sorted by chain (one filter run each), then by time; row ``k`` and ``k + 1``
+    of one chain are consecutive filter steps.
+
+    Args:
+        t: (m,) row times.
+        chain: (m,) chain index of each row: 0, 1, ... in row order.
+        x: (m, d) filtered states.
+        P: (m, d, d) their covariances.
+        C: (m, d, d) smoother gains of rows with a successor in their chain.
+        x_prior_next: (m, d) the prior predicted for the next row of the chain.
+        P_prior_next: (m, d, d) its covariance.
+        lag_s: inf: every row smoothed with its whole chain (one pass, by distance from
+            the chain's end); a number: with the rows up to ``lag_s`` after it.
+
+    Returns:
+        ``(xs, Ps)``: smoothed states and (symmetric) covariances.
+    """
+    m = len(t)
+    last = np.r_[chain[1:] != chain[:-1], True] if m else np.zeros(0, bool)
+    chain_end = np.flatnonzero(last)[chain]  # (m,) index of the last row of the chain
+    if math.isinf(lag_s):
+        dist = chain_end - np.arange(m)
+        sx, sP = x.copy(), P.copy()
+        for d in range(1, int(dist.max(initial=0)) + 1):
+            i = np.flatnonzero(dist == d)
+            sx[i], sP[i] = _back_step(x[i], P[i], C[i], x_prior_next[i], P_prior_next[i],
+                                      sx[i + 1], sP[i + 1])
+        return sx, sP
+    # from the last row j of the chain with t_j <= t_k + lag, backwards to k
+    cur = np.minimum(_last_within(t, chain, lag_s), chain_end)
+    sx, sP = x[cur].copy(), P[cur].copy()
+    ar = np.arange(m)
+    while True:
+        sel = np.flatnonzero(cur > ar)
+        if len(sel) == 0:
+            break
+        i = cur[sel] - 1
+        sx[sel], sP[sel] = _back_step(x[i], P[i], C[i], x_prior_next[i], P_prior_next[i],
+                                      sx[sel], sP[sel])
+        cur[sel] = i
+    return sx, sP
 
 
 def _last_within(t: np.ndarray, chain: np.ndarray, lag_s: float) -> np.ndarray:

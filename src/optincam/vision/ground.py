@@ -37,6 +37,7 @@ import numpy as np
 
 from optincam.geometry.camera import CameraModel
 from optincam.io.tables import Tracklets
+from optincam.uwb.smoother import rts_backward
 
 
 @dataclass(frozen=True)
@@ -237,29 +238,16 @@ def smooth_log_head_width(track_id: np.ndarray, t_s: np.ndarray, width_px: np.nd
     if lag > 0:
         # gains C_k = Pf_k F^T Pp_{k+1}^-1 for rows with a successor
         C = np.zeros((m, 2, 2))
+        xpn = np.zeros((m, 2))
+        Ppn = np.zeros((m, 2, 2))
         k = np.flatnonzero(~last)
         if len(k):
             F = np.zeros((len(k), 2, 2))
             F[:, 0, 0] = F[:, 1, 1] = 1.0
             F[:, 0, 1] = dt_next[k]
             C[k] = Pf[k] @ np.swapaxes(F, 1, 2) @ np.linalg.inv(Pp[k + 1])
-        end = np.flatnonzero(last)[np.cumsum(first) - 1]
-        if math.isinf(lag):
-            cur = end.copy()
-        else:
-            key = (np.cumsum(first) - 1) * (float(np.ptp(t)) + lag + 1.0) + (t - t.min())
-            cur = np.minimum(np.searchsorted(key, key + lag, side="right") - 1, end)
-        xs, Ps = xf[cur].copy(), Pf[cur].copy()
-        ar = np.arange(m)
-        while True:
-            sel = np.flatnonzero(cur > ar)
-            if len(sel) == 0:
-                break
-            i = cur[sel] - 1
-            Ci = C[i]
-            xs[sel] = xf[i] + (Ci @ (xs[sel] - xp[i + 1])[:, :, None])[:, :, 0]
-            Ps[sel] = Pf[i] + Ci @ (Ps[sel] - Pp[i + 1]) @ np.swapaxes(Ci, 1, 2)
-            cur[sel] = i
+            xpn[k], Ppn[k] = xp[k + 1], Pp[k + 1]
+        xs, Ps = rts_backward(t, np.cumsum(first) - 1, xf, Pf, C, xpn, Ppn, lag)
     out[idx] = xs[:, 0]
     var_out[idx] = np.maximum(Ps[:, 0, 0], 1e-8)
     return out, var_out
