@@ -53,8 +53,10 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -77,6 +79,7 @@ from optincam.uwb.tracker import UwbTrackerConfig
 from optincam.vision.ground import GroundConfig, head_ground_positions
 from optincam.vision.tracking import PersonTrackerConfig, track_people
 
+T = TypeVar("T")
 DELAYS = (0.0, 0.5, 1.0, 2.0)
 CASES = [(n, 1) for n in (8, 12, 16, 20, 23)] + [(8, k) for k in (2, 3, 4, 5)]
 
@@ -147,19 +150,42 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
     return cal, info
 
 
-def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
-             delays: tuple[float, ...] = DELAYS, budget: int = 240,
-             config_path: str | None = None) -> dict[str, dict]:
-    """Simulate one scene and its walk, calibrate, run offline and online at each delay."""
+def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir: Path,
+                  budget: int = 240) -> tuple[np.random.Generator, dict]:
+    """Simulate a scene (``rec_dir``, no video) and its walk, and write its
+    ``calibration.json`` (:func:`true_geometry_calibration`).
+
+    Returns:
+        ``(rng, info)``: the scene's generator, after these draws, and the calibration
+        info.
+    """
     rng = np.random.default_rng(seed)
     cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds)
     scene = simulate(cfg, rng)
     walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
-    rec = work / f"rec_{n_people}_{n_tags}_{seed}"
-    scene.write(rec, video=False)
+    scene.write(rec_dir, video=False)
     calib, info = true_geometry_calibration(walk, scene.calibration, rng,
-                                            rec / "nlos_model.json", budget)
-    calib.to_json(rec / "calibration.json")
+                                            rec_dir / "nlos_model.json", budget)
+    calib.to_json(rec_dir / "calibration.json")
+    return rng, info
+
+
+def run_jobs(fn: Callable[[tuple], T], jobs: list[tuple], workers: int) -> list[T]:
+    """``fn`` over ``jobs``, in ``workers`` spawned processes when more than one."""
+    if workers <= 1:
+        return [fn(j) for j in jobs]
+    from multiprocessing import get_context
+
+    with get_context("spawn").Pool(workers) as pool:
+        return pool.map(fn, jobs, chunksize=1)
+
+
+def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
+             delays: tuple[float, ...] = DELAYS, budget: int = 240,
+             config_path: str | None = None) -> dict[str, dict]:
+    """Simulate one scene and its walk, calibrate, run offline and online at each delay."""
+    rec = work / f"rec_{n_people}_{n_tags}_{seed}"
+    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget)
     gt = GroundTruth.from_csv(rec / "gt.csv")
     out: dict[str, dict] = {"calibration": info}
     base = RunConfig.from_json(config_path) if config_path else RunConfig()
@@ -199,13 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = str(Path(args.config).resolve()) if args.config else None
         jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg)
                 for n, k in CASES for s in range(args.seeds)]
-        if args.workers > 1:
-            from multiprocessing import get_context
-
-            with get_context("spawn").Pool(args.workers) as pool:
-                results = pool.map(_job, jobs, chunksize=1)
-        else:
-            results = [_job(j) for j in jobs]
+        results = run_jobs(_job, jobs, args.workers)
     for (n, k), r in results:
         for mode, v in r.items():
             table.setdefault((n, k), {}).setdefault(mode, []).append(v)

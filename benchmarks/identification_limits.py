@@ -24,6 +24,7 @@ Each prints ``recall_<variant>`` and ``mis_<variant>`` (means over all scenes) a
 ``max_mis_<variant>`` (largest per-case mean).
 
     .venv/bin/python benchmarks/identification_limits.py [--seeds 2] [--workers 2]
+        [--config run_config.json]
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from identification import CASES, true_geometry_calibration  # noqa: E402
+from identification import CASES, prepare_scene, run_jobs  # noqa: E402
 from optincam.config import RunConfig  # noqa: E402
 from optincam.evaluation.metrics import (  # noqa: E402
     evaluate_identities,
@@ -56,7 +57,6 @@ from optincam.pipeline import (  # noqa: E402
     make_tag_tracks,
     make_tracklets,
 )
-from optincam.sim import SceneConfig, simulate, simulate_calibration_walk  # noqa: E402
 from optincam.sim.scene import TagTruth  # noqa: E402
 
 VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle")
@@ -101,23 +101,16 @@ def true_tag_tracks(truth: TagTruth, rng: np.random.Generator, sd_m: float = 0.3
 
 
 def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float]]]:
-    n_people, n_tags, seed, seconds, tmp = args
-    rng = np.random.default_rng(seed)
-    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds)
-    scene = simulate(cfg, rng)
-    walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
+    n_people, n_tags, seed, seconds, tmp, config_path = args
     with tempfile.TemporaryDirectory(dir=tmp) as work:
         rec_dir = Path(work) / "rec"
-        scene.write(rec_dir, video=False)
-        calib, _ = true_geometry_calibration(walk, scene.calibration, rng,
-                                             rec_dir / "nlos_model.json")
-        calib.to_json(rec_dir / "calibration.json")
+        rng, _ = prepare_scene(n_people, n_tags, seed, seconds, rec_dir)
         calib = Calibration.from_json(rec_dir / "calibration.json")
         rec = load_recording(rec_dir)
         gt = GroundTruth.from_csv(rec_dir / "gt.csv")
         truth = TagTruth.from_csv(rec_dir / "tags_gt.csv")
         detector = load_nlos_detector(calib)
-    run = RunConfig()
+    run = RunConfig.from_json(config_path) if config_path else RunConfig()
     tracklets = make_tracklets(rec, calib, run)
     tags = make_tag_tracks(rec, calib, run, detector)
     out: dict[str, tuple[float, float]] = {}
@@ -146,18 +139,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=2, help="scenes per case (default 2)")
     p.add_argument("--seconds", type=float, default=60.0, help="scene length (default 60)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="a run configuration file (as for optincam run --config)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
+    cfg = str(args.config.resolve()) if args.config else None
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(n, k, 3000 + 97 * n + 13 * k + s, args.seconds, tmp)
+        jobs = [(n, k, 3000 + 97 * n + 13 * k + s, args.seconds, tmp, cfg)
                 for n, k in CASES for s in range(args.seeds)]
-        if args.workers > 1:
-            from multiprocessing import get_context
-
-            with get_context("spawn").Pool(args.workers) as pool:
-                results = pool.map(run_case, jobs, chunksize=1)
-        else:
-            results = [run_case(j) for j in jobs]
+        results = run_jobs(run_case, jobs, args.workers)
     by_case: dict[tuple[int, int], list[dict]] = {}
     for key, r in results:
         by_case.setdefault(key, []).append(r)

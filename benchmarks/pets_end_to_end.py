@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from optincam.config import RunConfig
 from optincam.evaluation.metrics import evaluate_identities
 from optincam.io.tables import GroundTruth
 from optincam.pipeline import RunResult, run_recording
@@ -51,12 +52,12 @@ DEFAULT_DATA = SHARED / "data" / "pets2009_s2l1"
 STAGES = ("load", "uwb_tracking", "person_tracking", "matching", "masking")
 
 
-def timed_run(rec: Path, out: Path, online: bool, detector: str, write_video: bool = True
-              ) -> tuple[RunResult, float]:
+def timed_run(rec: Path, out: Path, online: bool, detector: str, write_video: bool = True,
+              config: RunConfig | None = None) -> tuple[RunResult, float]:
     """One ``run_recording`` call and its wall time."""
     t0 = time.perf_counter()
     res = run_recording(rec, rec / "calibration_true.json", out, online=online,
-                        detector_path=detector, write_video=write_video)
+                        detector_path=detector, write_video=write_video, config=config)
     return res, time.perf_counter() - t0
 
 
@@ -80,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the tags (default 0)")
     p.add_argument("--tags", type=int, default=2, help="number of tags (default 2)")
     p.add_argument("--repeat", type=int, default=1, help="online runs, fastest kept")
+    p.add_argument("--config", type=Path, default=None,
+                   help="a run configuration file (as for optincam run --config)")
     p.add_argument("--keep", type=Path, default=None,
                    help="write the recording and runs here instead of a temporary folder")
     args = p.parse_args(argv)
@@ -93,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"SKIPPED: detector model not found at {model}")
         return 0
 
+    config = RunConfig.from_json(args.config) if args.config else None
     with tempfile.TemporaryDirectory(prefix="optincam_pets_e2e_") as tmp:
         work = args.keep or Path(tmp)
         t0 = time.perf_counter()
@@ -107,10 +111,12 @@ def main(argv: list[str] | None = None) -> int:
         gt = GroundTruth.from_csv(rec / "gt.csv")
         runs: list[tuple[RunResult, float]] = []
         for k in range(max(1, args.repeat)):
-            runs.append(timed_run(rec, work / f"online_{k}", True, args.detector))
+            runs.append(timed_run(rec, work / f"online_{k}", True, args.detector,
+                                  config=config))
             print(describe(f"online run {k}", *runs[-1]))
         online, wall = min(runs, key=lambda r: r[1])
-        offline, wall_off = timed_run(rec, work / "offline", False, args.detector)
+        offline, wall_off = timed_run(rec, work / "offline", False, args.detector,
+                                      config=config)
         print(describe("offline run", offline, wall_off))
         results = {}
         for mode, res in (("online", online), ("offline", offline)):
