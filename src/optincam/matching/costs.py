@@ -502,6 +502,10 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
             a person's head is wider or narrower than the calibrated average by a
             constant factor, which moves all their positions along the viewing rays.
         scale_sd: Prior standard deviation of that scale (0: no fit, the paper's costs).
+        velocity_sd_mps: Per-axis standard deviation of the velocity difference of the
+            velocity term (module docstring); None: positions only. Not combined with
+            the depth-scale fit (with ``scale_sd`` > 0 positions only).
+        velocity_half_s: Half-width of the velocities' central differences.
 
     Returns:
         The costs (see :class:`PairCosts`).

@@ -155,16 +155,15 @@ class MatchingConfig:
             dimensions keeps costs on the paper's scale, so ``c_th`` keeps its
             meaning). A moment without both velocities keeps ``D_pos``. Two people
             side by side are told apart by where they go, and a biased UWB position
-            (NLoS) biases its velocity much less. Default 0.4 m/s (the spread of true
-            pairs on the simulator is 0.25 m/s per axis at 1 s); None: positions only.
+            (NLoS) biases its velocity much less. Default 0.4 m/s; None: positions
+            only (see docs/RESULTS.md for both).
         velocity_half_s: Half-width of the velocity difference. Default 1.0 s.
         online_velocity: Use the velocity term online too: True, False, or ``"auto"``
             (default): only when the tag states are fixed-lag smoothed over at least
-            ``velocity_half_s`` (an output delay of that much or more). The causal
-            velocities of filtered tag states are too noisy: on the simulator's
-            development seeds, at delay 0 online recall fell from 0.171 to 0.152 with
-            them; at delay 2 s (smoothed) it rose from 0.304 to 0.347 with less
-            misidentification (offline: 0.512 to 0.583).
+            ``velocity_half_s`` (an output delay of that much or more), where it
+            raised online recall on the simulator; at shorter delays it cost recall
+            but lowered misidentification (``benchmarks/identification.py`` with
+            ``benchmarks/configs/online_velocity_always.json``; docs/RESULTS.md).
         chain_jump_m, chain_speed_mps: A fragment continues another in a chain only if
             it starts within ``chain_jump_m + chain_speed_mps * gap`` of where the other
             ended (ground positions). Defaults 1.0 m and 1.5 m/s; inf: no gate.

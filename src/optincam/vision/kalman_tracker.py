@@ -83,12 +83,12 @@ class KalmanTrackerParams:
             change of the frame's joint assignment that undoes it would cost, in the
             negative log-likelihood ``d^2 + log det S``) is below this is contested:
             its track ends there (a pure fragment rather than a possible identity
-            switch). None: never. Default 4.0. Measured with 2.0 (longer fragments):
-            PETS MOTA 0.668 / IDF1 0.385 against 0.663 / 0.370 and held-out simulated
-            crowds offline recall 0.57 against 0.53, but misidentification rose: on the
-            PETS video with simulated tags online 8.0% against 3.5%
-            (``benchmarks/pets_end_to_end.py``), on other simulated seeds up to 6.1% per
-            case against 1.5% (``benchmarks/identification_limits.py``). Privacy first.
+            switch). None: never. Default 4.0. With 2.0 fragments are longer and PETS
+            tracking slightly better, but misidentification rose on the PETS video with
+            simulated tags and on simulated crowds (``benchmarks/pets.py
+            --contest-margin``, ``benchmarks/configs/contest_margin_2_positions_only.json``
+            with ``benchmarks/pets_end_to_end.py`` and ``identification_limits.py``;
+            figures in docs/RESULTS.md). Privacy first.
     """
 
     low_score_threshold: float = 0.35
