@@ -284,3 +284,41 @@ def test_online_velocities_are_causal_and_exact_on_straight_walks():
     assert np.isnan(off._row_velocities(t, np.zeros(len(t), np.int64), xy)).all()
     on = OnlineMatcher(PARAMS, MatchingConfig(velocity_half_s=0.5), tag_lag_s=0.5)
     assert np.isfinite(on._row_velocities(t, np.zeros(len(t), np.int64), xy)[-1]).all()
+
+
+def test_a_rival_under_a_new_track_id_still_masks_online():
+    """Someone walks beside the carrier; the carrier's track is cut (a new id starts where
+    it ended). Online the new fragment is too young to be compared, and without
+    ``rival_persists`` the one walking beside is revealed in that gap."""
+    rng = np.random.default_rng(23)
+    tu = np.arange(0.0, 20.0 + 1e-9, 0.2)
+    n = len(tu)
+    path = np.column_stack([0.5 * tu, np.zeros(n)])
+    tags = TagTracks(t_s=tu, tag_id=np.full(n, "A", object),
+                     xyz_world_m=np.column_stack([path + rng.normal(0, 0.05, (n, 2)),
+                                                  np.ones(n)]),
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * 0.4 ** 2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+
+    def seg(t0: float, t1: float, dy: float) -> tuple[np.ndarray, np.ndarray]:
+        t = np.round(np.arange(t0, t1 + 1e-9, 0.1), 6)
+        return t, np.column_stack([0.5 * t, np.full(len(t), dy)]) + rng.normal(
+            0, 0.05, (len(t), 2))
+
+    parts = {1: seg(5.0, 8.0, 0.0), 2: seg(0.0, 20.0, 0.4), 3: seg(8.4, 20.0, 0.0)}
+    t = np.concatenate([v[0] for v in parts.values()])
+    m = len(t)
+    rows = Tracklets(frame=np.round(t * 10).astype(int), t_s=t,
+                     track_id=np.concatenate([np.full(len(v[0]), k) for k, v in parts.items()]),
+                     xyxy=np.tile([10.0, 10.0, 50.0, 120.0], (m, 1)), score=np.ones(m),
+                     xy_world_m=np.vstack([v[1] for v in parts.values()]),
+                     ground_cov_m2=np.broadcast_to(np.eye(2) * 0.04, (m, 2, 2)).copy())
+    buddy = rows.track_id == 2
+    loose = match_online(tags, rows, PARAMS, MatchingConfig(rival_persists=False))
+    assert (loose.tag_id[buddy & (rows.t_s > 8.0)] == "A").any()  # the hole
+    ids = match_online(tags, rows, PARAMS, MatchingConfig())
+    assert (ids.tag_id[buddy] == "").all()
+    assert set(ids.extra["mask_reason"][buddy & (rows.t_s > 8.0)]) <= {"tracklet_rival",
+                                                                      "unassigned"}
+    # Offline the whole recording compares them: the one beside is not revealed either.
+    assert (match(tags, rows, PARAMS).tag_id[buddy] == "").all()

@@ -167,6 +167,14 @@ class MatchingConfig:
         chain_jump_m, chain_speed_mps: A fragment continues another in a chain only if
             it starts within ``chain_jump_m + chain_speed_mps * gap`` of where the other
             ended (ground positions). Defaults 1.0 m and 1.5 m/s; inf: no gate.
+        rival_persists: Online: a ``tracklet_rival`` stays a rival for ``chain_gap_s``
+            after its track ends, and a tracklet too young to be compared (fewer than
+            ``rival_min_common`` moments with the tag) counts as a rival while its mean
+            distance so far passes the ratio test (the person beside the carrier, just
+            appeared or back under a new track id after a cut). Offline every tracklet
+            is compared over the whole recording, so this is not needed.
+            Default True (on the simulator it cut online misidentification several
+            fold; docs/RESULTS.md).
     """
 
     min_common_moments: int = 20
@@ -197,6 +205,7 @@ class MatchingConfig:
     velocity_sd_mps: float | None = 0.4
     velocity_half_s: float = 1.0
     online_velocity: bool | str = "auto"
+    rival_persists: bool = True
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -989,6 +998,31 @@ class OnlineMatcher:
             ground_covariances(rows, self.config.default_ground_var_m2))
         return _identities(rows, names, conf, reason)
 
+    def _rival_active(self, slot: int, present: np.ndarray, t_f: float, tag: int) -> bool:
+        """Whether a tracklet (``slot``, assigned to tag index ``tag``) has a rival that
+        counts at frame time ``t_f``, with the slots ``present`` in the frame: one of its
+        rivals (:meth:`_solve`) is present; or, with ``rival_persists``, one of them is
+        within its span so far or ``chain_gap_s`` after it, or a present tracklet too
+        young to compare (fewer than ``rival_min_common`` moments with the tag, at least
+        one) is so far about as close to the tag."""
+        cfg = self.config
+        riv = self._rivals.get(slot)
+        if riv is not None:
+            if np.isin(riv, present).any():
+                return True
+            if cfg.rival_persists and ((self._first[riv] <= t_f)
+                                       & (t_f <= self._last[riv] + cfg.chain_gap_s)).any():
+                return True
+        if not cfg.rival_persists:
+            return False
+        n = self._N[tag, present]
+        young = present[(n >= 1) & (n < cfg.rival_min_common) & (present != slot)]
+        if len(young) == 0:
+            return False
+        own = self._S[tag, slot] / max(int(self._N[tag, slot]), 1)
+        theirs = self._S[tag, young] / self._N[tag, young]
+        return bool((theirs < cfg.ambiguity_ratio * max(own, cfg.ambiguity_floor)).any())
+
     def _decide(self, t_f: float, track_id: np.ndarray, xy: np.ndarray, cov: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = len(track_id)
@@ -1007,11 +1041,10 @@ class OnlineMatcher:
                 reason[(row_tag == i) & (reason == _R_OK)] = _R_STALE
         ok = reason == _R_OK
         reason[ok & self._tag_rival[np.maximum(slots, 0)]] = _R_TAGRIVAL
-        if cfg.check_tracklet_rivals and self._rivals:
+        if cfg.check_tracklet_rivals:
             present = slots[known]
             for r in np.nonzero(reason == _R_OK)[0]:
-                riv = self._rivals.get(int(slots[r]))
-                if riv is not None and np.isin(riv, present).any():
+                if self._rival_active(int(slots[r]), present, t_f, int(row_tag[r])):
                     reason[r] = _R_TRACKRIVAL
         K = len(self._tags)
         r = np.nonzero(reason == _R_OK)[0]
