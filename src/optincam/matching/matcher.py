@@ -100,7 +100,9 @@ class MatchingConfig:
 
     Attributes:
         min_common_moments: Fewest valid common moments (tracklet frames with a tag state
-            and a ground position) for a pair to be admissible. Default 20 (2 s at 10 fps).
+            and a ground position) for a pair to be admissible. Default 10 (1 s at 10
+            fps; the evidence minimum is the stronger test. With 20, online recall was
+            lower at the same misidentification on the simulator).
         default_ground_var_m2: Per-axis variance (m^2) of a tracklet ground position that
             comes without a covariance. Default 0.1 (0.32 m standard deviation).
         max_interp_gap_s: Longest interval between two tag outputs across which the tag
@@ -177,7 +179,7 @@ class MatchingConfig:
             fold; docs/RESULTS.md).
     """
 
-    min_common_moments: int = 20
+    min_common_moments: int = 10
     default_ground_var_m2: float = 0.1
     max_interp_gap_s: float = 1.0
     max_tag_gap_s: float = 1.0
