@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -101,10 +102,27 @@ class OnlineConfig:
     Attributes:
         delay_s: Output delay: frame t is decided from data up to t + delay_s (0: causal).
         window_s: Length of the sliding matching window.
+        refine_lag_s: Beyond the output delay, the tag states are also smoothed with
+            this fixed lag, and the matcher replaces each moment's distance by the
+            refined one once that is known (``OnlineMatcher``): a frame is still decided
+            from data up to t + delay_s, but the tracklet's older moments count with
+            better tag states. None (default), or not above ``delay_s``: off. Measured
+            on the simulator at delay 0 with 2 s: more recall and more
+            misidentification (``benchmarks/configs/online_refine_2s.json``;
+            docs/RESULTS.md), so off: privacy first.
     """
 
     delay_s: float = 0.0
     window_s: float = 20.0
+    refine_lag_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):
+            raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
+        if self.refine_lag_s is not None and not (math.isfinite(float(self.refine_lag_s))
+                                                  and float(self.refine_lag_s) >= 0):
+            raise ValueError(f"refine_lag_s must be finite and >= 0 or None, got "
+                             f"{self.refine_lag_s}")
 
 
 @dataclass(frozen=True)

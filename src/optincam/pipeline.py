@@ -88,12 +88,16 @@ def load_nlos_detector(calibration: Calibration):  # noqa: ANN201 (protocol obje
 def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunConfig,
                     nlos=None, online: bool = False) -> TagTracks:  # noqa: ANN001
     """Stage 1: UWB readings -> filtered tag tracks (camera clock). Online, the smoothed
-    extra columns are fixed-lag, over the output delay only (causal with that delay)."""
+    extra columns are fixed-lag, over the output delay only (causal with that delay), and
+    the refined ones over ``config.online.refine_lag_s`` (used by the matcher only once
+    that lag has passed)."""
     from optincam.uwb import track_tags
 
     uwb = config.uwb
     if online:
-        uwb = replace(uwb, smoother_lag_s=config.online.delay_s)
+        delay, refine = config.online.delay_s, config.online.refine_lag_s
+        uwb = replace(uwb, smoother_lag_s=delay,
+                      refine_lag_s=refine if refine is not None and refine > delay else None)
     return track_tags(recording.uwb, calibration, uwb, nlos)
 
 

@@ -420,6 +420,26 @@ def tag_states(tag_tracks: TagTracks, smoothed: bool | str
     return xy, cov
 
 
+_REFINED_KEYS = ("x_refined_m", "y_refined_m", "cov_refined_xx", "cov_refined_xy",
+                 "cov_refined_yy")
+
+
+def refined_states(tag_tracks: TagTracks) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The second fixed-lag smoothed states (``UwbTrackerConfig.refine_lag_s``): (N, 2)
+    positions, (N, 2, 2) covariances and the lag, or None where the table has none."""
+    e = tag_tracks.extra
+    if not all(k in e for k in _REFINED_KEYS) or "refined_lag_s" not in e:
+        return None
+    lag = np.asarray(e["refined_lag_s"], float)
+    if len(lag) == 0 or not np.isfinite(lag).all():
+        return None
+    xy = np.column_stack([np.asarray(e[_REFINED_KEYS[0]], float),
+                          np.asarray(e[_REFINED_KEYS[1]], float)])
+    a, b, c = (np.asarray(e[k], float) for k in _REFINED_KEYS[2:])
+    cov = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
+    return xy, cov, float(lag.max())
+
+
 def used_mask(tag_tracks: TagTracks) -> np.ndarray:
     """(N,) bool: the row's reading updated the filter (``extra['used']``; True if absent).
 

@@ -83,6 +83,7 @@ from optincam.matching.costs import (
     has_smoothed,
     max_eig_2x2,
     pack_states,
+    refined_states,
     spans_gap,
     tag_arrays,
     tag_states,
@@ -608,8 +609,10 @@ class _TagState:
         self.readings = _Columns({"t": (np.float64, ()), "p": (np.float64, (8,))})
         self.valid_t = _Columns({"t": (np.float64, ())})
         self.moments = _Columns({"t": (np.float64, ()), "slot": (np.int64, ()),
-                                 "d": (np.float64, ())})
+                                 "d": (np.float64, ()), "p": (np.float64, (8,))})
         self.ptr = 0  # global tracklet-row index up to which this tag's moments are made
+        self.refined = _Columns({"t": (np.float64, ()), "p": (np.float64, (8,))})
+        self.up = 0  # live moments before this index are final (refined or past hope)
 
     @property
     def last_t(self) -> float:
@@ -643,16 +646,26 @@ class OnlineMatcher:
         window_s: Window length, seconds (default ``config.online_window_s``).
         tag_lag_s: How long after its time a tag row arrives (fixed-lag smoothed states):
             a tracklet row waits that much longer for the tag row that brackets it.
+        refine_lag_s: None, or the lag of a second stream of tag states (fed as
+            ``refined_rows``, each known that long after its time; longer than
+            ``tag_lag_s``): every moment is first made with the states known at once and
+            its distance replaced by the refined state's once that arrives (the causal
+            decision at a frame then uses better states for the tracklet's older
+            moments). A moment the refined stream cannot bracket keeps its first value.
     """
 
     def __init__(self, params: MatchingParams | None,
                  config: MatchingConfig = MatchingConfig(), window_s: float | None = None,
-                 tag_lag_s: float = 0.0) -> None:
+                 tag_lag_s: float = 0.0, refine_lag_s: float | None = None) -> None:
         self.params = params
         self.config = config
         self.tag_lag_s = float(tag_lag_s)
         if not self.tag_lag_s >= 0:
             raise ValueError("tag_lag_s must be >= 0")
+        self.refine_lag_s = None if refine_lag_s is None else float(refine_lag_s)
+        if self.refine_lag_s is not None and not (math.isfinite(self.refine_lag_s)
+                                                  and self.refine_lag_s >= self.tag_lag_s):
+            raise ValueError("refine_lag_s must be finite and >= tag_lag_s")
         self.window_s = float(config.online_window_s if window_s is None else window_s)
         if not (self.window_s > 0):
             raise ValueError("window_s must be positive")
@@ -741,7 +754,8 @@ class OnlineMatcher:
 
     # ------------------------------------------------------------------ feeding
     def update(self, now_s: float, tag_rows: TagTracks | None = None,
-               tracklet_rows: Tracklets | None = None) -> None:
+               tracklet_rows: Tracklets | None = None,
+               refined_rows: TagTracks | None = None) -> None:
         """Feed the rows that arrived by ``now_s`` and bring the matching up to date.
 
         Args:
@@ -750,6 +764,9 @@ class OnlineMatcher:
                 tag's previous row.
             tracklet_rows: New tracklet rows, all with ``t_s <= now_s`` and not before the
                 previous tracklet rows.
+            refined_rows: With ``refine_lag_s``: new rows of the refined stream, their
+                states in ``xyz_world_m`` / ``cov_xy_m2``, each fed at or after its time
+                plus ``refine_lag_s``.
 
         Raises:
             ValueError: Time runs backwards or a row lies in the future.
@@ -763,15 +780,22 @@ class OnlineMatcher:
         if tracklet_rows is not None and len(tracklet_rows):
             rows = (tracklet_rows.t_s, tracklet_rows.track_id, tracklet_rows.xy_world_m,
                     ground_covariances(tracklet_rows, self.config.default_ground_var_m2))
-        self._update(float(now_s), tags, rows)
+        refined = None
+        if refined_rows is not None and len(refined_rows):
+            refined = (refined_rows.t_s, refined_rows.tag_id,
+                       refined_rows.xyz_world_m[:, :2], refined_rows.cov_xy_m2)
+        self._update(float(now_s), tags, rows, refined)
 
-    def _update(self, now: float, tags: tuple | None, rows: tuple | None) -> None:
+    def _update(self, now: float, tags: tuple | None, rows: tuple | None,
+                refined: tuple | None = None) -> None:
         t0 = time.perf_counter()
         if now < self.now_s:
             raise ValueError(f"time runs backwards: {now} after {self.now_s}")
         self.now_s = now
         if tags is not None:
             self._ingest_tags(now, *tags)
+        if refined is not None:
+            self._ingest_refined(now, *refined)
         if rows is not None:
             self._ingest_rows(now, *rows)
         self._advance(now)
@@ -796,9 +820,34 @@ class OnlineMatcher:
             if t[sel[0]] < st.last_t:
                 raise ValueError(f"tag {tid!r}: rows out of time order")
             st.readings.append(t=t[sel], p=self._with_velocity(
-                pack_states(xy[sel], cov[sel]), self._tag_velocities(st, t[sel], xy[sel])))
+                pack_states(xy[sel], cov[sel]),
+                self._stream_velocities(st.readings, t[sel], xy[sel], self._velocity_sd),
+                self._velocity_sd))
             ok = measured[sel] & (max_eig_2x2(cov[sel]) <= u_th)
             st.valid_t.append(t=t[sel][ok])
+
+    def _ingest_refined(self, now: float, t: np.ndarray, tag_id: np.ndarray, xy: np.ndarray,
+                        cov: np.ndarray) -> None:
+        if self.refine_lag_s is None:
+            raise ValueError("refined tag rows fed to an online matcher without refine_lag_s")
+        if (t + self.refine_lag_s > now + 1e-9).any():
+            raise ValueError("refined tag rows fed before their lag passed")
+        good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
+        for tid in dict.fromkeys(tag_id.tolist()):
+            sel = np.nonzero((tag_id == tid) & good)[0]
+            i = self._tag(str(tid))
+            if len(sel) == 0:
+                continue
+            sel = sel[np.argsort(t[sel], kind="stable")]
+            st = self._tags[i]
+            rf = st.refined
+            if len(rf) and t[sel[0]] < rf["t"][-1]:
+                raise ValueError(f"tag {tid!r}: refined rows out of time order")
+            sd = self._refined_velocity_sd
+            v = self._stream_velocities(rf, t[sel], xy[sel], sd)
+            var = 0.5 * float(sd) ** 2 if sd is not None else np.nan
+            rf.append(t=t[sel], p=np.column_stack([pack_states(xy[sel], cov[sel]), v,
+                                                   np.full(len(sel), var)]))
 
     def _ingest_rows(self, now: float, t: np.ndarray, track_id: np.ndarray, xy: np.ndarray,
                      cov: np.ndarray) -> None:
@@ -817,18 +866,35 @@ class OnlineMatcher:
             unset = ~np.isfinite(self._first_xy[slots[rev], 0])
             self._first_xy[slots[rev[unset]]] = xy[rev[unset]]  # the first one stays
         self._rows.append(t=t, slot=slots, p=self._with_velocity(
-            pack_states(xy, cov), self._row_velocities(t, slots, xy)))
+            pack_states(xy, cov), self._row_velocities(t, slots, xy), self._row_velocity_sd))
+
+    def _stream_velocity_sd(self, lag_s: float | None) -> float | None:
+        cfg = self.config
+        if lag_s is None:
+            return None
+        on = cfg.online_velocity
+        if on == "auto":
+            on = lag_s >= cfg.velocity_half_s
+        return cfg.velocity_sd_mps if on else None
 
     @property
     def _velocity_sd(self) -> float | None:
-        cfg = self.config
-        on = cfg.online_velocity
-        if on == "auto":
-            on = self.tag_lag_s >= cfg.velocity_half_s
-        return cfg.velocity_sd_mps if on else None
+        """Velocity term of the first tag stream (``online_velocity``)."""
+        return self._stream_velocity_sd(self.tag_lag_s)
 
-    def _with_velocity(self, packed: np.ndarray, v: np.ndarray) -> np.ndarray:
+    @property
+    def _refined_velocity_sd(self) -> float | None:
+        """Velocity term of the refined tag stream."""
+        return self._stream_velocity_sd(self.refine_lag_s)
+
+    @property
+    def _row_velocity_sd(self) -> float | None:
+        """Rows carry velocities when either tag stream uses them."""
         sd = self._velocity_sd
+        return sd if sd is not None else self._refined_velocity_sd
+
+    def _with_velocity(self, packed: np.ndarray, v: np.ndarray,
+                       sd: float | None = None) -> np.ndarray:
         var = 0.5 * float(sd) ** 2 if sd is not None else np.nan
         return np.column_stack([packed, v, np.full(len(packed), var)])
 
@@ -838,7 +904,7 @@ class OnlineMatcher:
         its tracklet's position ``2 velocity_half_s`` earlier (interpolated between that
         tracklet's earlier rows), over that time; NaN without such history."""
         out = np.full((len(t), 2), np.nan)
-        if self._velocity_sd is None:
+        if self._row_velocity_sd is None:
             return out
         span = 2.0 * self.config.velocity_half_s
         for k in np.flatnonzero(np.isfinite(xy).all(1)).tolist():
@@ -858,13 +924,14 @@ class OnlineMatcher:
                 del ht[0], hx[0], hy[0]
         return out
 
-    def _tag_velocities(self, st: _TagState, t: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """Causal velocities of a tag's new readings (as :meth:`_row_velocities`)."""
+    def _stream_velocities(self, old: _Columns, t: np.ndarray, xy: np.ndarray,
+                           sd: float | None) -> np.ndarray:
+        """Causal velocities of a tag stream's new rows after the buffered ``old`` ones
+        (as :meth:`_row_velocities`); NaN when the stream has no velocity term."""
         out = np.full((len(t), 2), np.nan)
-        if self._velocity_sd is None or len(t) == 0:
+        if sd is None or len(t) == 0:
             return out
         span = 2.0 * self.config.velocity_half_s
-        old = st.readings
         all_t = np.concatenate([old["t"], t])
         all_x = np.concatenate([old["p"][:, 0], xy[:, 0]])
         all_y = np.concatenate([old["p"][:, 1], xy[:, 1]])
@@ -891,26 +958,37 @@ class OnlineMatcher:
                 hi = lo + int(np.searchsorted(row_t[lo:], bound, side="right"))
                 if hi > lo:
                     rd = st.readings
-                    d = distances_packed(rd["t"], rd["p"], row_t[lo:hi],
-                                         self._rows["p"][lo:hi], u_th, cfg.max_interp_gap_s)
+                    rp = self._rows["p"][lo:hi]
+                    d = distances_packed(rd["t"], rd["p"], row_t[lo:hi], rp, u_th,
+                                         cfg.max_interp_gap_s)
                     ok = np.isfinite(d)
-                    if ok.any():
-                        slots = self._rows["slot"][lo:hi][ok]
-                        st.moments.append(t=row_t[lo:hi][ok], slot=slots, d=d[ok])
-                        np.add.at(self._S[i], slots, d[ok])
-                        np.add.at(self._N[i], slots, 1)
+                    # With a refined stream, moments of positioned rows are kept even if
+                    # invalid now: the refined state may make them valid.
+                    keep = ok | (np.isfinite(rp[:, 0]) if self.refine_lag_s is not None
+                                 else ok)
+                    if keep.any():
+                        slots = self._rows["slot"][lo:hi]
+                        st.moments.append(t=row_t[lo:hi][keep], slot=slots[keep], d=d[keep],
+                                          p=rp[keep])
+                        np.add.at(self._S[i], slots[ok], d[ok])
+                        np.add.at(self._N[i], slots[ok], 1)
                         self._dirty = True
                     st.ptr = base + hi
+            if self.refine_lag_s is not None:
+                self._refine(i, st, now, u_th)
             # Evict moments that left the window.
             mt = st.moments["t"]
             n_old = int(np.searchsorted(mt, w0, side="left"))
             if n_old:
-                slots = st.moments["slot"][:n_old]
-                np.subtract.at(self._S[i], slots, st.moments["d"][:n_old])
+                d_old = st.moments["d"][:n_old]
+                fin = np.isfinite(d_old)
+                slots = st.moments["slot"][:n_old][fin]
+                np.subtract.at(self._S[i], slots, d_old[fin])
                 np.subtract.at(self._N[i], slots, 1)
                 zero = slots[self._N[i, slots] == 0]
                 self._S[i, zero] = 0.0
                 st.moments.drop(n_old)
+                st.up = max(st.up - n_old, 0)
                 self._dirty = True
             # Old readings are needed neither for moments nor for the privacy rules.
             rt = st.readings["t"]
@@ -921,6 +999,13 @@ class OnlineMatcher:
             n_old = min(int(np.searchsorted(vt, keep_readings, side="left")), len(vt) - 1)
             if n_old > 0:
                 st.valid_t.drop(n_old)
+            ft = st.refined["t"]
+            if len(ft):
+                first = st.moments["t"][st.up] if st.up < len(st.moments) else now
+                keep_from = first - cfg.max_interp_gap_s - 2.0 * cfg.velocity_half_s
+                n_old = min(int(np.searchsorted(ft, keep_from, side="left")), len(ft) - 2)
+                if n_old > 0:
+                    st.refined.drop(n_old)
         if self._tags:
             done = min(st.ptr for st in self._tags) - base
         else:  # a tag created later starts at the end of the buffer (see _tag)
@@ -928,6 +1013,35 @@ class OnlineMatcher:
         if done > 0:
             self._rows.drop(done)
             self._row_base += done
+
+    def _refine(self, i: int, st: _TagState, now: float, u_th: float) -> None:
+        """Replace the distances of tag ``i``'s moments that the refined stream now
+        brackets; moments it can no longer bracket become final as they are."""
+        assert self.refine_lag_s is not None
+        cfg = self.config
+        ft = st.refined["t"]
+        bound = max(float(ft[-1]) if len(ft) else -math.inf,
+                    now - self.refine_lag_s - cfg.max_interp_gap_s)
+        mt = st.moments["t"]
+        lo = st.up
+        hi = lo + int(np.searchsorted(mt[lo:], bound, side="right"))
+        if hi <= lo:
+            return
+        d_old = st.moments["d"][lo:hi]
+        d_new = distances_packed(ft, st.refined["p"], mt[lo:hi], st.moments["p"][lo:hi],
+                                 u_th, cfg.max_interp_gap_s)
+        d_fin = np.where(np.isfinite(d_new), d_new, d_old)
+        slots = st.moments["slot"][lo:hi]
+        was, now_ok = np.isfinite(d_old), np.isfinite(d_fin)
+        changed = now_ok & (~was | (d_fin != d_old))
+        if changed.any():
+            np.subtract.at(self._S[i], slots[was & changed], d_old[was & changed])
+            np.subtract.at(self._N[i], slots[was & changed], 1)
+            np.add.at(self._S[i], slots[changed], d_fin[changed])
+            np.add.at(self._N[i], slots[changed], 1)
+            st.moments["d"][lo:hi] = d_fin
+            self._dirty = True
+        st.up = hi
 
     # ------------------------------------------------------------------ solving
     def _solve(self) -> None:
@@ -966,7 +1080,11 @@ class OnlineMatcher:
                 a = cand[asg.tag_of == i]
                 if len(a) == 0 or len(st.moments) == 0:
                     continue
-                mt, ms = st.moments["t"], st.moments["slot"]
+                md = st.moments["d"]
+                fin = np.isfinite(md)
+                if not fin.any():
+                    continue
+                mt, ms, md = st.moments["t"][fin], st.moments["slot"][fin], md[fin]
                 # Moments are in time order: frame index by counting time steps.
                 fidx = np.concatenate([[0], np.cumsum(np.diff(mt) > 0)])
                 used = np.zeros(n, bool)
@@ -974,7 +1092,7 @@ class OnlineMatcher:
                 used[a] = True
                 us = np.nonzero(used)[0]
                 col = np.cumsum(used) - 1
-                riv = _rival_matrix(fidx, col[ms], st.moments["d"], int(fidx[-1]) + 1, len(us),
+                riv = _rival_matrix(fidx, col[ms], md, int(fidx[-1]) + 1, len(us),
                                     col[a], cfg.rival_min_common, cfg.ambiguity_ratio,
                                     cfg.ambiguity_floor, cfg.rival_margin)
                 for k in np.nonzero(riv.any(axis=1))[0]:
@@ -1083,6 +1201,9 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
 
     For each frame time ``t_f`` (in order) the matcher is fed the tag and tracklet rows
     with ``t_s <= t_f + delay_s`` not fed before, and then decides that frame's rows.
+    Where the tag tracks carry refined states (``UwbTrackerConfig.refine_lag_s``, a lag
+    longer than the states used at once), each refined row is fed ``refine_lag_s``
+    after its time and replaces the first distances of the moments it brackets.
     The decision for a frame therefore depends only on rows up to ``t_f + delay_s``, and
     is never revised.
 
@@ -1106,7 +1227,11 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     # fixed-lag smoothed states are known ``lag`` after their time; tracklet rows once
     # their ground position is (``ground_lag_s``).
     tag_lag, use_smoothed = online_tag_lag(tag_tracks, config)
-    om = OnlineMatcher(params, config, window_s, tag_lag_s=tag_lag)
+    ref = refined_states(tag_tracks)
+    if ref is not None and not ref[2] > tag_lag:
+        ref = None
+    om = OnlineMatcher(params, config, window_s, tag_lag_s=tag_lag,
+                       refine_lag_s=None if ref is None else ref[2])
     xy_all, cov_all = tag_states(tag_tracks, config.smoothed_tags if use_smoothed else False)
     tag_order = np.argsort(tag_tracks.t_s, kind="stable")
     tg_t = tag_tracks.t_s[tag_order]
@@ -1115,6 +1240,14 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     tg_xy = xy_all[tag_order]
     tg_cov = cov_all[tag_order]
     tg_used = used_mask(tag_tracks)[tag_order]
+    if ref is not None:
+        ok = np.isfinite(ref[0]).all(1)
+        rf_idx = np.flatnonzero(ok)
+        rf_idx = rf_idx[np.argsort(tag_tracks.t_s[rf_idx], kind="stable")]
+        rf_t = tag_tracks.t_s[rf_idx]
+        rf_avail = rf_t + ref[2]
+        rf_id = tag_tracks.tag_id[rf_idx]
+        rf_xy, rf_cov = ref[0][rf_idx], ref[1][rf_idx]
     row_order = np.argsort(tracklets.t_s, kind="stable")
     tr_t = tracklets.t_s[row_order]
     glag = np.asarray(tracklets.extra.get("ground_lag_s", np.zeros(R)), float)[row_order]
@@ -1129,7 +1262,7 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     reason = np.full(R, _R_UNASSIGNED)
     frame_t, frame_start = np.unique(tr_t, return_index=True)
     frame_end = np.append(frame_start[1:], R)
-    tag_ptr = row_ptr = 0
+    tag_ptr = row_ptr = ref_ptr = 0
     for t_f, a, b in zip(frame_t.tolist(), frame_start.tolist(), frame_end.tolist(),
                          strict=True):
         now = t_f + delay_s
@@ -1144,7 +1277,14 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
             s = avail_order[row_ptr:row_hi]
             s = s[np.argsort(tr_t[s], kind="stable")]
             rows = (tr_t[s], tr_id[s], tr_xy[s], tr_cov[s])
-        om._update(now, tags, rows)
+        refined = None
+        if ref is not None:
+            ref_hi = int(np.searchsorted(rf_avail, now + 1e-9, side="right"))
+            if ref_hi > ref_ptr:
+                s = slice(ref_ptr, ref_hi)
+                refined = (rf_t[s], rf_id[s], rf_xy[s], rf_cov[s])
+                ref_ptr = ref_hi
+        om._update(now, tags, rows, refined)
         tag_ptr, row_ptr = tag_hi, row_hi
         n_, c_, r_ = om._decide(t_f, tr_id[a:b], tr_xy[a:b], tr_cov[a:b])
         idx = row_order[a:b]

@@ -91,6 +91,9 @@ _EXTRA_COLUMNS = ("vx_mps", "vy_mps", "nlos_prob", "used", "cov_max_eig_m2", "co
 #: Extra columns of the smoothed states (see :func:`add_smoothed_columns`).
 SMOOTH_COLUMNS = ("x_smooth_m", "y_smooth_m", "cov_smooth_xx", "cov_smooth_xy",
                   "cov_smooth_yy", "smooth_lag_s")
+#: The same for the second, longer fixed lag (``UwbTrackerConfig.refine_lag_s``).
+REFINED_COLUMNS = ("x_refined_m", "y_refined_m", "cov_refined_xx", "cov_refined_xy",
+                   "cov_refined_yy", "refined_lag_s")
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,10 @@ class UwbTrackerConfig:
         smoother_lag_s: None (default): full smoothing over each track (offline); a number:
             fixed-lag smoothing, each state smoothed with the readings up to this many
             seconds after it (online with an output delay).
+        refine_lag_s: None (default): nothing more; a number: also fixed-lag smoothed
+            states with this lag, as the extra :data:`REFINED_COLUMNS` (online, the
+            matcher replaces each moment's distance by the refined one once it is
+            known; see ``OnlineMatcher``).
         adaptive_noise: Scale each tag's R_LoS and R_NLoS (separately, by the detector's
             decision) up where its innovations are larger than R says: after every update
             the scale moves by a factor ``exp(+-adaptive_rate)`` towards the point where
@@ -162,6 +169,7 @@ class UwbTrackerConfig:
     keep_stateless_rows: bool = False
     smoother: Literal["rts", "none"] = "rts"
     smoother_lag_s: float | None = None
+    refine_lag_s: float | None = None
     nlos_range_bias_m: float = 0.0
     adaptive_noise: bool = False
     adaptive_rate: float = 0.1
@@ -172,6 +180,10 @@ class UwbTrackerConfig:
             raise ValueError(f"smoother must be 'rts' or 'none', got {self.smoother!r}")
         if self.smoother_lag_s is not None and not float(self.smoother_lag_s) >= 0:
             raise ValueError(f"smoother_lag_s must be >= 0 or None, got {self.smoother_lag_s}")
+        if self.refine_lag_s is not None and not (math.isfinite(float(self.refine_lag_s))
+                                                  and float(self.refine_lag_s) >= 0):
+            raise ValueError(f"refine_lag_s must be finite and >= 0 or None, got "
+                             f"{self.refine_lag_s}")
         if self.sigma_mode not in ("redraw", "propagate"):
             raise ValueError(f"sigma_mode must be 'redraw' or 'propagate', got "
                              f"{self.sigma_mode!r}")
@@ -741,7 +753,11 @@ def track_tags_with_report(readings: UwbReadings, calibration: Calibration,
     tracks = tracker.update(readings)
     if smooth:
         lag = math.inf if config.smoother_lag_s is None else float(config.smoother_lag_s)
-        tracks = add_smoothed_columns(tracks, tracker.history(), lag)
+        history = tracker.history()
+        tracks = add_smoothed_columns(tracks, history, lag)
+        if config.refine_lag_s is not None:
+            tracks = add_smoothed_columns(tracks, history, float(config.refine_lag_s),
+                                          REFINED_COLUMNS)
     return tracks, tracker.report
 
 
@@ -767,26 +783,27 @@ def track_tags(readings: UwbReadings, calibration: Calibration,
     return track_tags_with_report(readings, calibration, config, nlos)[0]
 
 
-def add_smoothed_columns(tracks: TagTracks, history: FilterHistory, lag_s: float = math.inf
-                         ) -> TagTracks:
+def add_smoothed_columns(tracks: TagTracks, history: FilterHistory, lag_s: float = math.inf,
+                         columns: tuple[str, ...] = SMOOTH_COLUMNS) -> TagTracks:
     """``tracks`` with the RTS-smoothed ground states as extra columns.
 
     Args:
         tracks: Rows returned by a :class:`TagTracker` with ``record_history``.
         history: Its :meth:`TagTracker.history` (row-aligned with ``tracks``).
         lag_s: Smoothing lag (inf: full smoothing).
+        columns: Names of the x, y, cov_xx, cov_xy, cov_yy and lag columns
+            (:data:`SMOOTH_COLUMNS`, or :data:`REFINED_COLUMNS` for a second lag).
 
     Returns:
-        A copy with the :data:`SMOOTH_COLUMNS` (NaN where a row did not update the filter).
+        A copy with those columns (NaN where a row did not update the filter).
     """
     if len(history) != len(tracks):
         raise ValueError(f"history has {len(history)} rows, tracks {len(tracks)}")
     sm = smooth_history(history, lag_s)
     extra = dict(tracks.extra)
-    extra.update({"x_smooth_m": sm.x[:, 0], "y_smooth_m": sm.x[:, 2],
-                  "cov_smooth_xx": sm.P[:, 0, 0], "cov_smooth_xy": sm.P[:, 0, 2],
-                  "cov_smooth_yy": sm.P[:, 2, 2],
-                  "smooth_lag_s": np.full(len(tracks), float(lag_s))})
+    values = (sm.x[:, 0], sm.x[:, 2], sm.P[:, 0, 0], sm.P[:, 0, 2], sm.P[:, 2, 2],
+              np.full(len(tracks), float(lag_s)))
+    extra.update(dict(zip(columns, values, strict=True)))
     return TagTracks(tracks.t_s, tracks.tag_id, tracks.xyz_world_m, tracks.cov_xy_m2,
                      tracks.nlos, extra=extra)
 
