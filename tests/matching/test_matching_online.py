@@ -322,3 +322,74 @@ def test_a_rival_under_a_new_track_id_still_masks_online():
                                                                       "unassigned"}
     # Offline the whole recording compares them: the one beside is not revealed either.
     assert (match(tags, rows, PARAMS).tag_id[buddy] == "").all()
+
+
+def _with_refined(tt: TagTracks, lag: float, shift: np.ndarray) -> TagTracks:
+    """Tag tracks with 'refined' columns: the filtered states shifted, claiming ``lag``."""
+    xy = tt.xyz_world_m[:, :2] + shift
+    extra = {"x_refined_m": xy[:, 0], "y_refined_m": xy[:, 1],
+             "cov_refined_xx": tt.cov_xy_m2[:, 0, 0] * 0.5,
+             "cov_refined_xy": tt.cov_xy_m2[:, 0, 1] * 0.5,
+             "cov_refined_yy": tt.cov_xy_m2[:, 1, 1] * 0.5,
+             "refined_lag_s": np.full(len(tt), lag)}
+    return TagTracks(tt.t_s, tt.tag_id, tt.xyz_world_m, tt.cov_xy_m2, tt.nlos, extra=extra)
+
+
+def test_refined_moments_replace_the_first_distances_once_known():
+    """With a refined tag stream of lag L, the running sums at ``now`` equal a recount with
+    the refined states for the moments up to the last refined row fed (time <= now - L)
+    and the first states after it; the decisions stay causal."""
+    sc = synthetic_matching(np.random.default_rng(5), n_people=6, n_tags=2, duration_s=20,
+                            n_tracklets=12, uwb_hz=5.0)
+    t = np.round(np.arange(0.0, 20.0, 0.2), 6)
+    xy = np.concatenate([np.column_stack([np.interp(t, sc.frame_t, sc.positions[:, k, d])
+                                          for d in range(2)]) for k in range(2)])
+    n = len(t)
+    fast = TagTracks(np.tile(t, 2), np.repeat(np.array(["T0", "T1"], object), n),
+                     np.column_stack([xy, np.ones(2 * n)]),
+                     np.broadcast_to(np.eye(2) * 0.05, (2 * n, 2, 2)).copy(),
+                     np.zeros(2 * n, np.int64))
+    lag = 2.0
+    shift = np.random.default_rng(6).normal(0, 0.3, (2 * n, 2))
+    both = _with_refined(fast, lag, shift)
+    ref = TagTracks(both.t_s, both.tag_id,
+                    np.column_stack([xy + shift, np.ones(2 * n)]),
+                    np.broadcast_to(np.eye(2) * 0.025, (2 * n, 2, 2)).copy(),
+                    np.zeros(2 * n, np.int64))
+    window = 8.0
+    cfg = MatchingConfig(velocity_sd_mps=None)
+    om = OnlineMatcher(PARAMS, cfg, window_s=window, refine_lag_s=lag)
+    tr = sc.tracklets
+    prev = -np.inf
+    for now in (3.0, 7.4, 12.0, 16.6):
+        om.update(now, fast.select((fast.t_s > prev) & (fast.t_s <= now)),
+                  tr.select((tr.t_s > prev) & (tr.t_s <= now)),
+                  refined_rows=ref.select((ref.t_s + lag > prev) & (ref.t_s + lag <= now)))
+        prev = now
+        bound = ref.t_s[ref.t_s + lag <= now].max()
+        win = tr.select((tr.t_s >= now - window) & (tr.t_s <= now))
+        old, new = win.select(win.t_s <= bound), win.select(win.t_s > bound)
+        pc_old = compute_costs(ref.select(ref.t_s <= now), old, PARAMS.u_th)
+        pc_new = compute_costs(fast.select(fast.t_s <= now), new, PARAMS.u_th)
+        for tid in np.unique(win.track_id).tolist():
+            s = om._slot_of[tid]
+            for k, tag in enumerate(om.tag_ids):
+                want_n = want_s = 0.0
+                for pc in (pc_old, pc_new):
+                    if tid in pc.track_ids.tolist():
+                        j = pc.track_ids.tolist().index(tid)
+                        i = pc.tag_ids.index(tag)
+                        want_n += pc.n_common[i, j]
+                        want_s += pc.sum_dist[i, j]
+                assert om._N[k, s] == want_n
+                assert om._S[k, s] == pytest.approx(want_s, abs=1e-9)
+    # match_online takes the refined columns: decisions before T ignore refined rows
+    # known only after T (their time + lag > T), and the refined states are used.
+    full = match_online(both, tr, PARAMS, MatchingConfig(min_evidence=0.0))
+    T = 12.0
+    late = both.t_s + lag > T
+    other = match_online(_with_refined(fast, lag, np.where(late[:, None], 3.0, shift)), tr,
+                         PARAMS, MatchingConfig(min_evidence=0.0))
+    keep = tr.t_s <= T
+    np.testing.assert_array_equal(other.tag_id[keep], full.tag_id[keep])
+    assert (other.tag_id != full.tag_id).any()

@@ -179,3 +179,26 @@ def test_history_rejects_bad_lag_and_empty_input():
     with pytest.raises(ValueError):
         UwbTrackerConfig(smoother="ukf")
     assert math.isinf(smooth_history(h).lag_s)
+
+
+def test_refined_columns_are_a_second_fixed_lag():
+    """``refine_lag_s``: the refined columns are the fixed-lag states of that lag, beside
+    the smoothed columns of ``smoother_lag_s``; their error lies between the two."""
+    cal = make_calibration()
+    rd, truth = walk_readings(cal, np.random.default_rng(8), n_tags=2, duration_s=30.0,
+                              p_nlos=0.2)
+    tracks = track_tags(rd, cal, UwbTrackerConfig(smoother_lag_s=0.0, refine_lag_s=2.0))
+    two = track_tags(rd, cal, UwbTrackerConfig(smoother_lag_s=2.0))
+    e = tracks.extra
+    np.testing.assert_allclose(e["x_refined_m"], two.extra["x_smooth_m"], equal_nan=True)
+    np.testing.assert_allclose(e["cov_refined_yy"], two.extra["cov_smooth_yy"], equal_nan=True)
+    assert (e["refined_lag_s"] == 2.0).all() and (e["smooth_lag_s"] == 0.0).all()
+    ok = np.isfinite(e["x_refined_m"])
+    idx = tracks.extra["reading_index"][ok]
+    err_f = np.linalg.norm(np.column_stack([e["x_smooth_m"], e["y_smooth_m"]])[ok]
+                           - truth[idx, :2], axis=1)
+    err_r = np.linalg.norm(np.column_stack([e["x_refined_m"], e["y_refined_m"]])[ok]
+                           - truth[idx, :2], axis=1)
+    assert np.sqrt(np.mean(err_r**2)) < np.sqrt(np.mean(err_f**2))
+    with pytest.raises(ValueError, match="refine_lag_s"):
+        UwbTrackerConfig(refine_lag_s=-1.0)

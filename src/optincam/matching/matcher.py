@@ -47,7 +47,11 @@ The rules:
     its mean distance is below ``ambiguity_ratio * max(m, ambiguity_floor)``, ``m`` this
     tracklet's mean (or, with ``rival_margin`` set, its summed distance exceeds this
     tracklet's by less than that margin). (Someone walking right beside the carrier: we
-    cannot tell who carries the tag.)
+    cannot tell who carries the tag.) Online (``rival_persists``) a rival also counts for
+    ``chain_gap_s`` after its track ended, and a tracklet too young for the comparison
+    (fewer than ``rival_min_common`` moments) counts as a rival while its mean distance so
+    far passes the same test: the person beside the carrier may be back under a new
+    track id.
 ``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
@@ -101,9 +105,10 @@ class MatchingConfig:
 
     Attributes:
         min_common_moments: Fewest valid common moments (tracklet frames with a tag state
-            and a ground position) for a pair to be admissible. Default 10 (1 s at 10
-            fps; the evidence minimum is the stronger test. With 20, online recall was
-            lower at the same misidentification on the simulator).
+            and a ground position) for a pair to be admissible. Default 20 (2 s at 10
+            fps). With 10, online recall rose a little on the simulator but one held-out
+            23-person scene revealed the wrong person offline
+            (``benchmarks/configs/min_common_10.json``; docs/RESULTS.md).
         default_ground_var_m2: Per-axis variance (m^2) of a tracklet ground position that
             comes without a covariance. Default 0.1 (0.32 m standard deviation).
         max_interp_gap_s: Longest interval between two tag outputs across which the tag
@@ -180,7 +185,7 @@ class MatchingConfig:
             fold; docs/RESULTS.md).
     """
 
-    min_common_moments: int = 10
+    min_common_moments: int = 20
     default_ground_var_m2: float = 0.1
     max_interp_gap_s: float = 1.0
     max_tag_gap_s: float = 1.0
