@@ -214,6 +214,7 @@ class MatchingConfig:
     velocity_half_s: float = 1.0
     online_velocity: bool | str = "auto"
     rival_persists: bool = True
+    rival_cost_factor: float | None = None
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -543,6 +544,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             riv = _rival_matrix(frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid],
                                 F, J, a, cfg.rival_min_common, cfg.ambiguity_ratio,
                                 cfg.ambiguity_floor, cfg.rival_margin)
+            if cfg.rival_cost_factor is not None:
+                riv &= ~(pc.cost[i] > cfg.rival_cost_factor * params.c_th)[None, :]
             if not riv.any():
                 continue
             hits = (present @ sp.csr_matrix(riv.T.astype(np.float64))).toarray() > 0  # (F, A)
@@ -1100,6 +1103,8 @@ class OnlineMatcher:
                 riv = _rival_matrix(fidx, col[ms], md, int(fidx[-1]) + 1, len(us),
                                     col[a], cfg.rival_min_common, cfg.ambiguity_ratio,
                                     cfg.ambiguity_floor, cfg.rival_margin)
+                if cfg.rival_cost_factor is not None:
+                    riv &= ~(cost[i, us] > cfg.rival_cost_factor * params.c_th)[None, :]
                 for k in np.nonzero(riv.any(axis=1))[0]:
                     self._rivals[int(a[k])] = us[riv[k]]
         self.stats["solves"] += 1
