@@ -6,6 +6,10 @@ delay (0, 0.5, 1, 2 s). Scenes are fresh random draws (seeds ``1000 + 97 n + 13 
 ``n`` people, ``k`` tags, ``s`` = 0, 1, ...) that no tuning has seen: all development
 used seeds below 100.
 
+Misidentification is printed two ways: ``mis_*`` is the mean over a case's scenes of each
+scene's rate (a scene that reveals two boxes, both wrong, counts 100%), ``mis_pooled_*``
+the misidentified boxes over the revealed boxes of all the case's (or all) scenes.
+
 "True calibration" here means:
 
 * geometry from the simulator's truth (``scene.calibration``): camera, anchor pose, tag
@@ -198,7 +202,10 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
         box = evaluate_identities(res.identities, gt, EvaluationConfig(match_heads=False))
         out[name] = {"recall": ev["recall"], "mis": ev["misidentification_rate"],
                      "leak": ev["leak_rate"], "fps": res.summary["fps_all_stages"],
-                     "recall_box": box["recall"], "mis_box": box["misidentification_rate"]}
+                     "recall_box": box["recall"], "mis_box": box["misidentification_rate"],
+                     "revealed": ev["counts"]["revealed_boxes"],
+                     "wrong": ev["counts"]["misidentified_other_person"]
+                     + ev["counts"]["misidentified_no_person"]}
     return out
 
 
@@ -233,6 +240,13 @@ def main(argv: list[str] | None = None) -> int:
     def mean(mode: str, key: str, n: int, k: int) -> float:
         return float(np.mean([v[key] for v in table[(n, k)][mode]]))
 
+    def pooled(mode: str, cases: list[tuple[int, int]]) -> float:
+        """Misidentified boxes over revealed boxes, summed over the cases' scenes (a
+        scene that reveals few boxes weighs little, unlike in the per-scene mean)."""
+        vs = [v for n, k in cases for v in table[(n, k)][mode]]
+        rev = sum(v["revealed"] for v in vs)
+        return sum(v["wrong"] for v in vs) / rev if rev else 0.0
+
     for n, k in CASES:
         print(f"{n:2d} people, {k} tags: " + ", ".join(
             f"{m} recall {mean(m, 'recall', n, k):.3f} mis {mean(m, 'mis', n, k):.3%}"
@@ -257,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mean_recall_{label}: {np.mean(rec):.4f}")
         print(f"min_recall_{label}: {min(rec):.4f}")
         print(f"max_mis_{label}: {max(mis):.4f}")
+        print(f"max_mis_pooled_{label}: {max(pooled(mode, [c]) for c in CASES):.4f}")
+        print(f"mis_pooled_{label}: {pooled(mode, CASES):.4f}")
         print(f"max_leak_{label}: {max(leak):.4f}")
         # The same runs scored by person boxes alone (session 1's figures were these).
         print(f"mean_recall_{label}_person_boxes_only: "
@@ -268,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         m = np.mean([mean(f"online_{d:g}", "mis", n, k) for n, k in CASES])
         print(f"recall_online_delay_{d:g}_s: {r:.4f}")
         print(f"mis_online_delay_{d:g}_s: {m:.4f}")
+        print(f"mis_pooled_online_delay_{d:g}_s: {pooled(f'online_{d:g}', CASES):.4f}")
     fps = [v["fps"] for r in table.values() for m, vs in r.items() if m != "calibration"
            for v in vs]
     print(f"min_fps_all_stages: {min(fps):.1f}")
