@@ -282,3 +282,28 @@ def test_a_chain_links_only_a_fragment_that_starts_where_the_last_one_ended():
     assert (gated.tag_id[tr.track_id == 1] == "A").mean() > 0.9
     assert (gated.tag_id[tr.track_id == 2] == "").all()
     assert (open_.tag_id[tr.track_id == 2] == "A").all()
+
+
+def test_a_passer_by_far_from_the_tag_most_of_the_time_is_no_rival():
+    """The carrier is seen for 3 s, while someone else walks right beside them; that one
+    is seen for 20 s, far from the tag the other 17: as close as the carrier over the
+    common moments, but their whole cost rules them out as the carrier
+    (``rival_cost_factor``); counted as a rival, they mask the carrier."""
+    rng = np.random.default_rng(9)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))}, sigma=0.3)
+    tf = frame_times(0, 20)
+    tc = tf[np.abs(tf - 10.0) <= 1.5]
+    away = np.where(np.abs(tf - 10.0) <= 1.5, 0.2, 4.0)
+    other = walk(tf) + np.column_stack([np.zeros_like(tf), away])
+    tr = track_table({1: (tc, noisy(rng, walk(tc), 0.05)), 2: (tf, noisy(rng, other, 0.05))})
+    pos = MatchingConfig(velocity_sd_mps=None)  # (the passer-by's jumps aside)
+    ids = match(tags, tr, PARAMS, pos)
+    assert (ids.tag_id[tr.track_id == 1] == "A").all()
+    assert (ids.tag_id[tr.track_id == 2] == "").all()
+    strict = match(tags, tr, PARAMS, MatchingConfig(velocity_sd_mps=None,
+                                                    rival_cost_factor=None))
+    assert (strict.tag_id == "").all()
+    assert set(strict.extra["mask_reason"][tr.track_id == 1]) == {"tracklet_rival"}
+    with pytest.raises(ValueError, match="rival_cost_factor"):
+        MatchingConfig(rival_cost_factor=0.0)

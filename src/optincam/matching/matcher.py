@@ -183,6 +183,12 @@ class MatchingConfig:
             is compared over the whole recording, so this is not needed.
             Default True (on the simulator it cut online misidentification several
             fold; docs/RESULTS.md).
+        rival_cost_factor: A tracklet whose cost with the tag over all its valid moments
+            (offline the whole recording, online the window) exceeds this times ``c_th``
+            is no ``tracklet_rival``: it cannot be the carrier, however near it came
+            for a while. Default 1.5; None: every tracklet can be a rival (measured:
+            held-out offline recall 0.596 without, 0.616 with, misidentification at
+            most 1.17% and 0.92%; docs/RESULTS.md).
     """
 
     min_common_moments: int = 20
@@ -214,7 +220,7 @@ class MatchingConfig:
     velocity_half_s: float = 1.0
     online_velocity: bool | str = "auto"
     rival_persists: bool = True
-    rival_cost_factor: float | None = None
+    rival_cost_factor: float | None = 1.5
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -251,6 +257,9 @@ class MatchingConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if int(self.rival_min_common) < 1 or int(self.chain_min_moments) < 1:
             raise ValueError("rival_min_common and chain_min_moments must be >= 1")
+        if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
+            raise ValueError(f"rival_cost_factor must be > 0 or None, got "
+                             f"{self.rival_cost_factor}")
         if self.rival_margin is not None and not float(self.rival_margin) >= 0:
             raise ValueError(f"rival_margin must be >= 0 or None, got {self.rival_margin}")
         if self.smoothed_tags not in (True, False, "filtered_cov", "mean_cov"):
