@@ -95,8 +95,9 @@ from optincam.matching.costs import (
 )
 
 REASONS = ("", "no_calibration", "unassigned", "tag_stale", "tag_rival", "tracklet_rival",
-           "moment_ambiguous")
-_R_OK, _R_NOCAL, _R_UNASSIGNED, _R_STALE, _R_TAGRIVAL, _R_TRACKRIVAL, _R_MOMENT = range(7)
+           "moment_ambiguous", "tag_away")
+(_R_OK, _R_NOCAL, _R_UNASSIGNED, _R_STALE, _R_TAGRIVAL, _R_TRACKRIVAL, _R_MOMENT,
+ _R_AWAY) = range(8)
 
 
 @dataclass(frozen=True)
@@ -221,6 +222,8 @@ class MatchingConfig:
     online_velocity: bool | str = "auto"
     rival_persists: bool = True
     rival_cost_factor: float | None = 1.5
+    away_window_s: float | None = None
+    away_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -1137,6 +1140,22 @@ class OnlineMatcher:
             ground_covariances(rows, self.config.default_ground_var_m2))
         return _identities(rows, names, conf, reason)
 
+    def _away(self, slot: int, tag: int, t_f: float) -> bool:
+        """The tracklet's moments with the tag over the last ``away_window_s`` (up to the
+        frame) have a mean distance above ``away_factor * c_th``: right now the tag is
+        not near this person (the track may have switched to someone else)."""
+        cfg, st = self.config, self._tags[tag]
+        assert cfg.away_window_s is not None and self.params is not None
+        mt = st.moments["t"]
+        lo = int(np.searchsorted(mt, t_f - cfg.away_window_s, side="left"))
+        hi = int(np.searchsorted(mt, t_f, side="right"))
+        if hi <= lo:
+            return False
+        mine = st.moments["slot"][lo:hi] == slot
+        d = st.moments["d"][lo:hi][mine]
+        d = d[np.isfinite(d)]
+        return bool(len(d) and d.mean() > cfg.away_factor * self.params.c_th)
+
     def _rival_active(self, slot: int, present: np.ndarray, t_f: float, tag: int) -> bool:
         """Whether a tracklet (``slot``, assigned to tag index ``tag``) has a rival that
         counts at frame time ``t_f``, with the slots ``present`` in the frame: one of its
@@ -1185,6 +1204,10 @@ class OnlineMatcher:
             for r in np.nonzero(reason == _R_OK)[0]:
                 if self._rival_active(int(slots[r]), present, t_f, int(row_tag[r])):
                     reason[r] = _R_TRACKRIVAL
+        if cfg.away_window_s is not None:
+            for r in np.nonzero(reason == _R_OK)[0]:
+                if self._away(int(slots[r]), int(row_tag[r]), t_f):
+                    reason[r] = _R_AWAY
         K = len(self._tags)
         r = np.nonzero(reason == _R_OK)[0]
         if cfg.check_moment_ambiguity and K > 1 and len(r):
