@@ -393,3 +393,35 @@ def test_refined_moments_replace_the_first_distances_once_known():
     keep = tr.t_s <= T
     np.testing.assert_array_equal(other.tag_id[keep], full.tag_id[keep])
     assert (other.tag_id != full.tag_id).any()
+
+
+def test_a_track_that_switches_away_from_the_tag_is_masked_within_the_window():
+    """A tracklet follows the carrier for 12 s, then (an identity switch) someone 3 m
+    away: with ``away_window_s`` its rows are masked (``tag_away``) within a second of the
+    switch; without, the tracklet's good history keeps it revealed."""
+    rng = np.random.default_rng(24)
+    tu = np.arange(0.0, 20.0 + 1e-9, 0.2)
+    n = len(tu)
+    tags = TagTracks(t_s=tu, tag_id=np.full(n, "A", object),
+                     xyz_world_m=np.column_stack([0.5 * tu, rng.normal(0, 0.05, n),
+                                                  np.ones(n)]),
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * 0.3 ** 2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+    t = np.round(np.arange(0.0, 16.0 + 1e-9, 0.1), 6)
+    y = np.where(t < 12.0, 0.0, 3.0) + rng.normal(0, 0.05, len(t))
+    m = len(t)
+    rows = Tracklets(frame=np.round(t * 10).astype(int), t_s=t, track_id=np.ones(m, int),
+                     xyxy=np.tile([10.0, 10.0, 50.0, 120.0], (m, 1)), score=np.ones(m),
+                     xy_world_m=np.column_stack([0.5 * t, y]),
+                     ground_cov_m2=np.broadcast_to(np.eye(2) * 0.04, (m, 2, 2)).copy())
+    cfg = MatchingConfig(velocity_sd_mps=None, away_window_s=None)
+    plain = match_online(tags, rows, PARAMS, cfg)
+    assert (plain.tag_id[(t > 8.0) & (t < 12.0)] == "A").all()
+    assert (plain.tag_id[t >= 13.0] == "A").any()  # the switched track stays revealed
+    guard = match_online(tags, rows, PARAMS, MatchingConfig(velocity_sd_mps=None,
+                                                            away_window_s=1.0))
+    assert (guard.tag_id[(t > 8.0) & (t < 12.0)] == "A").all()
+    assert (guard.tag_id[t >= 12.6] == "").all()
+    assert "tag_away" in set(guard.extra["mask_reason"][t >= 12.6])
+    with pytest.raises(ValueError, match="away_window_s"):
+        MatchingConfig(away_window_s=0.0)

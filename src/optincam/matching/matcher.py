@@ -52,6 +52,9 @@ The rules:
     (fewer than ``rival_min_common`` moments) counts as a rival while its mean distance so
     far passes the same test: the person beside the carrier may be back under a new
     track id.
+``tag_away`` (online; ``away_window_s``)
+    The tracklet's recent moments with its tag are far from it on average (the track may
+    have switched people).
 ``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
@@ -190,6 +193,14 @@ class MatchingConfig:
             for a while. Default 1.5; None: every tracklet can be a rival (measured:
             held-out offline recall 0.596 without, 0.616 with, misidentification at
             most 1.17% and 0.92%; docs/RESULTS.md).
+        away_window_s: Online: mask a revealed row (``tag_away``) while its tracklet's
+            moments with the tag over the last ``away_window_s`` up to the frame have a
+            mean distance above ``away_factor * c_th`` (the tag is not near this person
+            now: a track that switched to the person beside the carrier is masked within
+            a few frames). Default 1.0 s (held out at delay 0: recall 0.174 -> 0.160,
+            misidentified boxes 0.70% -> 0.50% of those revealed, the worst case 5.2% ->
+            1.6%; docs/RESULTS.md); None: off.
+        away_factor: See ``away_window_s``. Default 1.0.
     """
 
     min_common_moments: int = 20
@@ -222,7 +233,7 @@ class MatchingConfig:
     online_velocity: bool | str = "auto"
     rival_persists: bool = True
     rival_cost_factor: float | None = 1.5
-    away_window_s: float | None = None
+    away_window_s: float | None = 1.0
     away_factor: float = 1.0
 
     def __post_init__(self) -> None:
@@ -260,6 +271,11 @@ class MatchingConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if int(self.rival_min_common) < 1 or int(self.chain_min_moments) < 1:
             raise ValueError("rival_min_common and chain_min_moments must be >= 1")
+        if self.away_window_s is not None and not (math.isfinite(float(self.away_window_s))
+                                                   and float(self.away_window_s) > 0):
+            raise ValueError(f"away_window_s must be > 0 or None, got {self.away_window_s}")
+        if not float(self.away_factor) > 0:
+            raise ValueError(f"away_factor must be > 0, got {self.away_factor}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
             raise ValueError(f"rival_cost_factor must be > 0 or None, got "
                              f"{self.rival_cost_factor}")
