@@ -107,8 +107,8 @@ class OnlineConfig:
             refined one once that is known (``OnlineMatcher``): a frame is still decided
             from data up to t + delay_s, but the tracklet's older moments count with
             better tag states. None (default), or not above ``delay_s``: off. Measured
-            on the simulator at delay 0 with 2 s: more recall and more
-            misidentification (``benchmarks/configs/online_refine_2s.json``;
+            on the simulator at delay 0 with 2 s: more recall, but a worse worst case
+            of misidentification (``benchmarks/configs/online_refine_2s.json``;
             docs/RESULTS.md), so off: privacy first.
     """
 

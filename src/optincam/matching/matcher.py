@@ -185,8 +185,7 @@ class MatchingConfig:
             distance so far passes the ratio test (the person beside the carrier, just
             appeared or back under a new track id after a cut). Offline every tracklet
             is compared over the whole recording, so this is not needed.
-            Default True (on the simulator it cut online misidentification several
-            fold; docs/RESULTS.md).
+            Default True (privacy first; it costs online recall, see docs/RESULTS.md).
         rival_cost_factor: A tracklet whose cost with the tag over all its valid moments
             (offline the whole recording, online the window) exceeds this times ``c_th``
             is no ``tracklet_rival``: it cannot be the carrier, however near it came
