@@ -96,19 +96,25 @@ def test_online_quality_and_no_leaks(scene):
     assert ((strict.tag_id == "") | (strict.tag_id == true_tag)).all()
 
 
-def test_running_sums_equal_costs_recomputed_on_the_window():
+def _aligned_tags(var_m2: float):
+    """A 20 s synthetic scene whose two tags are read at the same instants (so that at a
+    reading time every moment up to now is decidable), as exact ground states with
+    variance ``var_m2``: ``(scene, tags, positions (2 n, 2))``."""
     sc = synthetic_matching(np.random.default_rng(5), n_people=6, n_tags=2, duration_s=20,
                             n_tracklets=12, uwb_hz=5.0)
-    # Read both tags at the same instants so that at a reading time every moment up to
-    # now is decidable.
     t = np.round(np.arange(0.0, 20.0, 0.2), 6)
     xy = np.concatenate([np.column_stack([np.interp(t, sc.frame_t, sc.positions[:, k, d])
                                           for d in range(2)]) for k in range(2)])
     n = len(t)
     tags = TagTracks(np.tile(t, 2), np.repeat(np.array(["T0", "T1"], object), n),
                      np.column_stack([xy, np.ones(2 * n)]),
-                     np.broadcast_to(np.eye(2) * 0.02, (2 * n, 2, 2)).copy(),
+                     np.broadcast_to(np.eye(2) * var_m2, (2 * n, 2, 2)).copy(),
                      np.zeros(2 * n, np.int64))
+    return sc, tags, xy
+
+
+def test_running_sums_equal_costs_recomputed_on_the_window():
+    sc, tags, _ = _aligned_tags(0.02)
     window = 6.0
     # (velocities: offline central differences, online causal ones; positions only here)
     om = OnlineMatcher(PARAMS, MatchingConfig(velocity_sd_mps=None), window_s=window)
@@ -339,23 +345,14 @@ def test_refined_moments_replace_the_first_distances_once_known():
     """With a refined tag stream of lag L, the running sums at ``now`` equal a recount with
     the refined states for the moments up to the last refined row fed (time <= now - L)
     and the first states after it; the decisions stay causal."""
-    sc = synthetic_matching(np.random.default_rng(5), n_people=6, n_tags=2, duration_s=20,
-                            n_tracklets=12, uwb_hz=5.0)
-    t = np.round(np.arange(0.0, 20.0, 0.2), 6)
-    xy = np.concatenate([np.column_stack([np.interp(t, sc.frame_t, sc.positions[:, k, d])
-                                          for d in range(2)]) for k in range(2)])
-    n = len(t)
-    fast = TagTracks(np.tile(t, 2), np.repeat(np.array(["T0", "T1"], object), n),
-                     np.column_stack([xy, np.ones(2 * n)]),
-                     np.broadcast_to(np.eye(2) * 0.05, (2 * n, 2, 2)).copy(),
-                     np.zeros(2 * n, np.int64))
+    sc, fast, xy = _aligned_tags(0.05)
+    m = len(fast)
     lag = 2.0
-    shift = np.random.default_rng(6).normal(0, 0.3, (2 * n, 2))
+    shift = np.random.default_rng(6).normal(0, 0.3, (m, 2))
     both = _with_refined(fast, lag, shift)
-    ref = TagTracks(both.t_s, both.tag_id,
-                    np.column_stack([xy + shift, np.ones(2 * n)]),
-                    np.broadcast_to(np.eye(2) * 0.025, (2 * n, 2, 2)).copy(),
-                    np.zeros(2 * n, np.int64))
+    ref = TagTracks(both.t_s, both.tag_id, np.column_stack([xy + shift, np.ones(m)]),
+                    np.broadcast_to(np.eye(2) * 0.025, (m, 2, 2)).copy(),
+                    np.zeros(m, np.int64))
     window = 8.0
     cfg = MatchingConfig(velocity_sd_mps=None)
     om = OnlineMatcher(PARAMS, cfg, window_s=window, refine_lag_s=lag)

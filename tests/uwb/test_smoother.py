@@ -183,7 +183,7 @@ def test_history_rejects_bad_lag_and_empty_input():
 
 def test_refined_columns_are_a_second_fixed_lag():
     """``refine_lag_s``: the refined columns are the fixed-lag states of that lag, beside
-    the smoothed columns of ``smoother_lag_s``; their error lies between the two."""
+    the smoothed columns of ``smoother_lag_s``, and closer to the truth than those."""
     cal = make_calibration()
     rd, truth = walk_readings(cal, np.random.default_rng(8), n_tags=2, duration_s=30.0,
                               p_nlos=0.2)

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from optincam.io.tables import TagTracks, Tracklets
+from optincam.uwb.tracker import REFINED_COLUMNS, SMOOTH_COLUMNS
 
 # --------------------------------------------------------------------------- kernels
 
@@ -393,10 +394,15 @@ def tag_arrays(tag_tracks: TagTracks, tag_id: str, smoothed: bool | str = False
 
 def has_smoothed(tag_tracks: TagTracks) -> bool:
     """Whether the table carries smoothed states (see :func:`tag_arrays`)."""
-    return all(k in tag_tracks.extra for k in _SMOOTH_KEYS)
+    return all(k in tag_tracks.extra for k in SMOOTH_COLUMNS[:5])
 
 
-_SMOOTH_KEYS = ("x_smooth_m", "y_smooth_m", "cov_smooth_xx", "cov_smooth_xy", "cov_smooth_yy")
+def _extra_states(extra: dict, columns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) positions and (N, 2, 2) covariances from the x, y, cov_xx, cov_xy, cov_yy
+    extra columns named by ``columns`` (:data:`~optincam.uwb.tracker.SMOOTH_COLUMNS` or
+    :data:`~optincam.uwb.tracker.REFINED_COLUMNS`)."""
+    x, y, a, b, c = (np.asarray(extra[k], float) for k in columns[:5])
+    return np.column_stack([x, y]), np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
 
 
 def tag_states(tag_tracks: TagTracks, smoothed: bool | str
@@ -409,10 +415,7 @@ def tag_states(tag_tracks: TagTracks, smoothed: bool | str
     average of the two covariances)."""
     if not (smoothed and has_smoothed(tag_tracks)):
         return tag_tracks.xyz_world_m[:, :2], tag_tracks.cov_xy_m2
-    e = tag_tracks.extra
-    xy = np.column_stack([np.asarray(e["x_smooth_m"], float), np.asarray(e["y_smooth_m"], float)])
-    a, b, c = (np.asarray(e[k], float) for k in _SMOOTH_KEYS[2:])
-    cov = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
+    xy, cov = _extra_states(tag_tracks.extra, SMOOTH_COLUMNS)
     if smoothed == "filtered_cov":
         cov = np.where(np.isfinite(cov), tag_tracks.cov_xy_m2, np.nan)
     elif smoothed == "mean_cov":
@@ -420,24 +423,16 @@ def tag_states(tag_tracks: TagTracks, smoothed: bool | str
     return xy, cov
 
 
-_REFINED_KEYS = ("x_refined_m", "y_refined_m", "cov_refined_xx", "cov_refined_xy",
-                 "cov_refined_yy")
-
-
 def refined_states(tag_tracks: TagTracks) -> tuple[np.ndarray, np.ndarray, float] | None:
     """The second fixed-lag smoothed states (``UwbTrackerConfig.refine_lag_s``): (N, 2)
     positions, (N, 2, 2) covariances and the lag, or None where the table has none."""
     e = tag_tracks.extra
-    if not all(k in e for k in _REFINED_KEYS) or "refined_lag_s" not in e:
+    if not all(k in e for k in REFINED_COLUMNS):
         return None
-    lag = np.asarray(e["refined_lag_s"], float)
+    lag = np.asarray(e[REFINED_COLUMNS[5]], float)
     if len(lag) == 0 or not np.isfinite(lag).all():
         return None
-    xy = np.column_stack([np.asarray(e[_REFINED_KEYS[0]], float),
-                          np.asarray(e[_REFINED_KEYS[1]], float)])
-    a, b, c = (np.asarray(e[k], float) for k in _REFINED_KEYS[2:])
-    cov = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
-    return xy, cov, float(lag.max())
+    return (*_extra_states(e, REFINED_COLUMNS), float(lag.max()))
 
 
 def used_mask(tag_tracks: TagTracks) -> np.ndarray:

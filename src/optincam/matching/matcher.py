@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,6 +87,7 @@ from optincam.matching.assignment import solve_assignment
 from optincam.matching.costs import (
     compute_costs,
     distances_packed,
+    finite_difference_velocity,
     ground_covariances,
     has_smoothed,
     max_eig_2x2,
@@ -95,6 +97,7 @@ from optincam.matching.costs import (
     tag_arrays,
     tag_states,
     used_mask,
+    with_velocity,
 )
 
 REASONS = ("", "no_calibration", "unassigned", "tag_stale", "tag_rival", "tracklet_rival",
@@ -839,25 +842,36 @@ class OnlineMatcher:
         self.stats["updates"] += 1
         self.stats["update_ms"] += 1e3 * (time.perf_counter() - t0)
 
+    def _tag_batches(self, t: np.ndarray, tag_id: np.ndarray, xy: np.ndarray, cov: np.ndarray,
+                     stream: str) -> Iterator[tuple[_TagState, np.ndarray]]:
+        """Per tag (created on first sight), its usable new rows in time order, checked
+        not to go back before the tag's ``stream`` buffer (``readings`` or ``refined``)."""
+        good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
+        for tid in dict.fromkeys(tag_id.tolist()):
+            sel = np.nonzero((tag_id == tid) & good)[0]
+            st = self._tags[self._tag(str(tid))]
+            if len(sel) == 0:
+                continue
+            sel = sel[np.argsort(t[sel], kind="stable")]
+            buf = getattr(st, stream)
+            if len(buf) and t[sel[0]] < buf["t"][-1]:
+                what = "refined rows" if stream == "refined" else "rows"
+                raise ValueError(f"tag {tid!r}: {what} out of time order")
+            yield st, sel
+
+    def _stream_rows(self, buf: _Columns, t: np.ndarray, xy: np.ndarray, cov: np.ndarray,
+                     sd: float | None) -> None:
+        """Append new rows of one tag stream with their causal velocities."""
+        buf.append(t=t, p=self._with_velocity(pack_states(xy, cov),
+                                              self._stream_velocities(buf, t, xy, sd), sd))
+
     def _ingest_tags(self, now: float, t: np.ndarray, tag_id: np.ndarray, xy: np.ndarray,
                      cov: np.ndarray, measured: np.ndarray) -> None:
         if (t > now).any():
             raise ValueError("tag rows after now_s fed to the online matcher")
-        good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
         u_th = self.params.u_th if self.params is not None else -math.inf
-        for tid in dict.fromkeys(tag_id.tolist()):
-            sel = np.nonzero((tag_id == tid) & good)[0]
-            i = self._tag(str(tid))
-            if len(sel) == 0:
-                continue
-            sel = sel[np.argsort(t[sel], kind="stable")]
-            st = self._tags[i]
-            if t[sel[0]] < st.last_t:
-                raise ValueError(f"tag {tid!r}: rows out of time order")
-            st.readings.append(t=t[sel], p=self._with_velocity(
-                pack_states(xy[sel], cov[sel]),
-                self._stream_velocities(st.readings, t[sel], xy[sel], self._velocity_sd),
-                self._velocity_sd))
+        for st, sel in self._tag_batches(t, tag_id, xy, cov, "readings"):
+            self._stream_rows(st.readings, t[sel], xy[sel], cov[sel], self._velocity_sd)
             ok = measured[sel] & (max_eig_2x2(cov[sel]) <= u_th)
             st.valid_t.append(t=t[sel][ok])
 
@@ -867,22 +881,8 @@ class OnlineMatcher:
             raise ValueError("refined tag rows fed to an online matcher without refine_lag_s")
         if (t + self.refine_lag_s > now + 1e-9).any():
             raise ValueError("refined tag rows fed before their lag passed")
-        good = np.isfinite(t) & np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
-        for tid in dict.fromkeys(tag_id.tolist()):
-            sel = np.nonzero((tag_id == tid) & good)[0]
-            i = self._tag(str(tid))
-            if len(sel) == 0:
-                continue
-            sel = sel[np.argsort(t[sel], kind="stable")]
-            st = self._tags[i]
-            rf = st.refined
-            if len(rf) and t[sel[0]] < rf["t"][-1]:
-                raise ValueError(f"tag {tid!r}: refined rows out of time order")
-            sd = self._refined_velocity_sd
-            v = self._stream_velocities(rf, t[sel], xy[sel], sd)
-            var = 0.5 * float(sd) ** 2 if sd is not None else np.nan
-            rf.append(t=t[sel], p=np.column_stack([pack_states(xy[sel], cov[sel]), v,
-                                                   np.full(len(sel), var)]))
+        for st, sel in self._tag_batches(t, tag_id, xy, cov, "refined"):
+            self._stream_rows(st.refined, t[sel], xy[sel], cov[sel], self._refined_velocity_sd)
 
     def _ingest_rows(self, now: float, t: np.ndarray, track_id: np.ndarray, xy: np.ndarray,
                      cov: np.ndarray) -> None:
@@ -928,10 +928,11 @@ class OnlineMatcher:
         sd = self._velocity_sd
         return sd if sd is not None else self._refined_velocity_sd
 
-    def _with_velocity(self, packed: np.ndarray, v: np.ndarray,
-                       sd: float | None = None) -> np.ndarray:
-        var = 0.5 * float(sd) ** 2 if sd is not None else np.nan
-        return np.column_stack([packed, v, np.full(len(packed), var)])
+    @staticmethod
+    def _with_velocity(packed: np.ndarray, v: np.ndarray, sd: float | None) -> np.ndarray:
+        """:func:`~optincam.matching.costs.with_velocity`, the variance NaN (no velocity
+        term) without ``sd``."""
+        return with_velocity(packed, v, 0.5 * float(sd) ** 2 if sd is not None else np.nan)
 
     def _row_velocities(self, t: np.ndarray, slots: np.ndarray, xy: np.ndarray
                         ) -> np.ndarray:
@@ -963,18 +964,19 @@ class OnlineMatcher:
                            sd: float | None) -> np.ndarray:
         """Causal velocities of a tag stream's new rows after the buffered ``old`` ones
         (as :meth:`_row_velocities`); NaN when the stream has no velocity term."""
-        out = np.full((len(t), 2), np.nan)
         if sd is None or len(t) == 0:
-            return out
-        span = 2.0 * self.config.velocity_half_s
-        all_t = np.concatenate([old["t"], t])
-        all_x = np.concatenate([old["p"][:, 0], xy[:, 0]])
-        all_y = np.concatenate([old["p"][:, 1], xy[:, 1]])
-        t0 = t - span
-        ok = (t0 >= all_t[0]) & ~spans_gap(all_t, t0, t, self.config.max_interp_gap_s)
-        out[ok, 0] = (xy[ok, 0] - np.interp(t0[ok], all_t, all_x)) / span
-        out[ok, 1] = (xy[ok, 1] - np.interp(t0[ok], all_t, all_y)) / span
-        return out
+            return np.full((len(t), 2), np.nan)
+        cfg = self.config
+        # the buffered rows from the last one at or before the earliest window start
+        ot = old["t"]
+        k = max(int(np.searchsorted(ot, t[0] - 2.0 * cfg.velocity_half_s, side="right")) - 1,
+                0)
+        all_t = np.concatenate([ot[k:], t])
+        all_xy = np.vstack([old["p"][k:, :2], xy])
+        v = finite_difference_velocity(all_t, all_xy, np.zeros(len(all_t), np.int64),
+                                       cfg.velocity_half_s, causal=True,
+                                       max_gap_s=cfg.max_interp_gap_s)
+        return v[len(all_t) - len(t):]
 
     def _advance(self, now: float) -> None:
         """Make the moments that became decidable, and drop those that left the window."""
@@ -999,8 +1001,8 @@ class OnlineMatcher:
                     ok = np.isfinite(d)
                     # With a refined stream, moments of positioned rows are kept even if
                     # invalid now: the refined state may make them valid.
-                    keep = ok | (np.isfinite(rp[:, 0]) if self.refine_lag_s is not None
-                                 else ok)
+                    keep = (ok | np.isfinite(rp[:, 0])) if self.refine_lag_s is not None \
+                        else ok
                     if keep.any():
                         slots = self._rows["slot"][lo:hi]
                         st.moments.append(t=row_t[lo:hi][keep], slot=slots[keep], d=d[keep],
