@@ -190,6 +190,35 @@ def test_predicted_only_rows_do_not_count_as_readings():
     assert (ids.tag_id[tf <= 11.0] == "A").all()
 
 
+def _uncertain_after(tags: TagTracks, t0: float, var_m2: float) -> TagTracks:
+    cov = tags.cov_xy_m2.copy()
+    cov[tags.t_s > t0] = np.eye(2) * var_m2
+    return TagTracks(tags.t_s, tags.tag_id, tags.xyz_world_m, cov, tags.nlos, extra=tags.extra)
+
+
+@pytest.mark.parametrize("var_m2,shown", [(2.5, True), (4.0, False)])
+def test_tag_stale_counts_measured_readings_up_to_stale_u_factor_u_th(var_m2, shown):
+    """Readings that go on but are uncertain (beyond u_th, so no moment counts) keep the
+    tag alive up to stale_u_factor * u_th (3.0 here); beyond it the tag is stale."""
+    rng = np.random.default_rng(14)
+    tu = uwb_times(0, 20)
+    tags = _uncertain_after(tag_table({"A": (tu, noisy(rng, walk(tu), 0.1))}), 10.0, var_m2)
+    tf = frame_times(0, 20)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.1))})
+    ids = match(tags, tr, PARAMS, MatchingConfig(stale_u_factor=2.0))
+    late = tf > 11.0 + 1e-9
+    assert (ids.tag_id[tf <= 10.0] == "A").all()
+    assert (ids.tag_id[late] == "A").all() == shown
+    if not shown:
+        assert set(ids.extra["mask_reason"][late]) == {"tag_stale"}
+    # With the moments' own threshold (factor 1) the first case is stale too.
+    ids1 = match(tags, tr, PARAMS, MatchingConfig(stale_u_factor=1.0))
+    assert (ids1.tag_id[late] == "").all()
+    # None: any measured reading keeps the tag alive.
+    assert (match(tags, tr, PARAMS, MatchingConfig(stale_u_factor=None)).tag_id[late]
+            == "A").all()
+
+
 def test_two_tags_equally_near_one_tracklet_is_masked():
     rng = np.random.default_rng(6)
     tu = uwb_times(0, 20)

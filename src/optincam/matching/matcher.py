@@ -34,9 +34,10 @@ The rules:
     ``min_common_moments`` valid moments (too young to judge) and costs above ``c_th``.
 ``tag_stale``
     The assigned tag has no *valid reading* within ``max_tag_gap_s`` of the frame time
-    (its readings stopped, or became uncertain). A valid reading is a tag-track row that
-    came from a measurement (``extra['used']`` when present), with a finite state and a
-    covariance whose largest eigenvalue is <= ``u_th``.
+    (its readings stopped, or its states became far too uncertain). A valid reading is a
+    tag-track row that came from a measurement (``extra['used']`` when present), with a
+    finite state and a covariance whose largest eigenvalue is <= ``stale_u_factor *
+    u_th``.
 ``tag_rival``
     Another tag competes for the tracklet: it has enough common moments and a cost below
     ``ambiguity_ratio * max(c, ambiguity_floor)``, ``c`` the assigned tag's cost (the
@@ -203,6 +204,14 @@ class MatchingConfig:
             misidentified boxes 0.70% -> 0.50% of those revealed, the worst case 5.2% ->
             1.6%; docs/RESULTS.md); None: off.
         away_factor: See ``away_window_s``. Default 1.0.
+        stale_u_factor: For ``tag_stale``, a tag reading counts (the tag is still being
+            read) if it came from a measurement and its covariance's largest eigenvalue
+            is at most this times ``u_th``; None: any measured reading counts. Default
+            2.0. With 1 (``u_th`` itself, as for the moments) an online tag whose
+            filtered states are uncertain for a while (NLoS behind a crowd) masked its
+            carrier although its readings went on; the bound is kept as a safety net
+            for tag tracks without a ``used`` column, where the covariance growing is
+            what shows that the readings stopped (measured: docs/RESULTS.md).
     """
 
     min_common_moments: int = 20
@@ -237,6 +246,7 @@ class MatchingConfig:
     rival_cost_factor: float | None = 1.5
     away_window_s: float | None = 1.0
     away_factor: float = 1.0
+    stale_u_factor: float | None = 2.0
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -276,6 +286,8 @@ class MatchingConfig:
         if self.away_window_s is not None and not (math.isfinite(float(self.away_window_s))
                                                    and float(self.away_window_s) > 0):
             raise ValueError(f"away_window_s must be > 0 or None, got {self.away_window_s}")
+        if self.stale_u_factor is not None and not float(self.stale_u_factor) > 0:
+            raise ValueError(f"stale_u_factor must be > 0 or None, got {self.stale_u_factor}")
         if not float(self.away_factor) > 0:
             raise ValueError(f"away_factor must be > 0, got {self.away_factor}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
@@ -498,9 +510,14 @@ def _all_masked(tracklets: Tracklets, why: int) -> Identities:
     return _identities(tracklets, np.full(R, "", object), np.zeros(R), np.full(R, why))
 
 
-def _valid_reading_times(t: np.ndarray, cov: np.ndarray, measured: np.ndarray, u_th: float
+def _stale_bound(u_th: float, config: MatchingConfig) -> float:
+    """Largest covariance eigenvalue of a reading that keeps its tag alive (``tag_stale``)."""
+    return math.inf if config.stale_u_factor is None else config.stale_u_factor * u_th
+
+
+def _valid_reading_times(t: np.ndarray, cov: np.ndarray, measured: np.ndarray, bound: float
                          ) -> np.ndarray:
-    return t[measured & (max_eig_2x2(cov) <= u_th)]
+    return t[measured & (max_eig_2x2(cov) <= bound)]
 
 
 # --------------------------------------------------------------------------- offline
@@ -552,10 +569,11 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     # Tag readings still coming (valid reading near in time).
     stale = np.zeros(R, bool)
     tag_data = [tag_arrays(tag_tracks, tid, cfg.smoothed_tags) for tid in pc.tag_ids]
+    bound = _stale_bound(params.u_th, cfg)
     for i, (t, _, cov, measured) in enumerate(tag_data):
         r = np.nonzero(row_tag == i)[0]
         if len(r):
-            ok = _recent(_valid_reading_times(t, cov, measured, params.u_th), t_rows[r],
+            ok = _recent(_valid_reading_times(t, cov, measured, bound), t_rows[r],
                          cfg.max_tag_gap_s)
             stale[r] = ~ok
     reason = np.where((reason == _R_OK) & stale, _R_STALE, reason)
@@ -869,10 +887,11 @@ class OnlineMatcher:
                      cov: np.ndarray, measured: np.ndarray) -> None:
         if (t > now).any():
             raise ValueError("tag rows after now_s fed to the online matcher")
-        u_th = self.params.u_th if self.params is not None else -math.inf
+        bound = (_stale_bound(self.params.u_th, self.config) if self.params is not None
+                 else -math.inf)
         for st, sel in self._tag_batches(t, tag_id, xy, cov, "readings"):
             self._stream_rows(st.readings, t[sel], xy[sel], cov[sel], self._velocity_sd)
-            ok = measured[sel] & (max_eig_2x2(cov[sel]) <= u_th)
+            ok = measured[sel] & (max_eig_2x2(cov[sel]) <= bound)
             st.valid_t.append(t=t[sel][ok])
 
     def _ingest_refined(self, now: float, t: np.ndarray, tag_id: np.ndarray, xy: np.ndarray,
