@@ -205,13 +205,15 @@ class MatchingConfig:
             1.6%; docs/RESULTS.md); None: off.
         away_factor: See ``away_window_s``. Default 1.0.
         stale_u_factor: For ``tag_stale``, a tag reading counts (the tag is still being
-            read) if it came from a measurement and its covariance's largest eigenvalue
-            is at most this times ``u_th``; None: any measured reading counts. Default
-            2.0. With 1 (``u_th`` itself, as for the moments) an online tag whose
-            filtered states are uncertain for a while (NLoS behind a crowd) masked its
-            carrier although its readings went on; the bound is kept as a safety net
-            for tag tracks without a ``used`` column, where the covariance growing is
-            what shows that the readings stopped (measured: docs/RESULTS.md).
+            read and its carrier checked) if it came from a measurement and its
+            covariance's largest eigenvalue is at most this times ``u_th``; None: any
+            measured reading counts. Default 1.0: ``u_th`` itself, as for the moments, so
+            a revealed track is masked once its tag has been too uncertain to check it
+            for ``max_tag_gap_s``. Measured with 2.0 (``benchmarks/configs/
+            stale_u_factor_2.json``): held-out online recall 0.160 -> 0.190, but the
+            misidentified boxes 0.50% -> 0.91% of those revealed (worst case 1.6% ->
+            2.1%): a tracker identity switch while the tag is uncertain then goes
+            unchecked (``tag_away`` sees no valid moment). Privacy first.
     """
 
     min_common_moments: int = 20
@@ -246,7 +248,7 @@ class MatchingConfig:
     rival_cost_factor: float | None = 1.5
     away_window_s: float | None = 1.0
     away_factor: float = 1.0
-    stale_u_factor: float | None = 2.0
+    stale_u_factor: float | None = 1.0
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
