@@ -34,10 +34,10 @@ The rules:
     ``min_common_moments`` valid moments (too young to judge) and costs above ``c_th``.
 ``tag_stale``
     The assigned tag has no *valid reading* within ``max_tag_gap_s`` of the frame time
-    (its readings stopped, or its states became far too uncertain). A valid reading is a
-    tag-track row that came from a measurement (``extra['used']`` when present), with a
-    finite state and a covariance whose largest eigenvalue is <= ``stale_u_factor *
-    u_th``.
+    (its readings stopped, or its states became too uncertain to check the carrier). A
+    valid reading is a tag-track row that came from a measurement (``extra['used']`` when
+    present), with a finite state and a covariance whose largest eigenvalue is <=
+    ``stale_u_factor * u_th`` (default: ``u_th``).
 ``tag_rival``
     Another tag competes for the tracklet: it has enough common moments and a cost below
     ``ambiguity_ratio * max(c, ambiguity_floor)``, ``c`` the assigned tag's cost (the
