@@ -19,6 +19,14 @@ made ideal, everything else unchanged:
     person most of its rows belong to (boxes matched as in the evaluation). The recall
     this reaches is the most a tracklet-level matcher could get from these tracklets;
     its misidentification comes from tracklets that switch people.
+``person_ids``
+    The matcher unchanged, on tracklets whose ids are replaced by the true person of each
+    row (boxes matched as in the evaluation; a row matching no one, or a second row of
+    one person in a frame, keeps an id of its own): tracks never cut, never switched.
+    What the tracker's fragmentation costs.
+``online`` / ``online_person_ids``
+    The online run (``--online``, delay 0: causal tracklets and filtered tag states), and
+    the same on the online tracklets with person ids.
 
 Each prints ``recall_<variant>`` and ``mis_<variant>`` (means over all scenes) and
 ``max_mis_<variant>`` (largest per-case mean).
@@ -59,7 +67,8 @@ from optincam.pipeline import (  # noqa: E402
 )
 from optincam.sim.scene import TagTruth  # noqa: E402
 
-VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle")
+VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle", "person_ids",
+            "online", "online_person_ids")
 
 
 class _TrueNlos:
@@ -91,6 +100,22 @@ def tracklet_oracle(tracklets: Tracklets, gt: GroundTruth, min_rows: int = 20) -
                       confidence=np.where(tag != "", 1.0, 0.0))
 
 
+def person_id_tracklets(tracklets: Tracklets, gt: GroundTruth) -> Tracklets:
+    """The tracklets with each row's id replaced by its true person's (rows matching no
+    one, and all but the first row of one person in a frame, keep ids of their own)."""
+    m = match_boxes_per_frame(tracklets.frame, tracklets.xyxy, gt.frame, gt.xyxy, 0.5,
+                              tracklets.head_xyxy, gt_head_boxes(gt))
+    _, person = np.unique(gt.person_id, return_inverse=True)
+    own = int(person.max(initial=0)) + 1 + np.arange(len(tracklets))
+    new = np.where(m >= 0, person[np.maximum(m, 0)], own)
+    key = new * (int(tracklets.frame.max(initial=0)) + 1) + tracklets.frame
+    _, first = np.unique(key, return_index=True)
+    dup = np.ones(len(new), bool)
+    dup[first] = False
+    new = np.where(dup, own, new)
+    return replace(tracklets, track_id=new.astype(tracklets.track_id.dtype))
+
+
 def true_tag_tracks(truth: TagTruth, rng: np.random.Generator, sd_m: float = 0.3
                     ) -> TagTracks:
     n = len(truth)
@@ -115,9 +140,12 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     tags = make_tag_tracks(rec, calib, run, detector)
     out: dict[str, tuple[float, float]] = {}
 
-    def score(ids: Identities) -> tuple[float, float]:
-        ev = evaluate_identities(ids, gt, tracklets=tracklets)
+    def score_on(ids: Identities, trk: Tracklets) -> tuple[float, float]:
+        ev = evaluate_identities(ids, gt, tracklets=trk)
         return float(ev["recall"]), float(ev["misidentification_rate"])
+
+    def score(ids: Identities) -> tuple[float, float]:
+        return score_on(ids, tracklets)
 
     out["run"] = score(make_identities(tags, tracklets, calib, run, False))
     unsmoothed = replace(run, matching=replace(run.matching, smoothed_tags=False))
@@ -131,6 +159,17 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     out["true_tags"] = score(make_identities(true_tag_tracks(truth, rng), tracklets, calib,
                                              run, False))
     out["tracklet_oracle"] = score(tracklet_oracle(tracklets, gt))
+    by_person = person_id_tracklets(tracklets, gt)
+    out["person_ids"] = score_on(make_identities(tags, by_person, calib, run, False),
+                                 by_person)
+    on = replace(run, online=replace(run.online, delay_s=0.0))
+    on_tracklets = make_tracklets(rec, calib, on, online=True)
+    on_tags = make_tag_tracks(rec, calib, on, detector, online=True)
+    out["online"] = score_on(make_identities(on_tags, on_tracklets, calib, on, True),
+                             on_tracklets)
+    on_person = person_id_tracklets(on_tracklets, gt)
+    out["online_person_ids"] = score_on(make_identities(on_tags, on_person, calib, on, True),
+                                        on_person)
     return (n_people, n_tags), out
 
 
