@@ -214,6 +214,17 @@ class MatchingConfig:
             misidentified boxes 0.50% -> 0.91% of those revealed (worst case 1.6% ->
             2.1%): a tracker identity switch while the tag is uncertain then goes
             unchecked (``tag_away`` sees no valid moment). Privacy first.
+        isolated_unverified_s: Online: a row that ``tag_stale`` would mask only because
+            its tag's states are too uncertain (its readings go on: a measured reading
+            within ``max_tag_gap_s``) stays revealed for up to this long after the
+            tracklet's last valid moment with the tag, as long as no other tracked
+            person came into contact with it since that moment and the track has not
+            missed a frame (``contact_head_sizes``): without a detection near its own the
+            tracker cannot have switched it to someone else. None (default): off.
+        contact_head_sizes: Two rows of a frame are in contact when their heads' centres
+            are less than this many head sizes apart (the larger of the two; a row
+            without a head box: its box's top centre, head size the box height over
+            7.8). Default 2.0.
     """
 
     min_common_moments: int = 20
@@ -249,6 +260,8 @@ class MatchingConfig:
     away_window_s: float | None = 1.0
     away_factor: float = 1.0
     stale_u_factor: float | None = 1.0
+    isolated_unverified_s: float | None = None
+    contact_head_sizes: float = 2.0
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -290,6 +303,12 @@ class MatchingConfig:
             raise ValueError(f"away_window_s must be > 0 or None, got {self.away_window_s}")
         if self.stale_u_factor is not None and not float(self.stale_u_factor) > 0:
             raise ValueError(f"stale_u_factor must be > 0 or None, got {self.stale_u_factor}")
+        if self.isolated_unverified_s is not None and not float(
+                self.isolated_unverified_s) > 0:
+            raise ValueError(f"isolated_unverified_s must be > 0 or None, got "
+                             f"{self.isolated_unverified_s}")
+        if not float(self.contact_head_sizes) >= 0:
+            raise ValueError(f"contact_head_sizes must be >= 0, got {self.contact_head_sizes}")
         if not float(self.away_factor) > 0:
             raise ValueError(f"away_factor must be > 0, got {self.away_factor}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
@@ -468,6 +487,22 @@ def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_fr
         out = (common >= min_common) & (theirs - own < margin)
     out[np.arange(A), assigned] = False
     return out
+
+
+def head_points(xyxy: np.ndarray, head_xyxy: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) head centres and (N,) head sizes (``sqrt(w h)``) of person boxes: from the
+    head box where there is one, else the box's top centre a fifteenth of its height down
+    and a size of its height over 7.8 (a person is about 7.8 heads tall)."""
+    h = xyxy[:, 3] - xyxy[:, 1]
+    centre = np.column_stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, xyxy[:, 1] + h / 15.0])
+    size = h / 7.8
+    if head_xyxy is not None:
+        hb = np.asarray(head_xyxy, float)
+        ok = np.isfinite(hb).all(1)
+        centre[ok] = np.column_stack([(hb[ok, 0] + hb[ok, 2]) / 2, (hb[ok, 1] + hb[ok, 3]) / 2])
+        size[ok] = np.sqrt(np.clip((hb[ok, 2] - hb[ok, 0]) * (hb[ok, 3] - hb[ok, 1]), 0, None))
+    return centre, size
 
 
 def _recent(t_valid: np.ndarray, t_query: np.ndarray, max_gap_s: float) -> np.ndarray:
@@ -666,6 +701,7 @@ class _TagState:
     def __init__(self) -> None:
         self.readings = _Columns({"t": (np.float64, ()), "p": (np.float64, (8,))})
         self.valid_t = _Columns({"t": (np.float64, ())})
+        self.alive_t = _Columns({"t": (np.float64, ())})  # measured, any covariance
         self.moments = _Columns({"t": (np.float64, ()), "slot": (np.int64, ()),
                                  "d": (np.float64, ()), "p": (np.float64, (8,))})
         self.ptr = 0  # global tracklet-row index up to which this tag's moments are made
@@ -754,6 +790,10 @@ class OnlineMatcher:
         self._conf = np.zeros(64)
         self._tag_rival = np.zeros(64, bool)
         self._rivals: dict[int, np.ndarray] = {}
+        self._contact_t = np.full(64, -math.inf)  # last contact of each slot's box
+        self._seen_t = np.full(64, -math.inf)     # last decided frame with the slot
+        self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
+        self._last_frame_t = -math.inf
         self.stats = {"updates": 0, "solves": 0, "solve_ms": 0.0, "update_ms": 0.0}
 
     @property
@@ -767,7 +807,8 @@ class OnlineMatcher:
             return
         new = max(need, 2 * cap)
         for name, fill in (("_slot_track", 0), ("_first", 0.0), ("_last", 0.0),
-                           ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False)):
+                           ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False),
+                           ("_contact_t", -math.inf), ("_seen_t", -math.inf)):
             old = getattr(self, name)
             arr = np.full(new, fill, old.dtype)
             arr[:cap] = old
@@ -777,9 +818,9 @@ class OnlineMatcher:
             arr = np.full((new, 2), np.nan)
             arr[:cap] = old
             setattr(self, name, arr)
-        for name in ("_S", "_N"):
+        for name, fill in (("_S", 0), ("_N", 0), ("_last_valid", -math.inf)):
             old = getattr(self, name)
-            arr = np.zeros((old.shape[0], new), old.dtype)
+            arr = np.full((old.shape[0], new), fill, old.dtype)
             arr[:, :cap] = old
             setattr(self, name, arr)
 
@@ -793,6 +834,8 @@ class OnlineMatcher:
             self._tags.append(st)
             self._S = np.vstack([self._S, np.zeros((1, self._S.shape[1]))])
             self._N = np.vstack([self._N, np.zeros((1, self._N.shape[1]), np.int64)])
+            self._last_valid = np.vstack([self._last_valid,
+                                          np.full((1, self._last_valid.shape[1]), -math.inf)])
         return i
 
     def _slots(self, track_ids: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -895,6 +938,7 @@ class OnlineMatcher:
             self._stream_rows(st.readings, t[sel], xy[sel], cov[sel], self._velocity_sd)
             ok = measured[sel] & (max_eig_2x2(cov[sel]) <= bound)
             st.valid_t.append(t=t[sel][ok])
+            st.alive_t.append(t=t[sel][measured[sel]])
 
     def _ingest_refined(self, now: float, t: np.ndarray, tag_id: np.ndarray, xy: np.ndarray,
                         cov: np.ndarray) -> None:
@@ -1030,6 +1074,7 @@ class OnlineMatcher:
                                           p=rp[keep])
                         np.add.at(self._S[i], slots[ok], d[ok])
                         np.add.at(self._N[i], slots[ok], 1)
+                        np.maximum.at(self._last_valid[i], slots[ok], row_t[lo:hi][ok])
                         self._dirty = True
                     st.ptr = base + hi
             if self.refine_lag_s is not None:
@@ -1053,10 +1098,12 @@ class OnlineMatcher:
             n_old = min(int(np.searchsorted(rt, keep_readings, side="left")), len(rt) - 2)
             if n_old > 0:
                 st.readings.drop(n_old)
-            vt = st.valid_t["t"]
-            n_old = min(int(np.searchsorted(vt, keep_readings, side="left")), len(vt) - 1)
-            if n_old > 0:
-                st.valid_t.drop(n_old)
+            for buf in (st.valid_t, st.alive_t):
+                vt = buf["t"]
+                n_old = min(int(np.searchsorted(vt, keep_readings, side="left")),
+                            len(vt) - 1)
+                if n_old > 0:
+                    buf.drop(n_old)
             ft = st.refined["t"]
             if len(ft):
                 first = st.moments["t"][st.up] if st.up < len(st.moments) else now
@@ -1097,6 +1144,7 @@ class OnlineMatcher:
             np.subtract.at(self._N[i], slots[was & changed], 1)
             np.add.at(self._S[i], slots[changed], d_fin[changed])
             np.add.at(self._N[i], slots[changed], 1)
+            np.maximum.at(self._last_valid[i], slots[changed], mt[lo:hi][changed])
             st.moments["d"][lo:hi] = d_fin
             self._dirty = True
         st.up = hi
@@ -1175,7 +1223,8 @@ class OnlineMatcher:
             return _all_masked(rows, _R_UNASSIGNED)
         names, conf, reason = self._decide(
             float(rows.t_s[0]), rows.track_id, rows.xy_world_m,
-            ground_covariances(rows, self.config.default_ground_var_m2))
+            ground_covariances(rows, self.config.default_ground_var_m2), rows.xyxy,
+            rows.head_xyxy)
         return _identities(rows, names, conf, reason)
 
     def _away(self, slot: int, tag: int, t_f: float) -> bool:
@@ -1219,14 +1268,52 @@ class OnlineMatcher:
         theirs = self._S[tag, young] / self._N[tag, young]
         return bool((theirs < cfg.ambiguity_ratio * max(own, cfg.ambiguity_floor)).any())
 
-    def _decide(self, t_f: float, track_id: np.ndarray, xy: np.ndarray, cov: np.ndarray
+    def _note_contacts(self, t_f: float, slots: np.ndarray, xyxy: np.ndarray | None,
+                       head_xyxy: np.ndarray | None) -> None:
+        """Record, for the known slots of a frame, whether another row's head is near
+        theirs (``contact_head_sizes``) or their track missed the previous frame (it may
+        have been picked up again on someone else): a contact. Without boxes every row
+        is in contact."""
+        known = slots >= 0
+        if not known.any():
+            return
+        ks = slots[known]
+        gap = self._seen_t[ks] < self._last_frame_t - 1e-9  # missed the previous frame
+        if xyxy is None:
+            touch = np.ones(len(slots), bool)
+        else:
+            centre, size = head_points(np.asarray(xyxy, float), head_xyxy)
+            d = np.linalg.norm(centre[:, None] - centre[None], axis=2)
+            near = d < self.config.contact_head_sizes * np.maximum(size[:, None], size[None])
+            np.fill_diagonal(near, False)
+            touch = near.any(axis=1) | ~np.isfinite(centre).all(1)
+        hit = touch[known] | gap
+        self._contact_t[ks[hit]] = t_f
+        self._seen_t[ks] = t_f
+        self._last_frame_t = t_f
+
+    def _isolated(self, slot: int, tag: int, t_f: float) -> bool:
+        """The slot's row may stay revealed although its tag is too uncertain to check it
+        (``isolated_unverified_s``): the tag is still read, the last valid moment is recent
+        and no contact came after it."""
+        cfg = self.config
+        if cfg.isolated_unverified_s is None:
+            return False
+        lv = self._last_valid[tag, slot]
+        return bool(t_f - lv <= cfg.isolated_unverified_s and self._contact_t[slot] < lv
+                    and _recent(self._tags[tag].alive_t["t"], np.full(1, t_f),
+                                cfg.max_tag_gap_s)[0])
+
+    def _decide(self, t_f: float, track_id: np.ndarray, xy: np.ndarray, cov: np.ndarray,
+                xyxy: np.ndarray | None = None, head_xyxy: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = len(track_id)
         cfg, params = self.config, self.params
         names_all = np.asarray(self.tag_ids + [""], dtype=object)
+        slots = np.array([self._slot_of.get(int(k), -1) for k in track_id.tolist()], np.int64)
+        self._note_contacts(t_f, slots, xyxy, head_xyxy)
         if params is None:
             return np.full(m, "", object), np.zeros(m), np.full(m, _R_NOCAL)
-        slots = np.array([self._slot_of.get(int(k), -1) for k in track_id.tolist()], np.int64)
         known = slots >= 0
         row_tag = np.where(known, self._tag_of[np.maximum(slots, 0)], -1)
         conf = np.where(row_tag >= 0, self._conf[np.maximum(slots, 0)], 0.0)
@@ -1234,7 +1321,9 @@ class OnlineMatcher:
         tq = np.full(1, t_f)
         for i in np.unique(row_tag[row_tag >= 0]):
             if not _recent(self._tags[i].valid_t["t"], tq, cfg.max_tag_gap_s)[0]:
-                reason[(row_tag == i) & (reason == _R_OK)] = _R_STALE
+                for r in np.nonzero((row_tag == i) & (reason == _R_OK))[0]:
+                    if not self._isolated(int(slots[r]), int(i), t_f):
+                        reason[r] = _R_STALE
         ok = reason == _R_OK
         reason[ok & self._tag_rival[np.maximum(slots, 0)]] = _R_TAGRIVAL
         if cfg.check_tracklet_rivals:
@@ -1336,6 +1425,8 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     avail_order = np.argsort(tr_avail, kind="stable")
     tr_id = tracklets.track_id[row_order]
     tr_xy = tracklets.xy_world_m[row_order]
+    tr_box = tracklets.xyxy[row_order]
+    tr_head = None if tracklets.head_xyxy is None else tracklets.head_xyxy[row_order]
     tr_cov = ground_covariances(tracklets, config.default_ground_var_m2)[row_order]
     names = np.full(R, "", object)
     conf = np.zeros(R)
@@ -1366,7 +1457,8 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
                 ref_ptr = ref_hi
         om._update(now, tags, rows, refined)
         tag_ptr, row_ptr = tag_hi, row_hi
-        n_, c_, r_ = om._decide(t_f, tr_id[a:b], tr_xy[a:b], tr_cov[a:b])
+        n_, c_, r_ = om._decide(t_f, tr_id[a:b], tr_xy[a:b], tr_cov[a:b], tr_box[a:b],
+                                None if tr_head is None else tr_head[a:b])
         idx = row_order[a:b]
         names[idx], conf[idx], reason[idx] = n_, c_, r_
     return _identities(tracklets, names, conf, reason)
