@@ -7,7 +7,7 @@ import pytest
 
 from optincam.io.calibration import MatchingParams
 from optincam.io.tables import Identities, TagTracks, Tracklets
-from optincam.matching.matcher import MatchingConfig, match
+from optincam.matching.matcher import MatchingConfig, alternative_lead, match, match_online
 from optincam.matching.synthetic import synthetic_matching
 
 PARAMS = MatchingParams(c_th=1.5, u_th=1.5)
@@ -246,6 +246,36 @@ def test_someone_walking_with_the_carrier_makes_both_masked():
     ids = match(tags, tr, PARAMS)
     assert (ids.tag_id[ids.track_id == 1] == "A").all()
     assert (ids.tag_id[ids.track_id == 2] == "").all()
+
+
+def test_alternative_lead_counts_clear_separation_and_penalises_being_behind():
+    # frame 0: tracklet 0 at 0.5, 1 at 2.0; frame 1: 0.9 and 1.0; frame 2: 0 alone at 0.2.
+    f = np.array([0, 0, 1, 1, 2])
+    c = np.array([0, 1, 0, 1, 0])
+    d = np.array([0.5, 2.0, 0.9, 1.0, 0.2])
+    lead = alternative_lead(f, c, d, 3, cap=1.5, ratio=1.25, floor=1.0)
+    # 0: (1.5 - 1.25) + 0 (1.0 is not clearly behind 0.9) + (1.5 - 1.25) = 0.5
+    # 1: (0.5 - 2.0) + (0.9 - 1.0) = -1.6; 2: no moment.
+    np.testing.assert_allclose(lead, [0.5, -1.6, 0.0])
+
+
+@pytest.mark.parametrize("online", [False, True])
+def test_a_bystander_beside_the_carrier_for_a_while_is_no_rival_of_a_clear_lead(online):
+    rng = np.random.default_rng(21)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tf = frame_times(0, 20)
+    tb = frame_times(12, 15)
+    tr = track_table({1: (tf, noisy(rng, walk(tf), 0.05)),
+                      2: (tb, noisy(rng, walk(tb, y0=0.1), 0.05))})
+    run = match_online if online else match
+    beside = (tr.track_id == 1) & (tr.t_s >= 12.5) & (tr.t_s <= 15.0)
+    ids = run(tags, tr, PARAMS, MatchingConfig())
+    assert (ids.tag_id[beside] == "A").all()
+    assert (ids.tag_id[tr.track_id == 2] == "").all()
+    off = run(tags, tr, PARAMS, MatchingConfig(alternative_margin=None))
+    assert (off.tag_id[beside] == "").all()
+    assert set(off.extra["mask_reason"][beside]) == {"tracklet_rival"}
 
 
 def test_moment_near_another_tag_is_masked_only_there():

@@ -189,11 +189,54 @@ def test_uncertain_readings_keep_the_tag_alive_online_up_to_the_stale_bound(var_
                    np.tile([0.0, 0.0, 10.0, 10.0], (len(tf), 1)), np.ones(len(tf)),
                    np.column_stack([tf, np.zeros(len(tf))]),
                    ground_cov_m2=np.broadcast_to(np.eye(2) * 0.02, (len(tf), 2, 2)).copy())
-    ids = match_online(tags, tr, PARAMS, MatchingConfig(stale_u_factor=2.0))
+    ids = match_online(tags, tr, PARAMS, MatchingConfig(stale_u_factor=2.0,
+                                                        isolated_unverified_s=None))
     late = tf > 11.0 + 1e-9
     assert (ids.tag_id[(tf > 4.0) & (tf <= 10.0)] == "A").all()
     assert (ids.tag_id[late] == "A").all() == shown
     assert (ids.tag_id[late] == "").all() == (not shown)
+
+
+def _tracks(spec: dict[int, tuple[np.ndarray, float]]) -> Tracklets:
+    """Tracks walking along x at 1 m/s (ground y offset given), all with the same box."""
+    t = np.concatenate([v[0] for v in spec.values()])
+    ids = np.concatenate([np.full(len(v[0]), k) for k, v in spec.items()])
+    y = np.concatenate([np.full(len(v[0]), v[1]) for v in spec.values()])
+    order = np.argsort(t, kind="stable")
+    t, ids, y = t[order], ids[order], y[order]
+    n = len(t)
+    return Tracklets(np.round(t * 10).astype(int), t, ids, np.tile([0.0, 0.0, 10.0, 40.0],
+                     (n, 1)), np.ones(n), np.column_stack([t, y]),
+                     ground_cov_m2=np.broadcast_to(np.eye(2) * 0.02, (n, 2, 2)).copy())
+
+
+@pytest.mark.parametrize("contact_at", [None, 11.5])
+def test_an_isolated_track_stays_revealed_while_its_tag_is_uncertain_until_a_contact(
+        contact_at):
+    """After t = 10 the tag's states are too uncertain for any moment (its readings go
+    on): the lone carrier stays revealed for isolated_unverified_s after its last valid
+    moment, unless another person's head comes near its own (then tag_stale at once)."""
+    t = np.arange(0.0, 20.0 + 1e-9, 0.2)
+    cov = np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy()
+    cov[t > 10.0] = np.eye(2) * 4.0
+    tags = TagTracks(t, np.full(len(t), "A", object),
+                     np.column_stack([t, np.zeros(len(t)), np.ones(len(t))]), cov,
+                     np.zeros(len(t), np.int64))
+    tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
+    spec = {1: (tf, 0.0)}
+    if contact_at is not None:  # far away on the ground, but its box on the carrier's
+        spec[2] = (tf[tf >= contact_at - 1e-9], 5.0)
+    tr = _tracks(spec)
+    ids = match_online(tags, tr, PARAMS, MatchingConfig(isolated_unverified_s=3.0))
+    one = tr.track_id == 1
+    shown_until = 13.0 if contact_at is None else contact_at
+    assert (ids.tag_id[one & (tr.t_s > 4.0) & (tr.t_s < shown_until - 1e-9)] == "A").all()
+    late = one & (tr.t_s > shown_until + 0.15)
+    assert (ids.tag_id[late] == "").all()
+    assert set(ids.extra["mask_reason"][late]) == {"tag_stale"}
+    # Off: masked as soon as the tag has no valid reading for max_tag_gap_s.
+    off = match_online(tags, tr, PARAMS, MatchingConfig(isolated_unverified_s=None))
+    assert (off.tag_id[one & (tr.t_s > 11.0 + 1e-9)] == "").all()
 
 
 def _with_lagged_smoothing(tt: TagTracks, lag: float, shift: np.ndarray | None = None

@@ -214,6 +214,15 @@ class MatchingConfig:
             misidentified boxes 0.50% -> 0.91% of those revealed (worst case 1.6% ->
             2.1%): a tracker identity switch while the tag is uncertain then goes
             unchecked (``tag_away`` sees no valid moment). Privacy first.
+        alternative_margin: An assigned tracklet has no ``tracklet_rival`` when its lead
+            over every alternative (:func:`alternative_lead`: summed over its moments, by
+            how much it was distinguishably closer to the tag than the closest other
+            tracklet present, that capped at ``alternative_cap``) is at least this: a
+            person who walked beside the carrier for a while cannot explain the tag over
+            the carrier's whole track. Default 10 (at most 0.25 per moment with the
+            defaults: 40 clearly separated moments or more); None: off.
+        alternative_cap: The cap of the alternative's distance in the lead (what no one
+            near, or the carrier untracked, scores). Default 1.5.
         isolated_unverified_s: Online: a row that ``tag_stale`` would mask only because
             its tag's states are too uncertain (its readings go on: a measured reading
             within ``max_tag_gap_s``) stays revealed for up to this long after the
@@ -260,8 +269,10 @@ class MatchingConfig:
     away_window_s: float | None = 1.0
     away_factor: float = 1.0
     stale_u_factor: float | None = 1.0
-    isolated_unverified_s: float | None = None
-    contact_head_sizes: float = 2.0
+    isolated_unverified_s: float | None = 10.0
+    alternative_margin: float | None = 10.0
+    alternative_cap: float = 1.5
+    contact_head_sizes: float = 1.0
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -307,6 +318,11 @@ class MatchingConfig:
                 self.isolated_unverified_s) > 0:
             raise ValueError(f"isolated_unverified_s must be > 0 or None, got "
                              f"{self.isolated_unverified_s}")
+        if self.alternative_margin is not None and not float(self.alternative_margin) >= 0:
+            raise ValueError(f"alternative_margin must be >= 0 or None, got "
+                             f"{self.alternative_margin}")
+        if not float(self.alternative_cap) > 0:
+            raise ValueError(f"alternative_cap must be > 0, got {self.alternative_cap}")
         if not float(self.contact_head_sizes) >= 0:
             raise ValueError(f"contact_head_sizes must be >= 0, got {self.contact_head_sizes}")
         if not float(self.away_factor) > 0:
@@ -505,6 +521,51 @@ def head_points(xyxy: np.ndarray, head_xyxy: np.ndarray | None
     return centre, size
 
 
+def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_cols: int,
+                     cap: float, ratio: float, floor: float) -> np.ndarray:
+    """Per tracklet, by how much it stayed distinguishably closer to one tag than anyone
+    else present.
+
+    At each of the tracklet's valid moments the *alternative* ``a`` is the smallest
+    distance of another tracklet in the same frame, capped at ``cap`` (nobody near, or the
+    carrier untracked then). The moment adds ``a - ratio * max(own, floor)`` where that is
+    positive (the others were told apart, as by the ratio rules), subtracts ``own - a``
+    where someone else was closer, and adds nothing in between (as close as someone
+    else: no evidence either way). No chain of other tracklets is closer to the tag than
+    the closest one at each moment, so the lead bounds from below how far behind any
+    other explanation of the tag over the tracklet's span falls.
+
+    Args:
+        frame_idx: (M,) frame index of each valid moment with the tag.
+        col: (M,) tracklet column of each moment (at most one per tracklet and frame).
+        dist: (M,) the moment's distance to the tag.
+        n_cols: Number of tracklet columns.
+        cap: The cap of the alternative (``MatchingConfig.alternative_cap``).
+        ratio: The ambiguity ratio.
+        floor: The ambiguity floor.
+
+    Returns:
+        (n_cols,) the lead of each tracklet (0 where it has no valid moment).
+    """
+    out = np.zeros(n_cols)
+    if len(dist) == 0:
+        return out
+    order = np.lexsort((dist, frame_idx))
+    f, d = frame_idx[order], dist[order]
+    first = np.r_[True, f[1:] != f[:-1]]
+    start = np.flatnonzero(first)
+    size = np.diff(np.r_[start, len(d)])
+    best = np.repeat(d[start], size)
+    second = np.full(len(start), np.inf)
+    two = size > 1
+    second[two] = d[start[two] + 1]
+    alt = np.minimum(np.where(first, np.repeat(second, size), best), cap)
+    gain = alt - ratio * np.maximum(d, floor)
+    step = np.where(gain > 0, gain, np.where(alt < d, alt - d, 0.0))
+    np.add.at(out, col[order], step)
+    return out
+
+
 def _recent(t_valid: np.ndarray, t_query: np.ndarray, max_gap_s: float) -> np.ndarray:
     """(m,) bool: a time in the sorted ``t_valid`` lies within ``max_gap_s`` of each query."""
     n = len(t_valid)
@@ -631,6 +692,11 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                                 cfg.ambiguity_floor, cfg.rival_margin)
             if cfg.rival_cost_factor is not None:
                 riv &= ~(pc.cost[i] > cfg.rival_cost_factor * params.c_th)[None, :]
+            if cfg.alternative_margin is not None and riv.any():
+                lead = alternative_lead(frame_idx[valid], pc.row_track[valid],
+                                        pc.row_dist[i][valid], J, cfg.alternative_cap,
+                                        cfg.ambiguity_ratio, cfg.ambiguity_floor)
+                riv[lead[a] >= cfg.alternative_margin] = False
             if not riv.any():
                 continue
             hits = (present @ sp.csr_matrix(riv.T.astype(np.float64))).toarray() > 0  # (F, A)
@@ -790,6 +856,7 @@ class OnlineMatcher:
         self._conf = np.zeros(64)
         self._tag_rival = np.zeros(64, bool)
         self._rivals: dict[int, np.ndarray] = {}
+        self._lead = np.full(64, -math.inf)  # assigned slots: alternative_lead
         self._contact_t = np.full(64, -math.inf)  # last contact of each slot's box
         self._seen_t = np.full(64, -math.inf)     # last decided frame with the slot
         self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
@@ -808,7 +875,8 @@ class OnlineMatcher:
         new = max(need, 2 * cap)
         for name, fill in (("_slot_track", 0), ("_first", 0.0), ("_last", 0.0),
                            ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False),
-                           ("_contact_t", -math.inf), ("_seen_t", -math.inf)):
+                           ("_contact_t", -math.inf), ("_seen_t", -math.inf),
+                           ("_lead", -math.inf)):
             old = getattr(self, name)
             arr = np.full(new, fill, old.dtype)
             arr[:cap] = old
@@ -1160,6 +1228,7 @@ class OnlineMatcher:
         self._conf[:n] = 0.0
         self._tag_rival[:n] = False
         self._rivals = {}
+        self._lead[:n] = -math.inf
         if K == 0 or n == 0:
             return
         N = self._N[:, :n]
@@ -1203,6 +1272,11 @@ class OnlineMatcher:
                                     cfg.ambiguity_floor, cfg.rival_margin)
                 if cfg.rival_cost_factor is not None:
                     riv &= ~(cost[i, us] > cfg.rival_cost_factor * params.c_th)[None, :]
+                if cfg.alternative_margin is not None:
+                    lead = alternative_lead(fidx, col[ms], md, len(us), cfg.alternative_cap,
+                                            cfg.ambiguity_ratio, cfg.ambiguity_floor)
+                    self._lead[a] = lead[col[a]]
+                    riv[lead[col[a]] >= cfg.alternative_margin] = False
                 for k in np.nonzero(riv.any(axis=1))[0]:
                     self._rivals[int(a[k])] = us[riv[k]]
         self.stats["solves"] += 1
@@ -1251,6 +1325,8 @@ class OnlineMatcher:
         young to compare (fewer than ``rival_min_common`` moments with the tag, at least
         one) is so far about as close to the tag."""
         cfg = self.config
+        if cfg.alternative_margin is not None and self._lead[slot] >= cfg.alternative_margin:
+            return False  # no one else can explain the tag over its span
         riv = self._rivals.get(slot)
         if riv is not None:
             if np.isin(riv, present).any():
