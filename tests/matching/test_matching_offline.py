@@ -259,6 +259,28 @@ def test_alternative_lead_counts_clear_separation_and_penalises_being_behind():
     np.testing.assert_allclose(lead, [0.5, -1.6, 0.0])
 
 
+def test_alternative_lead_equals_a_moment_by_moment_count_with_ties_and_any_order():
+    def brute(f, c, d, n, cap, ratio, floor):
+        out = np.zeros(n)
+        for k in range(len(d)):
+            others = [d[j] for j in range(len(d)) if f[j] == f[k] and j != k]
+            alt = min(min(others, default=np.inf), cap)
+            gain = alt - ratio * max(d[k], floor)
+            out[c[k]] += gain if gain > 0 else (alt - d[k] if alt < d[k] else 0.0)
+        return out
+
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        m = 150
+        f = rng.integers(0, 25, m)
+        if seed % 2:
+            f = np.sort(f)
+        c = rng.integers(0, 12, m)
+        d = np.round(rng.random(m) * 3.0, 1)  # ties
+        np.testing.assert_allclose(alternative_lead(f, c, d, 12, 1.5, 1.25, 1.0),
+                                   brute(f, c, d, 12, 1.5, 1.25, 1.0))
+
+
 @pytest.mark.parametrize("online", [False, True])
 def test_a_bystander_beside_the_carrier_for_a_while_is_no_rival_of_a_clear_lead(online):
     rng = np.random.default_rng(21)

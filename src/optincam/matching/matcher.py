@@ -550,16 +550,20 @@ def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n
     out = np.zeros(n_cols)
     if len(dist) == 0:
         return out
-    order = np.lexsort((dist, frame_idx))
+    if (np.diff(frame_idx) >= 0).all():
+        order = np.arange(len(dist))
+    else:
+        order = np.argsort(frame_idx, kind="stable")
     f, d = frame_idx[order], dist[order]
     first = np.r_[True, f[1:] != f[:-1]]
     start = np.flatnonzero(first)
-    size = np.diff(np.r_[start, len(d)])
-    best = np.repeat(d[start], size)
-    second = np.full(len(start), np.inf)
-    two = size > 1
-    second[two] = d[start[two] + 1]
-    alt = np.minimum(np.where(first, np.repeat(second, size), best), cap)
+    grp = np.cumsum(first) - 1
+    best = np.minimum.reduceat(d, start)
+    is_best = d == best[grp]
+    n_best = np.add.reduceat(is_best.astype(np.int64), start)
+    second = np.minimum.reduceat(np.where(is_best, np.inf, d), start)
+    second = np.where(n_best > 1, best, second)
+    alt = np.minimum(np.where(is_best & (n_best[grp] == 1), second[grp], best[grp]), cap)
     gain = alt - ratio * np.maximum(d, floor)
     step = np.where(gain > 0, gain, np.where(alt < d, alt - d, 0.0))
     np.add.at(out, col[order], step)
