@@ -37,7 +37,10 @@ The rules:
     (its readings stopped, or its states became too uncertain to check the carrier). A
     valid reading is a tag-track row that came from a measurement (``extra['used']`` when
     present), with a finite state and a covariance whose largest eigenvalue is <=
-    ``stale_u_factor * u_th`` (default: ``u_th``).
+    ``stale_u_factor * u_th`` (default: ``u_th``). Online, a row whose tag is still read
+    but too uncertain stays revealed for up to ``isolated_unverified_s`` after its last
+    valid moment while no other person's head came near its own (``contact_head_sizes``)
+    and its track missed no frame.
 ``tag_rival``
     Another tag competes for the tracklet: it has enough common moments and a cost below
     ``ambiguity_ratio * max(c, ambiguity_floor)``, ``c`` the assigned tag's cost (the
@@ -52,7 +55,10 @@ The rules:
     ``chain_gap_s`` after its track ended, and a tracklet too young for the comparison
     (fewer than ``rival_min_common`` moments) counts as a rival while its mean distance so
     far passes the same test: the person beside the carrier may be back under a new
-    track id.
+    track id. A tracklet whose lead over every alternative reaches ``alternative_margin``
+    (:func:`alternative_lead`: it stayed distinguishably closer to the tag than anyone
+    else present, summed over its moments) has no rival: someone beside the carrier for
+    a while cannot explain the tag over the carrier's whole track.
 ``tag_away`` (online; ``away_window_s``)
     The tracklet's recent moments with its tag are far from it on average (the track may
     have switched people).
