@@ -157,44 +157,13 @@ def test_no_calibration_masks_everyone_online(scene):
     assert (om.decide(rows).tag_id == "").all()
 
 
-def test_stopped_tag_masks_online_after_max_tag_gap():
-    t = np.arange(0.0, 10.0 + 1e-9, 0.2)
-    tags = TagTracks(t, np.full(len(t), "A", object),
-                     np.column_stack([t, np.zeros(len(t)), np.ones(len(t))]),
-                     np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy(),
-                     np.zeros(len(t), np.int64))
-    tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
-    tr = Tracklets(np.arange(len(tf)), tf, np.ones(len(tf), np.int64),
-                   np.tile([0.0, 0.0, 10.0, 10.0], (len(tf), 1)), np.ones(len(tf)),
-                   np.column_stack([tf, np.zeros(len(tf))]),
-                   ground_cov_m2=np.broadcast_to(np.eye(2) * 0.02, (len(tf), 2, 2)).copy())
-    ids = match_online(tags, tr, PARAMS, MatchingConfig(max_tag_gap_s=1.0))
-    assert (ids.tag_id[tf > 11.0 + 1e-9] == "").all()
-    assert (ids.tag_id[(tf > 4.0) & (tf <= 10.0)] == "A").all()
-    assert (ids.tag_id[tf < 1.5] == "").all()  # too young at the start
-
-
-@pytest.mark.parametrize("var_m2,shown", [(2.5, True), (4.0, False)])
-def test_uncertain_readings_keep_the_tag_alive_online_up_to_the_stale_bound(var_m2, shown):
-    """Online, readings that go on with filtered states beyond u_th (no moment counts)
-    keep the carrier shown while within stale_u_factor * u_th (3.0 here)."""
-    t = np.arange(0.0, 20.0 + 1e-9, 0.2)
-    cov = np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy()
-    cov[t > 10.0] = np.eye(2) * var_m2
-    tags = TagTracks(t, np.full(len(t), "A", object),
+def _tag_along_x(t: np.ndarray, cov: np.ndarray | None = None) -> TagTracks:
+    """Tag "A" walking along x at 1 m/s (covariance 0.02 I unless given)."""
+    if cov is None:
+        cov = np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy()
+    return TagTracks(t, np.full(len(t), "A", object),
                      np.column_stack([t, np.zeros(len(t)), np.ones(len(t))]), cov,
                      np.zeros(len(t), np.int64))
-    tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
-    tr = Tracklets(np.arange(len(tf)), tf, np.ones(len(tf), np.int64),
-                   np.tile([0.0, 0.0, 10.0, 10.0], (len(tf), 1)), np.ones(len(tf)),
-                   np.column_stack([tf, np.zeros(len(tf))]),
-                   ground_cov_m2=np.broadcast_to(np.eye(2) * 0.02, (len(tf), 2, 2)).copy())
-    ids = match_online(tags, tr, PARAMS, MatchingConfig(stale_u_factor=2.0,
-                                                        isolated_unverified_s=None))
-    late = tf > 11.0 + 1e-9
-    assert (ids.tag_id[(tf > 4.0) & (tf <= 10.0)] == "A").all()
-    assert (ids.tag_id[late] == "A").all() == shown
-    assert (ids.tag_id[late] == "").all() == (not shown)
 
 
 def _tracks(spec: dict[int, tuple[np.ndarray, float]]) -> Tracklets:
@@ -210,6 +179,34 @@ def _tracks(spec: dict[int, tuple[np.ndarray, float]]) -> Tracklets:
                      ground_cov_m2=np.broadcast_to(np.eye(2) * 0.02, (n, 2, 2)).copy())
 
 
+def test_stopped_tag_masks_online_after_max_tag_gap():
+    tags = _tag_along_x(np.arange(0.0, 10.0 + 1e-9, 0.2))
+    tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
+    tr = _tracks({1: (tf, 0.0)})
+    ids = match_online(tags, tr, PARAMS, MatchingConfig(max_tag_gap_s=1.0))
+    assert (ids.tag_id[tf > 11.0 + 1e-9] == "").all()
+    assert (ids.tag_id[(tf > 4.0) & (tf <= 10.0)] == "A").all()
+    assert (ids.tag_id[tf < 1.5] == "").all()  # too young at the start
+
+
+@pytest.mark.parametrize("var_m2,shown", [(2.5, True), (4.0, False)])
+def test_uncertain_readings_keep_the_tag_alive_online_up_to_the_stale_bound(var_m2, shown):
+    """Online, readings that go on with filtered states beyond u_th (no moment counts)
+    keep the carrier shown while within stale_u_factor * u_th (3.0 here)."""
+    t = np.arange(0.0, 20.0 + 1e-9, 0.2)
+    cov = np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy()
+    cov[t > 10.0] = np.eye(2) * var_m2
+    tags = _tag_along_x(t, cov)
+    tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
+    tr = _tracks({1: (tf, 0.0)})
+    ids = match_online(tags, tr, PARAMS, MatchingConfig(stale_u_factor=2.0,
+                                                        isolated_unverified_s=None))
+    late = tf > 11.0 + 1e-9
+    assert (ids.tag_id[(tf > 4.0) & (tf <= 10.0)] == "A").all()
+    assert (ids.tag_id[late] == "A").all() == shown
+    assert (ids.tag_id[late] == "").all() == (not shown)
+
+
 @pytest.mark.parametrize("contact_at", [None, 11.5])
 def test_an_isolated_track_stays_revealed_while_its_tag_is_uncertain_until_a_contact(
         contact_at):
@@ -219,9 +216,7 @@ def test_an_isolated_track_stays_revealed_while_its_tag_is_uncertain_until_a_con
     t = np.arange(0.0, 20.0 + 1e-9, 0.2)
     cov = np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy()
     cov[t > 10.0] = np.eye(2) * 4.0
-    tags = TagTracks(t, np.full(len(t), "A", object),
-                     np.column_stack([t, np.zeros(len(t)), np.ones(len(t))]), cov,
-                     np.zeros(len(t), np.int64))
+    tags = _tag_along_x(t, cov)
     tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
     spec = {1: (tf, 0.0)}
     if contact_at is not None:  # far away on the ground, but its box on the carrier's
