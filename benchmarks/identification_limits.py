@@ -24,6 +24,14 @@ made ideal, everything else unchanged:
     row (boxes matched as in the evaluation; a row matching no one, or a second row of
     one person in a frame, keeps an id of its own): tracks never cut, never switched.
     What the tracker's fragmentation costs.
+``tag_chains``
+    A prototype of identity across the tracker's cuts: fragments merged (relabelled) into
+    chains along each tag before the matcher runs (:func:`tag_chain_tracklets`: each
+    fragment with at least 40 valid moments and a cost <= ``c_th``, a link to a fragment
+    that ended at most ``chain_gap_s`` earlier within the chain gate, only where that
+    predecessor is the one such fragment and it has no other such successor, chains of
+    evidence >= 60), and every row the unmerged run masked as ``tracklet_rival`` still
+    masked.
 ``online`` / ``online_person_ids``
     The online run (``--online``, delay 0: causal tracklets and filtered tag states), and
     the same on the online tracklets with person ids.
@@ -59,6 +67,8 @@ from optincam.evaluation.metrics import (  # noqa: E402
 from optincam.io.calibration import Calibration  # noqa: E402
 from optincam.io.recording import load_recording  # noqa: E402
 from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets  # noqa: E402
+from optincam.matching.costs import compute_costs  # noqa: E402
+from optincam.matching.matcher import end_positions, evidence  # noqa: E402
 from optincam.pipeline import (  # noqa: E402
     load_nlos_detector,
     make_identities,
@@ -68,7 +78,7 @@ from optincam.pipeline import (  # noqa: E402
 from optincam.sim.scene import TagTruth  # noqa: E402
 
 VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle", "person_ids",
-            "online", "online_person_ids")
+            "tag_chains", "online", "online_person_ids")
 
 
 class _TrueNlos:
@@ -116,6 +126,64 @@ def person_id_tracklets(tracklets: Tracklets, gt: GroundTruth) -> Tracklets:
     return replace(tracklets, track_id=new.astype(tracklets.track_id.dtype))
 
 
+def tag_chain_tracklets(tags: TagTracks, tracklets: Tracklets, calib: Calibration,
+                        run: RunConfig, min_moments: int = 40, min_evidence: float = 60.0
+                        ) -> Tracklets:
+    """Tracklets whose fragments are relabelled into chains along the tags (see the module
+    docstring, ``tag_chains``); the greediest chains (most evidence) first, each fragment in
+    one chain at most."""
+    mc = run.matching
+    c_th = calib.matching.c_th
+    pc = compute_costs(tags, tracklets, calib.matching.u_th, min_common=1,
+                       default_ground_var_m2=mc.default_ground_var_m2,
+                       max_interp_gap_s=mc.max_interp_gap_s, smoothed=mc.smoothed_tags,
+                       velocity_sd_mps=mc.velocity_sd_mps, velocity_half_s=mc.velocity_half_s)
+    K, J = pc.cost.shape
+    first_xy, last_xy = end_positions(tracklets, pc.row_track, J)
+    start, end = pc.start_s, pc.end_s
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(pc.cost) & (pc.cost <= c_th) & (pc.n_common >= min_moments)
+    ev = np.where(ok, evidence(pc.cost, pc.n_common, c_th), 0.0)
+
+    def gate(p: np.ndarray, j: np.ndarray) -> np.ndarray:
+        gap = start[j] - end[p]
+        d = np.linalg.norm(last_xy[p] - first_xy[j], axis=-1)
+        with np.errstate(invalid="ignore"):
+            return (gap > 0) & (gap <= mc.chain_gap_s) & (
+                d <= mc.chain_jump_m + mc.chain_speed_mps * gap)
+
+    allj = np.arange(J)
+    best, pred = ev.copy(), np.full((K, J), -1)
+    for i in range(K):
+        for j in np.argsort(start, kind="stable").tolist():
+            if not ok[i, j]:
+                continue
+            near = ok[i] & gate(allj, np.full(J, j))
+            near[j] = False
+            if near.sum() != 1:
+                continue
+            p = int(np.flatnonzero(near)[0])
+            succ = ok[i] & gate(np.full(J, p), allj)
+            if succ.sum() == 1 and best[i, p] > 0:
+                best[i, j] = ev[i, j] + best[i, p]
+                pred[i, j] = p
+    label = np.arange(J)
+    used = np.zeros(J, bool)
+    ends = [(best[i, j], i, j) for i in range(K) for j in range(J)
+            if pred[i, j] >= 0 and best[i, j] >= min_evidence]
+    for _, i, j in sorted(ends, reverse=True):
+        path, x = [], j
+        while x >= 0:
+            path.append(x)
+            x = int(pred[i, x])
+        if used[path].any():
+            continue
+        used[path] = True
+        label[path] = path[-1]
+    new = np.asarray(pc.track_ids)[label][pc.row_track]
+    return replace(tracklets, track_id=new.astype(tracklets.track_id.dtype))
+
+
 def true_tag_tracks(truth: TagTruth, rng: np.random.Generator, sd_m: float = 0.3
                     ) -> TagTracks:
     n = len(truth)
@@ -147,7 +215,8 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     def score(ids: Identities) -> tuple[float, float]:
         return score_on(ids, tracklets)
 
-    out["run"] = score(make_identities(tags, tracklets, calib, run, False))
+    base = make_identities(tags, tracklets, calib, run, False)
+    out["run"] = score(base)
     unsmoothed = replace(run, matching=replace(run.matching, smoothed_tags=False))
     out["filtered_tags"] = score(make_identities(tags, tracklets, calib, unsmoothed, False))
     u = rec.uwb
@@ -159,6 +228,13 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     out["true_tags"] = score(make_identities(true_tag_tracks(truth, rng), tracklets, calib,
                                              run, False))
     out["tracklet_oracle"] = score(tracklet_oracle(tracklets, gt))
+    chained = make_identities(tags, tag_chain_tracklets(tags, tracklets, calib, run), calib,
+                              run, False)
+    rival = base.extra["mask_reason"] == "tracklet_rival"
+    chained = replace(chained, track_id=tracklets.track_id,
+                      tag_id=np.where(rival, "", chained.tag_id).astype(object),
+                      confidence=np.where(rival, 0.0, chained.confidence))
+    out["tag_chains"] = score(chained)
     by_person = person_id_tracklets(tracklets, gt)
     out["person_ids"] = score_on(make_identities(tags, by_person, calib, run, False),
                                  by_person)
