@@ -234,6 +234,21 @@ def test_an_isolated_track_stays_revealed_while_its_tag_is_uncertain_until_a_con
     assert (off.tag_id[one & (tr.t_s > 11.0 + 1e-9)] == "").all()
 
 
+def test_a_track_that_misses_a_frame_is_no_longer_isolated():
+    """A missed frame counts as a contact (the track may have been picked up again on
+    someone else): the isolation rule stops there."""
+    t = np.arange(0.0, 20.0 + 1e-9, 0.2)
+    cov = np.broadcast_to(np.eye(2) * 0.02, (len(t), 2, 2)).copy()
+    cov[t > 10.0] = np.eye(2) * 4.0
+    tf = np.round(np.arange(0.0, 20.0, 0.1), 6)
+    tf = tf[np.abs(tf - 11.5) > 1e-6]  # the track misses the frame at 11.5 s
+    tr = _tracks({1: (tf, 0.0)})
+    ids = match_online(_tag_along_x(t, cov), tr, PARAMS,
+                       MatchingConfig(isolated_unverified_s=3.0))
+    assert (ids.tag_id[(tf > 11.0 + 1e-9) & (tf < 11.45)] == "A").all()
+    assert (ids.tag_id[tf > 11.55] == "").all()
+
+
 def _with_lagged_smoothing(tt: TagTracks, lag: float, shift: np.ndarray | None = None
                            ) -> TagTracks:
     """Tag tracks with 'smoothed' columns (the filtered states, optionally shifted) that

@@ -871,6 +871,7 @@ class OnlineMatcher:
         self._seen_t = np.full(64, -math.inf)     # last decided frame with the slot
         self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
         self._last_frame_t = -math.inf
+        self._frame_dt = math.inf
         self.stats = {"updates": 0, "solves": 0, "solve_ms": 0.0, "update_ms": 0.0}
 
     @property
@@ -1360,11 +1361,17 @@ class OnlineMatcher:
         theirs (``contact_head_sizes``) or their track missed the previous frame (it may
         have been picked up again on someone else): a contact. Without boxes every row
         is in contact."""
+        if t_f > self._last_frame_t:
+            self._frame_dt = min(self._frame_dt, t_f - self._last_frame_t)
         known = slots >= 0
         if not known.any():
+            self._last_frame_t = t_f
             return
         ks = slots[known]
-        gap = self._seen_t[ks] < self._last_frame_t - 1e-9  # missed the previous frame
+        # Missed the previous frame, or a frame no row came from (more than 1.5 of the
+        # shortest frame interval seen since the last row).
+        seen = self._seen_t[ks]
+        gap = (seen < self._last_frame_t - 1e-9) | (t_f - seen > 1.5 * self._frame_dt)
         if xyxy is None:
             touch = np.ones(len(slots), bool)
         else:
