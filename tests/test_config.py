@@ -33,3 +33,18 @@ def test_unknown_key_is_an_error_naming_the_file_and_key(tmp_path):
     p.write_text("{not json")
     with pytest.raises(InputFileError, match="invalid JSON"):
         RunConfig.from_json(p)
+
+
+def test_online_runs_track_with_the_online_contest_margin():
+    from optincam.config import OnlineConfig
+    from optincam.pipeline import person_tracker_config
+
+    cfg = RunConfig(online=OnlineConfig(delay_s=0.5, contest_margin=3.0))
+    off = person_tracker_config(cfg, online=False)
+    on = person_tracker_config(cfg, online=True)
+    assert off.kalman.contest_margin == cfg.person_tracking.kalman.contest_margin
+    assert on.kalman.contest_margin == 3.0
+    assert (on.backfill, on.causal_delay_s) == (False, 0.5)
+    assert off.backfill
+    with pytest.raises(ValueError, match="contest_margin"):
+        OnlineConfig(contest_margin=-1.0)

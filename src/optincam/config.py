@@ -110,11 +110,17 @@ class OnlineConfig:
             on the simulator at delay 0 with 2 s: more recall, but a worse worst case
             of misidentification (``benchmarks/configs/online_refine_2s.json``;
             docs/RESULTS.md), so off: privacy first.
+        contest_margin: The Kalman person tracker's ``contest_margin`` online (offline
+            runs use ``person_tracking.kalman.contest_margin``). Default 4.0: online a
+            track cut at every contested association keeps the carrier's identity checks
+            simple (``tag_away`` and the rival rules see each fragment from its start); with
+            2.0 online recall rose but so did misidentification (docs/RESULTS.md).
     """
 
     delay_s: float = 0.0
     window_s: float = 20.0
     refine_lag_s: float | None = None
+    contest_margin: float | None = 4.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):
@@ -123,6 +129,9 @@ class OnlineConfig:
                                                   and float(self.refine_lag_s) >= 0):
             raise ValueError(f"refine_lag_s must be finite and >= 0 or None, got "
                              f"{self.refine_lag_s}")
+        if self.contest_margin is not None and not float(self.contest_margin) >= 0:
+            raise ValueError(f"contest_margin must be >= 0 or None, got "
+                             f"{self.contest_margin}")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from optincam.io.tables import Detections, Frames, Identities, TagTracks, Trackl
 if TYPE_CHECKING:
     from optincam.masking.masker import Masker
     from optincam.vision.detectors import Detector
+    from optincam.vision.tracking import PersonTrackerConfig
 
 Progress = Callable[[str, float], None]
 
@@ -101,6 +102,16 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
     return track_tags(recording.uwb, calibration, uwb, nlos)
 
 
+def person_tracker_config(config: RunConfig, online: bool) -> PersonTrackerConfig:
+    """The person tracker's settings for a run: online, no backfill beyond the output
+    delay and the online contest margin (``config.online.contest_margin``)."""
+    tc = config.person_tracking
+    if not online:
+        return tc
+    return replace(tc, backfill=False, causal_delay_s=config.online.delay_s,
+                   kalman=replace(tc.kalman, contest_margin=config.online.contest_margin))
+
+
 def make_tracklets(recording: Recording, calibration: Calibration, config: RunConfig,
                    detector_path: str | Path | None = None,
                    progress: Progress | None = None, online: bool = False, *,
@@ -120,11 +131,9 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
 
     details = {} if details is None else details
 
-    tracker_config = config.person_tracking
+    tracker_config = person_tracker_config(config, online)
     ground_config = config.ground
     if online:
-        tracker_config = replace(tracker_config, backfill=False,
-                                 causal_delay_s=config.online.delay_s)
         ground_config = replace(ground_config, smooth_lag_s=config.online.delay_s)
     if detector_path is None and recording.detections is not None:
         tracklets = track_people(recording.detections, recording.frames,
