@@ -111,10 +111,8 @@ class OnlineConfig:
             of misidentification (``benchmarks/configs/online_refine_2s.json``;
             docs/RESULTS.md), so off: privacy first.
         contest_margin: The Kalman person tracker's ``contest_margin`` online (offline
-            runs use ``person_tracking.kalman.contest_margin``). Default 4.0: online a
-            track cut at every contested association keeps the carrier's identity checks
-            simple (``tag_away`` and the rival rules see each fragment from its start); with
-            2.0 online recall rose but so did misidentification (docs/RESULTS.md).
+            runs use ``person_tracking.kalman.contest_margin``; both 4.0 by default, see
+            ``KalmanTrackerParams``).
     """
 
     delay_s: float = 0.0

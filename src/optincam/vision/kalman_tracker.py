@@ -83,13 +83,13 @@ class KalmanTrackerParams:
             change of the frame's joint assignment that undoes it would cost, in the
             negative log-likelihood ``d^2 + log det S``) is below this is contested:
             its track ends there (a pure fragment rather than a possible identity
-            switch). None: never. Default 2.0 (offline runs; online runs use
-            ``OnlineConfig.contest_margin``, 4.0). With 4.0 tracks are cut more often:
-            on the simulator's held-out crowds offline recall was lower at the same
-            misidentification (docs/RESULTS.md); online, 2.0 raised misidentification on
-            the PETS video with simulated tags and on simulated crowds (``benchmarks/
-            pets.py --contest-margin``, ``benchmarks/configs/
-            contest_margin_2_positions_only.json``; docs/RESULTS.md).
+            switch). None: never. Default 4.0 (offline runs; online runs use
+            ``OnlineConfig.contest_margin``, also 4.0). With 2.0 offline: held-out
+            simulator recall 0.622 -> 0.660 but misidentification 0.48% -> 0.67% of the
+            revealed boxes (worst case 0.92% -> 1.20%), and on the PETS video with
+            simulated tags 2.6% -> 7.5% (``benchmarks/configs/
+            contest_margin_2_offline.json``); online it raised misidentification too
+            (``benchmarks/configs/contest_margin_2_positions_only.json``). Privacy first.
     """
 
     low_score_threshold: float = 0.35
@@ -106,7 +106,7 @@ class KalmanTrackerParams:
     init_velocity_rel: float = 0.8
     init_log_size_velocity: float = 0.3
     max_coast_velocity_s: float = 0.5
-    contest_margin: float | None = 2.0
+    contest_margin: float | None = 4.0
 
     def __post_init__(self) -> None:
         for name in ("gate_chi2", "head_pos_sigma_px", "head_pos_sigma_rel",
