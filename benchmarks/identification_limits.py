@@ -68,7 +68,7 @@ from optincam.io.calibration import Calibration  # noqa: E402
 from optincam.io.recording import load_recording  # noqa: E402
 from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets  # noqa: E402
 from optincam.matching.costs import compute_costs  # noqa: E402
-from optincam.matching.matcher import end_positions, evidence  # noqa: E402
+from optincam.matching.matcher import chain_links, end_positions, evidence  # noqa: E402
 from optincam.pipeline import (  # noqa: E402
     load_nlos_detector,
     make_identities,
@@ -145,26 +145,17 @@ def tag_chain_tracklets(tags: TagTracks, tracklets: Tracklets, calib: Calibratio
         ok = np.isfinite(pc.cost) & (pc.cost <= c_th) & (pc.n_common >= min_moments)
     ev = np.where(ok, evidence(pc.cost, pc.n_common, c_th), 0.0)
 
-    def gate(p: np.ndarray, j: np.ndarray) -> np.ndarray:
-        gap = start[j] - end[p]
-        d = np.linalg.norm(last_xy[p] - first_xy[j], axis=-1)
-        with np.errstate(invalid="ignore"):
-            return (gap > 0) & (gap <= mc.chain_gap_s) & (
-                d <= mc.chain_jump_m + mc.chain_speed_mps * gap)
-
-    allj = np.arange(J)
+    links = chain_links(start, end, mc.chain_gap_s, first_xy, last_xy, mc.chain_jump_m,
+                        mc.chain_speed_mps)
     best, pred = ev.copy(), np.full((K, J), -1)
     for i in range(K):
+        li = links & ok[i][:, None] & ok[i][None, :]  # links between plausible fragments
         for j in np.argsort(start, kind="stable").tolist():
-            if not ok[i, j]:
-                continue
-            near = ok[i] & gate(allj, np.full(J, j))
-            near[j] = False
-            if near.sum() != 1:
+            near = li[:, j]
+            if not ok[i, j] or near.sum() != 1:
                 continue
             p = int(np.flatnonzero(near)[0])
-            succ = ok[i] & gate(np.full(J, p), allj)
-            if succ.sum() == 1 and best[i, p] > 0:
+            if li[p].sum() == 1 and best[i, p] > 0:
                 best[i, j] = ev[i, j] + best[i, p]
                 pred[i, j] = p
     label = np.arange(J)

@@ -239,7 +239,8 @@ class MatchingConfig:
         contact_head_sizes: Two rows of a frame are in contact when their heads' centres
             are less than this many head sizes apart (the larger of the two; a row
             without a head box: its box's top centre, head size the box height over
-            7.8). Default 2.0.
+            7.8; :func:`head_points`). Default 1.0 (the person tracker's association gate
+            is well inside one head size).
     """
 
     min_common_moments: int = 20
@@ -352,6 +353,24 @@ def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
         return np.where(np.isfinite(cost), n * (c_th - cost), 0.0)
 
 
+def chain_links(start: np.ndarray, end: np.ndarray, gap_s: float,
+                first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
+                jump_m: float = math.inf, speed_mps: float = 0.0) -> np.ndarray:
+    """(J, J) bool: ``links[p, j]``, tracklet ``j`` may continue ``p`` in a chain: it
+    starts at most ``gap_s`` after ``p`` ended and, with ``first_xy`` / ``last_xy`` (each
+    tracklet's first and last ground position) and a finite ``jump_m``, within ``jump_m +
+    speed_mps * gap`` of where ``p`` stopped (a tracklet without positions links
+    nothing)."""
+    gap = start[None, :] - end[:, None]
+    links = (gap > 0) & (gap <= gap_s)
+    if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
+        d = np.linalg.norm(last_xy[:, None, :] - first_xy[None, :, :], axis=2)
+        with np.errstate(invalid="ignore"):
+            links &= d <= jump_m + speed_mps * gap
+    np.fill_diagonal(links, False)
+    return links
+
+
 def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
                    gap_s: float, first_xy: np.ndarray | None = None,
                    last_xy: np.ndarray | None = None, jump_m: float = math.inf,
@@ -366,17 +385,9 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     out = ev.copy()
     if gap_s <= 0 or J == 0:
         return out
-    gated = first_xy is not None and last_xy is not None and math.isfinite(jump_m)
-    order = np.argsort(start, kind="stable")
-    for j in order.tolist():
-        gap = start[j] - end
-        near = (gap > 0) & (gap <= gap_s)
-        if gated and near.any():
-            d = np.linalg.norm(last_xy - first_xy[j], axis=1)  # type: ignore[operator,index]
-            with np.errstate(invalid="ignore"):
-                near &= d <= jump_m + speed_mps * gap
-        pred = ok & near[None, :]  # (K, J)
-        pred[:, j] = False
+    links = chain_links(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
+    for j in np.argsort(start, kind="stable").tolist():
+        pred = ok & links[None, :, j]  # (K, J)
         if pred.any():
             best = np.where(pred, out, -np.inf).max(axis=1)
             out[:, j] = ev[:, j] + np.maximum(best, 0.0)
