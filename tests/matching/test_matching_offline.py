@@ -7,7 +7,14 @@ import pytest
 
 from optincam.io.calibration import MatchingParams
 from optincam.io.tables import Identities, TagTracks, Tracklets
-from optincam.matching.matcher import MatchingConfig, alternative_lead, match, match_online
+from optincam.matching.matcher import (
+    MatchingConfig,
+    alternative_lead,
+    chain_evidence,
+    chain_links,
+    match,
+    match_online,
+)
 from optincam.matching.synthetic import synthetic_matching
 
 PARAMS = MatchingParams(c_th=1.5, u_th=1.5)
@@ -388,3 +395,76 @@ def test_a_passer_by_far_from_the_tag_most_of_the_time_is_no_rival():
     assert set(strict.extra["mask_reason"][tr.track_id == 1]) == {"tracklet_rival"}
     with pytest.raises(ValueError, match="rival_cost_factor"):
         MatchingConfig(rival_cost_factor=0.0)
+
+
+def test_offline_a_short_fragment_before_a_long_one_counts_the_chain_after_it():
+    """Offline the chain runs both ways: the walker's track starts as a short fragment (too
+    weak alone) and goes on as a long one; the short one is revealed as the start of the
+    long one's chain. Without chains it stays masked."""
+    rng = np.random.default_rng(17)
+    tu = uwb_times(0, 30)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.3), 0.05))})
+    t1, t2 = frame_times(0.0, 2.5), frame_times(3.0, 13.0)
+    tr = track_table({k: (t, noisy(rng, walk(t, vx=0.3), 0.1) + np.array([0.0, 0.1]))
+                      for k, t in ((1, t1), (2, t2))})
+    alone = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.0))
+    chained = match(tags, tr, PARAMS)
+    assert (alone.tag_id[tr.track_id == 1] == "").all()
+    assert (alone.tag_id[tr.track_id == 2] == "A").all()
+    assert (chained.tag_id == "A").all()
+
+
+def _chain_case():
+    # fragments 0 -> {1, 2} (two could continue 0), 3 -> 4 (one each way); all plausible
+    start = np.array([0.0, 10.5, 10.6, 20.0, 30.5])
+    end = np.array([10.0, 13.0, 13.0, 30.0, 33.0])
+    ev = np.array([[50.0, 10.0, 12.0, 40.0, 8.0]])
+    return ev, np.ones_like(ev, bool), start, end
+
+
+def test_chain_evidence_unique_links_only():
+    """With ``unique`` a link counts only where neither side has another plausible
+    candidate: 1 and 2 could both continue 0, so neither gets 0's evidence; 4 continues 3
+    alone. Without it the best predecessor always counts."""
+    ev, ok, start, end = _chain_case()
+    loose = chain_evidence(ev, ok, start, end, 1.0)
+    strict = chain_evidence(ev, ok, start, end, 1.0, unique=True)
+    np.testing.assert_allclose(loose[0], [50, 60, 62, 40, 48])
+    np.testing.assert_allclose(strict[0], [50, 10, 12, 40, 48])
+    # a fragment that is not plausible takes no part: 2 out, so 0 -> 1 is unique again
+    ok2 = ok.copy()
+    ok2[0, 2] = False
+    strict2 = chain_evidence(ev, ok2, start, end, 1.0, unique=True)
+    np.testing.assert_allclose(strict2[0, :2], [50, 60])
+    assert strict2[0, 2] == ev[0, 2]
+
+
+def test_chain_evidence_both_ways_counts_what_follows():
+    """``both_ways``: the best chain through each fragment, so 3 also gets 4's evidence;
+    a negative part beyond the fragment itself counts as 0."""
+    ev, ok, start, end = _chain_case()
+    both = chain_evidence(ev, ok, start, end, 1.0, unique=True, both_ways=True)
+    np.testing.assert_allclose(both[0], [50, 10, 12, 48, 48])
+    ev2 = ev.copy()
+    ev2[0, 4] = -5.0
+    both2 = chain_evidence(ev2, ok, start, end, 1.0, unique=True, both_ways=True)
+    np.testing.assert_allclose(both2[0, 3:], [40, 35])
+
+
+def test_chain_links_match_their_definition():
+    """The sorted search finds exactly the pairs of the definition (gap in (0, gap_s],
+    jump within ``jump_m + speed * gap``, no position: no link)."""
+    rng = np.random.default_rng(5)
+    J = 60
+    start = rng.uniform(0, 30, J)
+    end = start + rng.uniform(0.1, 5, J)
+    first, last = rng.uniform(0, 4, (J, 2)), rng.uniform(0, 4, (J, 2))
+    first[rng.random(J) < 0.1] = np.nan
+    links = chain_links(start, end, 1.0, first, last, 1.0, 1.5)
+    gap = start[None, :] - end[:, None]
+    d = np.linalg.norm(last[:, None] - first[None], axis=2)
+    with np.errstate(invalid="ignore"):
+        want = (gap > 0) & (gap <= 1.0) & (d <= 1.0 + 1.5 * gap)
+    np.fill_diagonal(want, False)
+    np.testing.assert_array_equal(links, want)
+    assert links.any() and not links.all()

@@ -22,8 +22,12 @@ true ones). One person's track is often cut into fragments (the tracker ends a t
 its association is contested); a fragment may then count the evidence of its best *chain*
 for that minimum: fragments of the same tag, each with ``c <= c_th`` and at least
 ``chain_min_moments`` moments, each starting at most ``chain_gap_s`` after the previous one
-ended (:func:`chain_evidence`). Its own cost still has to pass ``c_th`` and the rival rules
-below still compare it with every other tracklet present.
+ended, near where it stopped (:func:`chain_evidence`). Only unambiguous links count
+(``chain_unique``): where two plausible fragments could continue one, or one could
+continue two, neither link does. Offline the chain runs through the fragment both ways
+(what came before it and what follows); online it ends in it (nothing later is known).
+Its own cost still has to pass ``c_th`` and the rival rules below still compare it with
+every other tracklet present.
 
 The rules:
 
@@ -164,6 +168,15 @@ class MatchingConfig:
         chain_gap_s: Longest gap between two fragments of a chain. Default 1.0 s; 0: no
             chains.
         chain_min_moments: Fewest moments of a fragment in a chain. Default 10.
+        chain_unique: A link counts in a chain only where it is unambiguous for the tag:
+            the fragment has no other plausible predecessor (cost <= ``c_th``, at least
+            ``chain_min_moments`` moments, within the gate) and its predecessor no other
+            plausible successor. Where two people's fragments could both continue the
+            carrier's (a contested cut: the tracker could not tell them apart either),
+            the tag cannot say which one is the carrier's from the link: each must then
+            reach ``min_evidence`` on its own. Default True (on the development scenes it
+            raised offline recall and lowered misidentification, see docs/RESULTS.md);
+            False: every link in the gate counts (before session 5).
         scale_sd: Offline: prior standard deviation of a per-pair depth scale of the
             head-width ground positions fitted in the costs (``costs.fit_scales``).
             Default 0: no fit (measured: it lets wrong pairs fit as well as true ones,
@@ -265,6 +278,7 @@ class MatchingConfig:
     rival_min_common: int = 10
     chain_gap_s: float = 1.0
     chain_min_moments: int = 10
+    chain_unique: bool = True
     scale_sd: float = 0.0
     chain_jump_m: float = 1.0
     chain_speed_mps: float = 1.5
@@ -353,6 +367,36 @@ def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
         return np.where(np.isfinite(cost), n * (c_th - cost), 0.0)
 
 
+def _link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
+                first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
+                jump_m: float = math.inf, speed_mps: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The links of :func:`chain_links` as index arrays ``(p, j)`` (``j`` may continue
+    ``p``), found by sorting start times: work and memory grow with the links, not with
+    the square of the tracklets."""
+    start = np.asarray(start, float)
+    end = np.asarray(end, float)
+    if gap_s <= 0 or len(start) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.argsort(start, kind="stable")
+    s = start[order]
+    lo = np.searchsorted(s, end, side="right")           # start > end
+    hi = np.searchsorted(s, end + gap_s, side="right")   # start <= end + gap
+    count = np.maximum(hi - lo, 0)
+    p = np.repeat(np.arange(len(start)), count)
+    offs = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+    j = order[np.repeat(lo, count) + offs]
+    keep = p != j
+    p, j = p[keep], j[keep]
+    if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
+        d = np.linalg.norm(np.asarray(last_xy, float)[p] - np.asarray(first_xy, float)[j],
+                           axis=1)
+        with np.errstate(invalid="ignore"):
+            near = d <= jump_m + speed_mps * (start[j] - end[p])
+        p, j = p[near], j[near]
+    return p, j
+
+
 def chain_links(start: np.ndarray, end: np.ndarray, gap_s: float,
                 first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
                 jump_m: float = math.inf, speed_mps: float = 0.0) -> np.ndarray:
@@ -361,37 +405,82 @@ def chain_links(start: np.ndarray, end: np.ndarray, gap_s: float,
     tracklet's first and last ground position) and a finite ``jump_m``, within ``jump_m +
     speed_mps * gap`` of where ``p`` stopped (a tracklet without positions links
     nothing)."""
-    gap = start[None, :] - end[:, None]
-    links = (gap > 0) & (gap <= gap_s)
-    if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
-        d = np.linalg.norm(last_xy[:, None, :] - first_xy[None, :, :], axis=2)
-        with np.errstate(invalid="ignore"):
-            links &= d <= jump_m + speed_mps * gap
-    np.fill_diagonal(links, False)
+    J = len(start)
+    links = np.zeros((J, J), bool)
+    p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
+    links[p, j] = True
     return links
 
 
 def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
                    gap_s: float, first_xy: np.ndarray | None = None,
                    last_xy: np.ndarray | None = None, jump_m: float = math.inf,
-                   speed_mps: float = 0.0) -> np.ndarray:
-    """Per pair, the largest evidence of a chain of the tag's plausible tracklets ending in
-    it: ``ev[i, j]`` plus the best chain of a tracklet ``p`` with ``ok[i, p]`` that ended
-    at most ``gap_s`` before ``j`` started (one person's track cut into fragments) and,
-    with ``first_xy`` / ``last_xy`` (each tracklet's first and last ground position),
-    whose last position lies within ``jump_m + speed_mps * gap`` of ``j``'s first one (a
-    track continues where it stopped; a tracklet without positions links nothing)."""
+                   speed_mps: float = 0.0, unique: bool = False,
+                   both_ways: bool = False) -> np.ndarray:
+    """Per pair, the largest evidence of a chain of the tag's plausible fragments (``ok``)
+    through it.
+
+    A chain is a sequence of fragments of one tag, each starting at most ``gap_s`` after
+    the previous one ended and, with ``first_xy`` / ``last_xy`` (each tracklet's first and
+    last ground position), within ``jump_m + speed_mps * gap`` of where it stopped (one
+    person's track cut into fragments; a tracklet without positions links nothing). Only
+    fragments with ``ok[i, j]`` take part. The evidence of a chain is the sum of its
+    fragments' ``ev`` (negative parts count as 0 beyond the fragment itself).
+
+    Args:
+        ev: (K, J) evidence of each pair.
+        ok: (K, J) bool, the pairs that may be part of a chain.
+        start, end: (J,) first and last time of each tracklet.
+        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_links`).
+        unique: Only links without an alternative count: for the tag, the fragment has
+            no other plausible predecessor and its predecessor no other plausible
+            successor (where two fragments could continue one, or one could continue two,
+            the tag cannot tell which one is the carrier's: neither link counts).
+        both_ways: The best chain *through* the fragment (its predecessors and its
+            successors; offline, where the whole recording is known) instead of the best
+            chain ending in it.
+
+    Returns:
+        (K, J) chain evidence, ``ev`` where a fragment has no link (or ``ok`` is False).
+    """
     K, J = ev.shape
     out = ev.copy()
-    if gap_s <= 0 or J == 0:
+    if gap_s <= 0 or J == 0 or K == 0:
         return out
-    links = chain_links(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
-    for j in np.argsort(start, kind="stable").tolist():
-        pred = ok & links[None, :, j]  # (K, J)
-        if pred.any():
-            best = np.where(pred, out, -np.inf).max(axis=1)
-            out[:, j] = ev[:, j] + np.maximum(best, 0.0)
-    return out
+    p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
+    if len(p) == 0:
+        return out
+    valid = ok[:, p] & ok[:, j]  # (K, P): a link between two plausible fragments of a tag
+    if unique:
+        n_out = np.zeros((K, J), np.int64)
+        n_in = np.zeros((K, J), np.int64)
+        for i in range(K):
+            n_out[i] = np.bincount(p, weights=valid[i], minlength=J)
+            n_in[i] = np.bincount(j, weights=valid[i], minlength=J)
+        valid &= (n_out[:, p] == 1) & (n_in[:, j] == 1)
+    keep = valid.any(axis=0)
+    p, j, valid = p[keep], j[keep], valid[:, keep]
+    if len(p) == 0:
+        return out
+
+    def sweep(src: np.ndarray, dst: np.ndarray, order_key: np.ndarray) -> np.ndarray:
+        # best[:, dst] = ev + max(0, max over valid links of best[:, src]), in an order
+        # where every src is final before its dst (start order backwards in time).
+        best = ev.copy()
+        o = np.lexsort((dst, order_key[dst]))
+        src, dst, val = src[o], dst[o], valid[:, o]
+        bounds = np.flatnonzero(np.r_[True, dst[1:] != dst[:-1], True])
+        for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
+            prev = np.where(val[:, a:b], best[:, src[a:b]], -np.inf).max(axis=1)
+            d = dst[a]
+            best[:, d] = ev[:, d] + np.maximum(prev, 0.0)
+        return best
+
+    back = sweep(p, j, np.asarray(start, float))
+    if not both_ways:
+        return np.where(ok, back, out)
+    fwd = sweep(j, p, -np.asarray(end, float))
+    return np.where(ok, back + fwd - ev, out)
 
 
 def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
@@ -414,21 +503,25 @@ def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
 
 def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingConfig,
                  start: np.ndarray | None = None, end: np.ndarray | None = None,
-                 first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None
-                 ) -> np.ndarray | None:
+                 first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
+                 both_ways: bool = False) -> np.ndarray | None:
     """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
     :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
     ``config.chain_gap_s`` the evidence of a pair's best chain of fragments counts
     (:func:`chain_evidence`, gated by ``config.chain_jump_m`` and
-    ``config.chain_speed_mps`` where first and last ground positions are given) for that
-    minimum."""
+    ``config.chain_speed_mps`` where first and last ground positions are given, only
+    unambiguous links with ``config.chain_unique``) for that minimum: the best chain
+    through the fragment with ``both_ways`` (offline), else the best chain ending in
+    it."""
     ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
         ok = np.isfinite(cost) & (cost <= c_th) & (n >= config.chain_min_moments)
         ev_min = np.where(ok, chain_evidence(np.where(ok, ev, 0.0), ok, start, end,
                                              config.chain_gap_s, first_xy, last_xy,
-                                             config.chain_jump_m, config.chain_speed_mps),
+                                             config.chain_jump_m, config.chain_speed_mps,
+                                             unique=config.chain_unique,
+                                             both_ways=both_ways),
                           ev)
     if config.objective == "inverse_cost":
         if config.min_evidence <= 0:
@@ -678,7 +771,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                            weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
                                                 pc.start_s, pc.end_s,
                                                 *end_positions(tracklets, pc.row_track,
-                                                               len(pc.track_ids))))
+                                                               len(pc.track_ids)),
+                                                both_ways=True))
     K, J = pc.cost.shape
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
     row_tag = asg.tag_of[pc.row_track]
