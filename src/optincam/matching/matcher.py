@@ -177,6 +177,10 @@ class MatchingConfig:
             reach ``min_evidence`` on its own. Default True (on the development scenes it
             raised offline recall and lowered misidentification, see docs/RESULTS.md);
             False: every link in the gate counts (before session 5).
+        chain_both_ways: Offline, the chain evidence of a fragment is that of the best
+            chain through it (the fragments before and after it), so the short first
+            fragment of a long track counts the rest too. Default True; False: only the
+            chain ending in it, as online (where nothing later is known).
         scale_sd: Offline: prior standard deviation of a per-pair depth scale of the
             head-width ground positions fitted in the costs (``costs.fit_scales``).
             Default 0: no fit (measured: it lets wrong pairs fit as well as true ones,
@@ -279,6 +283,7 @@ class MatchingConfig:
     chain_gap_s: float = 1.0
     chain_min_moments: int = 10
     chain_unique: bool = True
+    chain_both_ways: bool = True
     scale_sd: float = 0.0
     chain_jump_m: float = 1.0
     chain_speed_mps: float = 1.5
@@ -772,7 +777,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                                                 pc.start_s, pc.end_s,
                                                 *end_positions(tracklets, pc.row_track,
                                                                len(pc.track_ids)),
-                                                both_ways=True))
+                                                both_ways=cfg.chain_both_ways))
     K, J = pc.cost.shape
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
     row_tag = asg.tag_of[pc.row_track]
