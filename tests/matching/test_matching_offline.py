@@ -468,3 +468,26 @@ def test_chain_links_match_their_definition():
     np.fill_diagonal(want, False)
     np.testing.assert_array_equal(links, want)
     assert links.any() and not links.all()
+
+
+def test_chain_evidence_a_weak_fragment_leans_only_on_a_strong_one_after_it():
+    """With ``anchor`` the fragments after a fragment count only where one of them is
+    strong on its own: 3 -> 4 with 4 weak (8) gives 3 nothing from 4; with 4 strong it
+    does. What came before always counts."""
+    ev, ok, start, end = _chain_case()
+    both = chain_evidence(ev, ok, start, end, 1.0, unique=True, both_ways=True, anchor=30.0)
+    np.testing.assert_allclose(both[0], [50, 10, 12, 40, 48])
+    ev2 = ev.copy()
+    ev2[0, 4] = 35.0
+    both2 = chain_evidence(ev2, ok, start, end, 1.0, unique=True, both_ways=True, anchor=30.0)
+    np.testing.assert_allclose(both2[0, 3:], [75, 75])
+    # anchored further down the chain: 5 -> 6 -> 7, only 7 strong
+    start3 = np.array([0.0, 5.5, 11.0])
+    end3 = np.array([5.0, 10.5, 15.0])
+    ev3 = np.array([[5.0, 6.0, 40.0]])
+    ok3 = np.ones_like(ev3, bool)
+    got = chain_evidence(ev3, ok3, start3, end3, 1.0, unique=True, both_ways=True, anchor=30.0)
+    np.testing.assert_allclose(got[0], [51, 51, 51])
+    ev3[0, 2] = 20.0
+    got = chain_evidence(ev3, ok3, start3, end3, 1.0, unique=True, both_ways=True, anchor=30.0)
+    np.testing.assert_allclose(got[0], [5, 11, 31])

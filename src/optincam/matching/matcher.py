@@ -25,7 +25,8 @@ for that minimum: fragments of the same tag, each with ``c <= c_th`` and at leas
 ended, near where it stopped (:func:`chain_evidence`). Only unambiguous links count
 (``chain_unique``): where two plausible fragments could continue one, or one could
 continue two, neither link does. Offline the chain runs through the fragment both ways
-(what came before it and what follows); online it ends in it (nothing later is known).
+(what came before it, and what follows where that holds a fragment with ``min_evidence``
+of its own); online it ends in it (nothing later is known).
 Its own cost still has to pass ``c_th`` and the rival rules below still compare it with
 every other tracklet present.
 
@@ -179,7 +180,9 @@ class MatchingConfig:
             False: every link in the gate counts (before session 5).
         chain_both_ways: Offline, the chain evidence of a fragment is that of the best
             chain through it (the fragments before and after it), so the short first
-            fragment of a long track counts the rest too. Default True; False: only the
+            fragment of a long track counts the rest too, where what follows it holds a
+            fragment with ``min_evidence`` of its own (a weak fragment leans on a strong
+            one after it, never on another weak one). Default True; False: only the
             chain ending in it, as online (where nothing later is known).
         scale_sd: Offline: prior standard deviation of a per-pair depth scale of the
             head-width ground positions fitted in the costs (``costs.fit_scales``).
@@ -421,7 +424,7 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
                    gap_s: float, first_xy: np.ndarray | None = None,
                    last_xy: np.ndarray | None = None, jump_m: float = math.inf,
                    speed_mps: float = 0.0, unique: bool = False,
-                   both_ways: bool = False) -> np.ndarray:
+                   both_ways: bool = False, anchor: float | None = None) -> np.ndarray:
     """Per pair, the largest evidence of a chain of the tag's plausible fragments (``ok``)
     through it.
 
@@ -444,6 +447,11 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
         both_ways: The best chain *through* the fragment (its predecessors and its
             successors; offline, where the whole recording is known) instead of the best
             chain ending in it.
+        anchor: With ``both_ways``, the successors count only where one of them (along
+            the links) has at least this evidence on its own: a weak fragment may lean on
+            what follows it only if that holds a fragment strong enough by itself (two
+            weak fragments of someone else near the tag, one after the other, do not
+            reveal the first). None: always.
 
     Returns:
         (K, J) chain evidence, ``ev`` where a fragment has no link (or ``ok`` is False).
@@ -485,7 +493,17 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     if not both_ways:
         return np.where(ok, back, out)
     fwd = sweep(j, p, -np.asarray(end, float))
-    return np.where(ok, back + fwd - ev, out)
+    through = back + fwd - ev
+    if anchor is not None:
+        # anchored[:, q]: some fragment after q along the links has ev >= anchor; swept
+        # in descending end time, so every successor is final before its predecessor
+        strong = ok & (ev >= anchor)
+        anchored = np.zeros((K, J), bool)
+        o = np.lexsort((p, -np.asarray(end, float)[p]))
+        for q, nxt, v in zip(p[o].tolist(), j[o].tolist(), valid[:, o].T, strict=True):
+            anchored[:, q] |= v & (strong[:, nxt] | anchored[:, nxt])
+        through = np.where(anchored, through, back)
+    return np.where(ok, through, out)
 
 
 def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
@@ -515,9 +533,10 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     ``config.chain_gap_s`` the evidence of a pair's best chain of fragments counts
     (:func:`chain_evidence`, gated by ``config.chain_jump_m`` and
     ``config.chain_speed_mps`` where first and last ground positions are given, only
-    unambiguous links with ``config.chain_unique``) for that minimum: the best chain
-    through the fragment with ``both_ways`` (offline), else the best chain ending in
-    it."""
+    unambiguous links with ``config.chain_unique``) for that minimum: with ``both_ways``
+    (offline) the best chain through the fragment, its successors counting where they
+    hold a fragment with ``config.min_evidence`` of its own; else the best chain ending
+    in it."""
     ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
@@ -526,7 +545,8 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
                                              config.chain_gap_s, first_xy, last_xy,
                                              config.chain_jump_m, config.chain_speed_mps,
                                              unique=config.chain_unique,
-                                             both_ways=both_ways),
+                                             both_ways=both_ways,
+                                             anchor=config.min_evidence),
                           ev)
     if config.objective == "inverse_cost":
         if config.min_evidence <= 0:
