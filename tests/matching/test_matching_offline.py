@@ -491,3 +491,36 @@ def test_chain_evidence_a_weak_fragment_leans_only_on_a_strong_one_after_it():
     ev3[0, 2] = 20.0
     got = chain_evidence(ev3, ok3, start3, end3, 1.0, unique=True, both_ways=True, anchor=30.0)
     np.testing.assert_allclose(got[0], [5, 11, 31])
+
+
+def test_a_short_track_far_closer_than_everyone_else_present_is_admitted_by_its_lead():
+    """4 s beside the tag is too little evidence on its own (``min_evidence``), but another
+    person walking 1.5 m away the whole time cannot be the carrier: the lead over them
+    (``lead_admit``) admits the pair. The other person is never shown; without the rule
+    the carrier stays masked; alone in the scene (no one to be told apart from) the same
+    track stays masked too."""
+    rng = np.random.default_rng(23)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.05))})
+    tf = frame_times(5.0, 9.0)
+    near = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 0.25])
+    far = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 1.5])
+    tr = track_table({1: (tf, near), 2: (tf, far)})
+    on = match(tags, tr, PARAMS)
+    off = match(tags, tr, PARAMS, MatchingConfig(lead_admit=None))
+    assert (on.tag_id[tr.track_id == 1] == "A").all()
+    assert (on.tag_id[tr.track_id == 2] == "").all()
+    assert (off.tag_id == "").all()
+    alone = track_table({1: (tf, near)})
+    assert (match(tags, alone, PARAMS).tag_id == "").all()
+
+
+def test_a_lead_without_anyone_else_in_the_frame_counts_nothing_when_asked():
+    """``count_alone=False``: a moment with no other tracklet adds nothing to the lead."""
+    frame = np.array([0, 1, 1, 2])
+    col = np.array([0, 0, 1, 0])
+    dist = np.array([0.5, 0.5, 2.5, 0.5])
+    with_alone = alternative_lead(frame, col, dist, 2, 3.0, 1.25, 1.0)
+    without = alternative_lead(frame, col, dist, 2, 3.0, 1.25, 1.0, count_alone=False)
+    np.testing.assert_allclose(with_alone[0], 1.75 + 1.25 + 1.75)
+    np.testing.assert_allclose(without[0], 1.25)

@@ -261,6 +261,17 @@ class MatchingConfig:
             without a head box: its box's top centre, head size the box height over
             7.8; :func:`head_points`). Default 1.0 (the person tracker's association gate
             is well inside one head size).
+        lead_admit: Offline: a pair below ``min_evidence`` (with ``c <= c_th`` and at
+            least ``min_common_moments`` moments) is still a variable of the program
+            when the tracklet's lead over everyone else present
+            (:func:`alternative_lead`, alternatives capped at ``lead_admit_cap``,
+            moments with no one else in the frame adding nothing) reaches this: a track
+            that stayed distinguishably closer to the tag than the other people seen,
+            however short or marginal its fit. Default 15
+            (with 5 misidentification rose on development scenes; see
+            docs/RESULTS.md); None: evidence only.
+        lead_admit_cap: The cap of the alternative for ``lead_admit``. Default 3.0
+            (a person 3 Mahalanobis units from the tag is told apart at once).
     """
 
     min_common_moments: int = 20
@@ -301,6 +312,8 @@ class MatchingConfig:
     isolated_unverified_s: float | None = 10.0
     alternative_margin: float | None = 10.0
     alternative_cap: float = 1.5
+    lead_admit: float | None = 15.0
+    lead_admit_cap: float = 3.0
     contact_head_sizes: float = 1.0
 
     def __post_init__(self) -> None:
@@ -527,7 +540,8 @@ def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
 def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingConfig,
                  start: np.ndarray | None = None, end: np.ndarray | None = None,
                  first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                 both_ways: bool = False) -> np.ndarray | None:
+                 both_ways: bool = False, admitted: np.ndarray | None = None
+                 ) -> np.ndarray | None:
     """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
     :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
     ``config.chain_gap_s`` the evidence of a pair's best chain of fragments counts
@@ -536,7 +550,8 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     unambiguous links with ``config.chain_unique``) for that minimum: with ``both_ways``
     (offline) the best chain through the fragment, its successors counting where they
     hold a fragment with ``config.min_evidence`` of its own; else the best chain ending
-    in it."""
+    in it. ``admitted`` (K, J) bool: pairs that are variables whatever their evidence
+    (``config.lead_admit``)."""
     ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
@@ -555,7 +570,10 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
             w = 1.0 / np.maximum(cost, config.objective_eps)
     else:
         w = ev
-    return np.where(ev_min >= config.min_evidence, w, 0.0)
+    keep = ev_min >= config.min_evidence
+    if admitted is not None:
+        keep = keep | admitted
+    return np.where(keep, w, 0.0)
 
 
 def _judge_tracklets(cost: np.ndarray, n: np.ndarray, tag_of: np.ndarray, c_th: float,
@@ -657,7 +675,8 @@ def head_points(xyxy: np.ndarray, head_xyxy: np.ndarray | None
 
 
 def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_cols: int,
-                     cap: float, ratio: float, floor: float) -> np.ndarray:
+                     cap: float, ratio: float, floor: float, count_alone: bool = True
+                     ) -> np.ndarray:
     """Per tracklet, by how much it stayed distinguishably closer to one tag than anyone
     else present.
 
@@ -678,6 +697,8 @@ def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n
         cap: The cap of the alternative (``MatchingConfig.alternative_cap``).
         ratio: The ambiguity ratio.
         floor: The ambiguity floor.
+        count_alone: Whether a moment with no other tracklet in the frame counts (its
+            alternative is then ``cap``); False: it adds nothing (no one to tell apart).
 
     Returns:
         (n_cols,) the lead of each tracklet (0 where it has no valid moment).
@@ -701,6 +722,9 @@ def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n
     alt = np.minimum(np.where(is_best & (n_best[grp] == 1), second[grp], best[grp]), cap)
     gain = alt - ratio * np.maximum(d, floor)
     step = np.where(gain > 0, gain, np.where(alt < d, alt - d, 0.0))
+    if not count_alone:
+        n_frame = np.diff(np.r_[start, len(d)])
+        step = np.where(n_frame[grp] > 1, step, 0.0)
     np.add.at(out, col[order], step)
     return out
 
@@ -790,20 +814,33 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                        camera_xy_m=camera_xy_m, scale_sd=cfg.scale_sd,
                        velocity_sd_mps=cfg.velocity_sd_mps,
                        velocity_half_s=cfg.velocity_half_s)
-    asg = solve_assignment(pc.gated(params.c_th), pc.start_s, pc.end_s, params.c_th,
+    K, J = pc.cost.shape
+    t_rows = tracklets.t_s
+    _, frame_idx = np.unique(t_rows, return_inverse=True)
+    gated = pc.gated(params.c_th)
+    admitted = None
+    if cfg.lead_admit is not None:
+        admitted = np.zeros((K, J), bool)
+        for i in range(K):
+            valid = np.isfinite(pc.row_dist[i])
+            lead = alternative_lead(frame_idx[valid], pc.row_track[valid],
+                                    pc.row_dist[i][valid], J, cfg.lead_admit_cap,
+                                    cfg.ambiguity_ratio, cfg.ambiguity_floor,
+                                    count_alone=False)
+            admitted[i] = np.isfinite(gated[i]) & (lead >= cfg.lead_admit)
+    asg = solve_assignment(gated, pc.start_s, pc.end_s, params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                            method=cfg.solver,  # type: ignore[arg-type]
                            weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
                                                 pc.start_s, pc.end_s,
                                                 *end_positions(tracklets, pc.row_track,
                                                                len(pc.track_ids)),
-                                                both_ways=cfg.chain_both_ways))
-    K, J = pc.cost.shape
+                                                both_ways=cfg.chain_both_ways,
+                                                admitted=admitted))
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
     row_tag = asg.tag_of[pc.row_track]
     reason = np.where(row_tag >= 0, _R_OK, _R_UNASSIGNED)
     assigned_rows = row_tag >= 0
-    t_rows = tracklets.t_s
     # Tag readings still coming (valid reading near in time).
     stale = np.zeros(R, bool)
     tag_data = [tag_arrays(tag_tracks, tid, cfg.smoothed_tags) for tid in pc.tag_ids]
@@ -818,7 +855,6 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     reason = np.where((reason == _R_OK) & tag_rival_t[pc.row_track], _R_TAGRIVAL, reason)
     # Another tracklet in the same frame about as close to the tag.
     if cfg.check_tracklet_rivals and assigned_rows.any():
-        _, frame_idx = np.unique(t_rows, return_inverse=True)
         F = int(frame_idx.max()) + 1
         present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
         rival_rows = np.zeros(R, bool)
