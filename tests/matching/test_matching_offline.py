@@ -524,3 +524,22 @@ def test_a_lead_without_anyone_else_in_the_frame_counts_nothing_when_asked():
     without = alternative_lead(frame, col, dist, 2, 3.0, 1.25, 1.0, count_alone=False)
     np.testing.assert_allclose(with_alone[0], 1.75 + 1.25 + 1.75)
     np.testing.assert_allclose(without[0], 1.25)
+
+
+def test_online_a_young_track_far_closer_than_everyone_else_is_admitted_by_its_lead():
+    """Online, 4 s beside the tag (too little evidence on its own) while another person
+    walks 1.5 m away: the lead (``lead_admit``) admits the carrier before the evidence
+    would; the other person is never shown."""
+    rng = np.random.default_rng(29)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.05))})
+    tf = frame_times(5.0, 9.0)
+    near = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 0.25])
+    far = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 1.5])
+    tr = track_table({1: (tf, near), 2: (tf, far)})
+    on = match_online(tags, tr, PARAMS)
+    off = match_online(tags, tr, PARAMS, MatchingConfig(lead_admit=None))
+    shown_on = on.tag_id[tr.track_id == 1] == "A"
+    assert shown_on.any() and (on.tag_id[tr.track_id == 2] == "").all()
+    assert (off.tag_id[tr.track_id == 1] == "A").sum() < shown_on.sum()
+    assert ((off.tag_id == "") | (tr.track_id == 1)).all()

@@ -261,15 +261,14 @@ class MatchingConfig:
             without a head box: its box's top centre, head size the box height over
             7.8; :func:`head_points`). Default 1.0 (the person tracker's association gate
             is well inside one head size).
-        lead_admit: Offline: a pair below ``min_evidence`` (with ``c <= c_th`` and at
-            least ``min_common_moments`` moments) is still a variable of the program
-            when the tracklet's lead over everyone else present
-            (:func:`alternative_lead`, alternatives capped at ``lead_admit_cap``,
-            moments with no one else in the frame adding nothing) reaches this: a track
-            that stayed distinguishably closer to the tag than the other people seen,
-            however short or marginal its fit. Default 15
-            (with 5 misidentification rose on development scenes; see
-            docs/RESULTS.md); None: evidence only.
+        lead_admit: A pair below ``min_evidence`` (with ``c <= c_th`` and at least
+            ``min_common_moments`` moments; online in the window) is still a variable of
+            the program when the tracklet's lead over everyone else present
+            (:func:`alternative_lead`, alternatives capped at ``lead_admit_cap``, moments
+            with no one else in the frame adding nothing) reaches this: a track that
+            stayed distinguishably closer to the tag than the other people seen, however
+            short or marginal its fit. Default 15 (with 5 misidentification rose on
+            development scenes; see docs/RESULTS.md); None: evidence only.
         lead_admit_cap: The cap of the alternative for ``lead_admit``. Default 3.0
             (a person 3 Mahalanobis units from the tag is told apart at once).
     """
@@ -1416,13 +1415,27 @@ class OnlineMatcher:
         if len(cand) == 0:
             return
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
+        admitted = None
+        if cfg.lead_admit is not None:
+            admitted = np.zeros((K, len(cand)), bool)
+            for i, st in enumerate(self._tags):
+                md = st.moments["d"]
+                fin = np.isfinite(md)
+                if not fin.any():
+                    continue
+                mt, ms = st.moments["t"][fin], st.moments["slot"][fin]
+                fidx = np.concatenate([[0], np.cumsum(np.diff(mt) > 0)])
+                lead = alternative_lead(fidx, ms, md[fin], n, cfg.lead_admit_cap,
+                                        cfg.ambiguity_ratio, cfg.ambiguity_floor,
+                                        count_alone=False)
+                admitted[i] = np.isfinite(gated[i]) & (lead[cand] >= cfg.lead_admit)
         asg = solve_assignment(gated, self._first[cand], self._last[cand], params.c_th,
                                eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                                method=cfg.solver,  # type: ignore[arg-type]
                                weights=pair_weights(cost[:, cand], N[:, cand], params.c_th,
                                                     cfg, self._first[cand],
                                                     self._last[cand], self._first_xy[cand],
-                                                    self._last_xy[cand]))
+                                                    self._last_xy[cand], admitted=admitted))
         self._tag_of[cand] = asg.tag_of
         conf, rival = _judge_tracklets(cost[:, cand], N[:, cand], asg.tag_of, params.c_th, cfg)
         self._conf[cand] = conf
