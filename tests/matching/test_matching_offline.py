@@ -543,3 +543,25 @@ def test_online_a_young_track_far_closer_than_everyone_else_is_admitted_by_its_l
     assert shown_on.any() and (on.tag_id[tr.track_id == 2] == "").all()
     assert (off.tag_id[tr.track_id == 1] == "A").sum() < shown_on.sum()
     assert ((off.tag_id == "") | (tr.track_id == 1)).all()
+
+
+def test_online_a_track_picked_up_again_after_a_gap_is_masked_until_rechecked():
+    """Online, a revealed track that missed more than ``reacquire_gap_s`` of frames may
+    have been picked up on someone else: its rows stay masked (``tag_away``) for
+    ``away_window_s`` after it is seen again, then are revealed as before. Without the
+    rule they are revealed at once."""
+    rng = np.random.default_rng(31)
+    tu = uwb_times(0, 30)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.3), 0.05))})
+    tf = frame_times(0.0, 20.0)
+    tf = tf[(tf < 12.0) | (tf >= 13.0)]  # a 1 s gap
+    tr = track_table({1: (tf, noisy(rng, walk(tf, vx=0.3), 0.05) + np.array([0.0, 0.1]))})
+    ids = match_online(tags, tr, PARAMS)
+    t = tr.t_s
+    after = (t >= 13.0) & (t < 13.0 + MatchingConfig().away_window_s - 1e-6)
+    assert (ids.tag_id[(t > 8.0) & (t < 12.0)] == "A").all()
+    assert (ids.tag_id[after] == "").all()
+    assert set(ids.extra["mask_reason"][after]) == {"tag_away"}
+    assert (ids.tag_id[t >= 14.5] == "A").all()
+    loose = match_online(tags, tr, PARAMS, MatchingConfig(reacquire_gap_s=None))
+    assert (loose.tag_id[after] == "A").all()

@@ -66,7 +66,9 @@ The rules:
     a while cannot explain the tag over the carrier's whole track.
 ``tag_away`` (online; ``away_window_s``)
     The tracklet's recent moments with its tag are far from it on average (the track may
-    have switched people).
+    have switched people), or the track reappeared less than ``away_window_s`` ago after
+    going unseen for more than ``reacquire_gap_s`` (it may have been picked up on
+    someone else).
 ``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
@@ -261,6 +263,12 @@ class MatchingConfig:
             without a head box: its box's top centre, head size the box height over
             7.8; :func:`head_points`). Default 1.0 (the person tracker's association gate
             is well inside one head size).
+        reacquire_gap_s: Online: a track that went unseen for longer than this and is
+            seen again may have been picked up on someone else (the tracker coasted and
+            re-associated): its rows are masked (``tag_away``) for ``away_window_s``
+            after it reappears, until its moments since then can be checked. Default
+            0.5 s (a held-out PETS track switched to another person after 1 s unseen and
+            was shown for a second); None: no such rule.
         lead_admit: A pair below ``min_evidence`` (with ``c <= c_th`` and at least
             ``min_common_moments`` moments; online in the window) is still a variable of
             the program when the tracklet's lead over everyone else present
@@ -314,6 +322,7 @@ class MatchingConfig:
     lead_admit: float | None = 15.0
     lead_admit_cap: float = 3.0
     contact_head_sizes: float = 1.0
+    reacquire_gap_s: float | None = 0.5
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -1034,6 +1043,7 @@ class OnlineMatcher:
         self._lead = np.full(64, -math.inf)  # assigned slots: alternative_lead
         self._contact_t = np.full(64, -math.inf)  # last contact of each slot's box
         self._seen_t = np.full(64, -math.inf)     # last decided frame with the slot
+        self._reacq_t = np.full(64, -math.inf)    # last re-acquisition after a gap
         self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
         self._last_frame_t = -math.inf
         self._frame_dt = math.inf
@@ -1052,6 +1062,7 @@ class OnlineMatcher:
         for name, fill in (("_slot_track", 0), ("_first", 0.0), ("_last", 0.0),
                            ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False),
                            ("_contact_t", -math.inf), ("_seen_t", -math.inf),
+                           ("_reacq_t", -math.inf),
                            ("_lead", -math.inf)):
             old = getattr(self, name)
             arr = np.full(new, fill, old.dtype)
@@ -1561,6 +1572,9 @@ class OnlineMatcher:
             touch = near.any(axis=1) | ~np.isfinite(centre).all(1)
         hit = touch[known] | gap
         self._contact_t[ks[hit]] = t_f
+        if self.config.reacquire_gap_s is not None:
+            lost = np.isfinite(seen) & (t_f - seen > self.config.reacquire_gap_s + 1e-9)
+            self._reacq_t[ks[lost]] = t_f
         self._seen_t[ks] = t_f
         self._last_frame_t = t_f
 
@@ -1605,7 +1619,9 @@ class OnlineMatcher:
                     reason[r] = _R_TRACKRIVAL
         if cfg.away_window_s is not None:
             for r in np.nonzero(reason == _R_OK)[0]:
-                if self._away(int(slots[r]), int(row_tag[r]), t_f):
+                sl = int(slots[r])
+                if (t_f - self._reacq_t[sl] < cfg.away_window_s
+                        or self._away(sl, int(row_tag[r]), t_f)):
                     reason[r] = _R_AWAY
         K = len(self._tags)
         r = np.nonzero(reason == _R_OK)[0]
