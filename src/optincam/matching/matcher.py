@@ -267,7 +267,7 @@ class MatchingConfig:
             seen again may have been picked up on someone else (the tracker coasted and
             re-associated): its rows are masked (``tag_away``) for ``away_window_s``
             after it reappears, until its moments since then can be checked. Default
-            0.5 s (a held-out PETS track switched to another person after 1 s unseen and
+            0.5 s (on the PETS video a track switched to another person after 1 s unseen and
             was shown for a second); None: no such rule.
         lead_admit: A pair below ``min_evidence`` (with ``c <= c_th`` and at least
             ``min_common_moments`` moments; online in the window) is still a variable of
