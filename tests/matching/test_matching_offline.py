@@ -565,3 +565,42 @@ def test_online_a_track_picked_up_again_after_a_gap_is_masked_until_rechecked():
     assert (ids.tag_id[t >= 14.5] == "A").all()
     loose = match_online(tags, tr, PARAMS, MatchingConfig(reacquire_gap_s=None))
     assert (loose.tag_id[after] == "A").all()
+
+
+def test_chain_links_are_exact_at_the_gap_on_a_frame_grid():
+    """On a 30 fps clock, fragments that start 29-31 frames after another ended (around
+    ``gap_s`` = 1 s) are linked exactly as ``0 < start - end <= gap_s`` says, whatever
+    the rounding of ``end + gap_s`` (for some of these ``start <= end + 1.0`` and
+    ``start - end <= 1.0`` disagree)."""
+    t = np.round(np.arange(0, 60, 1 / 30), 6)
+    n = 200
+    end = np.concatenate([t[:n]] * 3)
+    start = np.concatenate([t[k:k + n] for k in (29, 30, 31)])
+    links = chain_links(start, end, 1.0)
+    gap = start[None, :] - end[:, None]
+    want = (gap > 0) & (gap <= 1.0)
+    np.fill_diagonal(want, False)
+    naive = (start[None, :] > end[:, None]) & (start[None, :] <= end[:, None] + 1.0)
+    np.fill_diagonal(naive, False)
+    assert (naive != want).any()  # the case this guards against occurs here
+    np.testing.assert_array_equal(links, want)
+
+
+def test_chain_evidence_unique_when_two_could_precede_one():
+    """Two plausible fragments end where one starts: neither link counts with ``unique``
+    (which of the two is the carrier's?); without it the better one does."""
+    start = np.array([0.0, 0.2, 10.5])
+    end = np.array([10.0, 10.1, 13.0])
+    ev = np.array([[50.0, 40.0, 10.0]])
+    ok = np.ones_like(ev, bool)
+    np.testing.assert_allclose(chain_evidence(ev, ok, start, end, 1.0)[0], [50, 40, 60])
+    np.testing.assert_allclose(chain_evidence(ev, ok, start, end, 1.0, unique=True)[0],
+                               [50, 40, 10])
+
+
+@pytest.mark.parametrize("kw", [{"lead_admit": 0.0}, {"lead_admit": float("nan")},
+                                {"lead_admit_cap": 0.0}, {"reacquire_gap_s": -1.0},
+                                {"reacquire_gap_s": float("nan")}])
+def test_new_matching_settings_are_validated(kw):
+    with pytest.raises(ValueError):
+        MatchingConfig(**kw)

@@ -266,7 +266,9 @@ class MatchingConfig:
         reacquire_gap_s: Online: a track that went unseen for longer than this and is
             seen again may have been picked up on someone else (the tracker coasted and
             re-associated): its rows are masked (``tag_away``) for ``away_window_s``
-            after it reappears, until its moments since then can be checked. Default
+            after it reappears and until it has a valid moment with the tag since then
+            (only with ``away_window_s`` set; a gap counts only beyond 1.5 frame
+            intervals, for slow streams). Default
             0.5 s (on the PETS video a track switched to another person after 1 s unseen and
             was shown for a second); None: no such rule.
         lead_admit: A pair below ``min_evidence`` (with ``c <= c_th`` and at least
@@ -338,6 +340,14 @@ class MatchingConfig:
             raise ValueError("ambiguity_floor must be >= 0")
         if float(self.confidence_half_moments) < 0:
             raise ValueError("confidence_half_moments must be >= 0")
+        if self.lead_admit is not None and not (math.isfinite(float(self.lead_admit))
+                                                and float(self.lead_admit) > 0):
+            raise ValueError(f"lead_admit must be > 0 or None, got {self.lead_admit}")
+        if not (math.isfinite(float(self.lead_admit_cap)) and float(self.lead_admit_cap) > 0):
+            raise ValueError(f"lead_admit_cap must be > 0, got {self.lead_admit_cap}")
+        if self.reacquire_gap_s is not None and not (
+                math.isfinite(float(self.reacquire_gap_s)) and float(self.reacquire_gap_s) >= 0):
+            raise ValueError(f"reacquire_gap_s must be >= 0 or None, got {self.reacquire_gap_s}")
         if self.formulation not in ("clique", "pairwise"):
             raise ValueError(f"unknown formulation {self.formulation!r}")
         if self.solver not in ("auto", "lp_first", "milp"):
@@ -410,12 +420,15 @@ def _link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
     order = np.argsort(start, kind="stable")
     s = start[order]
     lo = np.searchsorted(s, end, side="right")           # start > end
-    hi = np.searchsorted(s, end + gap_s, side="right")   # start <= end + gap
+    # a little beyond end + gap (rounding), then the exact test of the definition
+    slack = 1e-9 * (1.0 + np.abs(end) + gap_s)
+    hi = np.searchsorted(s, end + gap_s + slack, side="right")
     count = np.maximum(hi - lo, 0)
     p = np.repeat(np.arange(len(start)), count)
     offs = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
     j = order[np.repeat(lo, count) + offs]
-    keep = p != j
+    gap = start[j] - end[p]
+    keep = (p != j) & (gap > 0) & (gap <= gap_s)
     p, j = p[keep], j[keep]
     if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
         d = np.linalg.norm(np.asarray(last_xy, float)[p] - np.asarray(first_xy, float)[j],
@@ -472,7 +485,9 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
             the links) has at least this evidence on its own: a weak fragment may lean on
             what follows it only if that holds a fragment strong enough by itself (two
             weak fragments of someone else near the tag, one after the other, do not
-            reveal the first). None: always.
+            reveal the first). None: always. Exact with ``unique`` (chains are then
+            paths); without it the best successor branch counts once any branch is
+            anchored.
 
     Returns:
         (K, J) chain evidence, ``ev`` where a fragment has no link (or ``ok`` is False).
@@ -1573,7 +1588,9 @@ class OnlineMatcher:
         hit = touch[known] | gap
         self._contact_t[ks[hit]] = t_f
         if self.config.reacquire_gap_s is not None:
-            lost = np.isfinite(seen) & (t_f - seen > self.config.reacquire_gap_s + 1e-9)
+            # unseen longer than the gap (and than 1.5 frame intervals: slow streams)
+            gap_s = max(float(self.config.reacquire_gap_s), 1.5 * self._frame_dt)
+            lost = np.isfinite(seen) & (t_f - seen > gap_s + 1e-9)
             self._reacq_t[ks[lost]] = t_f
         self._seen_t[ks] = t_f
         self._last_frame_t = t_f
@@ -1619,9 +1636,10 @@ class OnlineMatcher:
                     reason[r] = _R_TRACKRIVAL
         if cfg.away_window_s is not None:
             for r in np.nonzero(reason == _R_OK)[0]:
-                sl = int(slots[r])
-                if (t_f - self._reacq_t[sl] < cfg.away_window_s
-                        or self._away(sl, int(row_tag[r]), t_f)):
+                sl, ti = int(slots[r]), int(row_tag[r])
+                reacq = self._reacq_t[sl]
+                if (t_f - reacq < cfg.away_window_s or self._last_valid[ti, sl] < reacq
+                        or self._away(sl, ti, t_f)):
                     reason[r] = _R_AWAY
         K = len(self._tags)
         r = np.nonzero(reason == _R_OK)[0]
