@@ -68,7 +68,7 @@ from optincam.io.calibration import Calibration  # noqa: E402
 from optincam.io.recording import load_recording  # noqa: E402
 from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets  # noqa: E402
 from optincam.matching.costs import compute_costs  # noqa: E402
-from optincam.matching.matcher import chain_links, end_positions, evidence  # noqa: E402
+from optincam.matching.matcher import end_positions, evidence, plausible_links  # noqa: E402
 from optincam.pipeline import (  # noqa: E402
     load_nlos_detector,
     make_identities,
@@ -145,17 +145,15 @@ def tag_chain_tracklets(tags: TagTracks, tracklets: Tracklets, calib: Calibratio
         ok = np.isfinite(pc.cost) & (pc.cost <= c_th) & (pc.n_common >= min_moments)
     ev = np.where(ok, evidence(pc.cost, pc.n_common, c_th), 0.0)
 
-    links = chain_links(start, end, mc.chain_gap_s, first_xy, last_xy, mc.chain_jump_m,
-                        mc.chain_speed_mps)
+    # unique links between plausible fragments, in the order their successors start
+    lp, lj, valid = plausible_links(start, end, ok, mc.chain_gap_s, first_xy, last_xy,
+                                    mc.chain_jump_m, mc.chain_speed_mps, unique=True)
+    o = np.argsort(start[lj], kind="stable")
+    lp, lj, valid = lp[o], lj[o], valid[:, o]
     best, pred = ev.copy(), np.full((K, J), -1)
     for i in range(K):
-        li = links & ok[i][:, None] & ok[i][None, :]  # links between plausible fragments
-        for j in np.argsort(start, kind="stable").tolist():
-            near = li[:, j]
-            if not ok[i, j] or near.sum() != 1:
-                continue
-            p = int(np.flatnonzero(near)[0])
-            if li[p].sum() == 1 and best[i, p] > 0:
+        for p, j in zip(lp[valid[i]].tolist(), lj[valid[i]].tolist(), strict=True):
+            if best[i, p] > 0:
                 best[i, j] = ev[i, j] + best[i, p]
                 pred[i, j] = p
     label = np.arange(J)

@@ -493,19 +493,25 @@ def test_chain_evidence_a_weak_fragment_leans_only_on_a_strong_one_after_it():
     np.testing.assert_allclose(got[0], [5, 11, 31])
 
 
+def beside_and_far(rng):
+    """A tag walking for 20 s; 4 s of it (5-9 s) one person 0.25 m beside it (track 1) and
+    another 1.5 m away (track 2). Returns the tag table, the tracks, their times and
+    track 1's positions."""
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.05))})
+    tf = frame_times(5.0, 9.0)
+    near = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 0.25])
+    far = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 1.5])
+    return tags, track_table({1: (tf, near), 2: (tf, far)}), tf, near
+
+
 def test_a_short_track_far_closer_than_everyone_else_present_is_admitted_by_its_lead():
     """4 s beside the tag is too little evidence on its own (``min_evidence``), but another
     person walking 1.5 m away the whole time cannot be the carrier: the lead over them
     (``lead_admit``) admits the pair. The other person is never shown; without the rule
     the carrier stays masked; alone in the scene (no one to be told apart from) the same
     track stays masked too."""
-    rng = np.random.default_rng(23)
-    tu = uwb_times(0, 20)
-    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.05))})
-    tf = frame_times(5.0, 9.0)
-    near = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 0.25])
-    far = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 1.5])
-    tr = track_table({1: (tf, near), 2: (tf, far)})
+    tags, tr, tf, near = beside_and_far(np.random.default_rng(23))
     on = match(tags, tr, PARAMS)
     off = match(tags, tr, PARAMS, MatchingConfig(lead_admit=None))
     assert (on.tag_id[tr.track_id == 1] == "A").all()
@@ -530,13 +536,7 @@ def test_online_a_young_track_far_closer_than_everyone_else_is_admitted_by_its_l
     """Online, 4 s beside the tag (too little evidence on its own) while another person
     walks 1.5 m away: the lead (``lead_admit``) admits the carrier before the evidence
     would; the other person is never shown."""
-    rng = np.random.default_rng(29)
-    tu = uwb_times(0, 20)
-    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.05))})
-    tf = frame_times(5.0, 9.0)
-    near = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 0.25])
-    far = noisy(rng, walk(tf, vx=0.5), 0.05) + np.array([0.0, 1.5])
-    tr = track_table({1: (tf, near), 2: (tf, far)})
+    tags, tr, _, _ = beside_and_far(np.random.default_rng(29))
     on = match_online(tags, tr, PARAMS)
     off = match_online(tags, tr, PARAMS, MatchingConfig(lead_admit=None))
     shown_on = on.tag_id[tr.track_id == 1] == "A"

@@ -257,7 +257,7 @@ class MatchingConfig:
             tracklet's last valid moment with the tag, as long as no other tracked
             person came into contact with it since that moment and the track has not
             missed a frame (``contact_head_sizes``): without a detection near its own the
-            tracker cannot have switched it to someone else. None (default): off.
+            tracker cannot have switched it to someone else. Default 10 s; None: off.
         contact_head_sizes: Two rows of a frame are in contact when their heads' centres
             are less than this many head sizes apart (the larger of the two; a row
             without a head box: its box's top centre, head size the box height over
@@ -268,9 +268,9 @@ class MatchingConfig:
             re-associated): its rows are masked (``tag_away``) for ``away_window_s``
             after it reappears and until it has a valid moment with the tag since then
             (only with ``away_window_s`` set; a gap counts only beyond 1.5 frame
-            intervals, for slow streams). Default
-            0.5 s (on the PETS video a track switched to another person after 1 s unseen and
-            was shown for a second); None: no such rule.
+            intervals, for slow streams). Default 0.5 s (on the PETS video a track
+            switched to another person after 1 s unseen and was shown for a second);
+            None: no such rule.
         lead_admit: A pair below ``min_evidence`` (with ``c <= c_th`` and at least
             ``min_common_moments`` moments; online in the window) is still a variable of
             the program when the tracklet's lead over everyone else present
@@ -429,12 +429,12 @@ def _link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
     j = order[np.repeat(lo, count) + offs]
     gap = start[j] - end[p]
     keep = (p != j) & (gap > 0) & (gap <= gap_s)
-    p, j = p[keep], j[keep]
+    p, j, gap = p[keep], j[keep], gap[keep]
     if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
         d = np.linalg.norm(np.asarray(last_xy, float)[p] - np.asarray(first_xy, float)[j],
                            axis=1)
         with np.errstate(invalid="ignore"):
-            near = d <= jump_m + speed_mps * (start[j] - end[p])
+            near = d <= jump_m + speed_mps * gap
         p, j = p[near], j[near]
     return p, j
 
@@ -452,6 +452,37 @@ def chain_links(start: np.ndarray, end: np.ndarray, gap_s: float,
     p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
     links[p, j] = True
     return links
+
+
+def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: float,
+                    first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
+                    jump_m: float = math.inf, speed_mps: float = 0.0, unique: bool = False
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The chain links between plausible fragments of each tag.
+
+    Args:
+        start, end: (J,) first and last time of each tracklet.
+        ok: (K, J) bool, the pairs that may be part of a chain.
+        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_links`).
+        unique: Keep a link for a tag only where the fragment has no other plausible
+            predecessor and its predecessor no other plausible successor.
+
+    Returns:
+        ``(p, j, valid)``: (P,) predecessor and successor columns of every link valid for
+        some tag, and (K, P) bool, for which tags.
+    """
+    K, J = ok.shape
+    p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
+    valid = ok[:, p] & ok[:, j]  # (K, P): a link between two plausible fragments of a tag
+    if unique and len(p):
+        n_out = np.zeros((K, J), np.int64)
+        n_in = np.zeros((K, J), np.int64)
+        for i in range(K):
+            n_out[i] = np.bincount(p, weights=valid[i], minlength=J)
+            n_in[i] = np.bincount(j, weights=valid[i], minlength=J)
+        valid &= (n_out[:, p] == 1) & (n_in[:, j] == 1)
+    keep = valid.any(axis=0)
+    return p[keep], j[keep], valid[:, keep]
 
 
 def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
@@ -496,19 +527,8 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     out = ev.copy()
     if gap_s <= 0 or J == 0 or K == 0:
         return out
-    p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
-    if len(p) == 0:
-        return out
-    valid = ok[:, p] & ok[:, j]  # (K, P): a link between two plausible fragments of a tag
-    if unique:
-        n_out = np.zeros((K, J), np.int64)
-        n_in = np.zeros((K, J), np.int64)
-        for i in range(K):
-            n_out[i] = np.bincount(p, weights=valid[i], minlength=J)
-            n_in[i] = np.bincount(j, weights=valid[i], minlength=J)
-        valid &= (n_out[:, p] == 1) & (n_in[:, j] == 1)
-    keep = valid.any(axis=0)
-    p, j, valid = p[keep], j[keep], valid[:, keep]
+    p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
+                                  speed_mps, unique)
     if len(p) == 0:
         return out
 
@@ -1441,17 +1461,15 @@ class OnlineMatcher:
         if len(cand) == 0:
             return
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
+        window = [self._window_moments(st) for st in self._tags]
         admitted = None
         if cfg.lead_admit is not None:
             admitted = np.zeros((K, len(cand)), bool)
-            for i, st in enumerate(self._tags):
-                md = st.moments["d"]
-                fin = np.isfinite(md)
-                if not fin.any():
+            for i, wm in enumerate(window):
+                if wm is None:
                     continue
-                mt, ms = st.moments["t"][fin], st.moments["slot"][fin]
-                fidx = np.concatenate([[0], np.cumsum(np.diff(mt) > 0)])
-                lead = alternative_lead(fidx, ms, md[fin], n, cfg.lead_admit_cap,
+                fidx, ms, md = wm
+                lead = alternative_lead(fidx, ms, md, n, cfg.lead_admit_cap,
                                         cfg.ambiguity_ratio, cfg.ambiguity_floor,
                                         count_alone=False)
                 admitted[i] = np.isfinite(gated[i]) & (lead[cand] >= cfg.lead_admit)
@@ -1467,17 +1485,11 @@ class OnlineMatcher:
         self._conf[cand] = conf
         self._tag_rival[cand] = rival
         if cfg.check_tracklet_rivals:
-            for i, st in enumerate(self._tags):
+            for i, wm in enumerate(window):
                 a = cand[asg.tag_of == i]
-                if len(a) == 0 or len(st.moments) == 0:
+                if len(a) == 0 or wm is None:
                     continue
-                md = st.moments["d"]
-                fin = np.isfinite(md)
-                if not fin.any():
-                    continue
-                mt, ms, md = st.moments["t"][fin], st.moments["slot"][fin], md[fin]
-                # Moments are in time order: frame index by counting time steps.
-                fidx = np.concatenate([[0], np.cumsum(np.diff(mt) > 0)])
+                fidx, ms, md = wm
                 used = np.zeros(n, bool)
                 used[ms] = True
                 used[a] = True
@@ -1497,6 +1509,18 @@ class OnlineMatcher:
                     self._rivals[int(a[k])] = us[riv[k]]
         self.stats["solves"] += 1
         self.stats["solve_ms"] += 1e3 * (time.perf_counter() - t0)
+
+    @staticmethod
+    def _window_moments(st: _TagState) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The tag's valid moments in the window as ``(frame index, slot, distance)``
+        (None: none). Moments are in time order: frame index by counting time steps."""
+        md = st.moments["d"]
+        fin = np.isfinite(md)
+        if not fin.any():
+            return None
+        mt = st.moments["t"][fin]
+        fidx = np.concatenate([[0], np.cumsum(np.diff(mt) > 0)])
+        return fidx, st.moments["slot"][fin], md[fin]
 
     # ------------------------------------------------------------------ deciding
     def decide(self, rows: Tracklets) -> Identities:
