@@ -113,12 +113,17 @@ class OnlineConfig:
         contest_margin: The Kalman person tracker's ``contest_margin`` online (offline
             runs use ``person_tracking.kalman.contest_margin``; both 4.0 by default, see
             ``KalmanTrackerParams``).
+        rescue_gate_chi2: The Kalman person tracker's ``rescue_gate_chi2`` online
+            (offline runs use ``person_tracking.kalman.rescue_gate_chi2``, off by default).
+            Default 16.3; None: off (``benchmarks/configs/rescue_off.json``; measured in
+            docs/RESULTS.md).
     """
 
     delay_s: float = 0.0
     window_s: float = 20.0
     refine_lag_s: float | None = None
     contest_margin: float | None = 4.0
+    rescue_gate_chi2: float | None = 16.3
 
     def __post_init__(self) -> None:
         if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):
@@ -130,6 +135,9 @@ class OnlineConfig:
         if self.contest_margin is not None and not float(self.contest_margin) >= 0:
             raise ValueError(f"contest_margin must be >= 0 or None, got "
                              f"{self.contest_margin}")
+        if self.rescue_gate_chi2 is not None and not float(self.rescue_gate_chi2) > 0:
+            raise ValueError(f"rescue_gate_chi2 must be positive or None, got "
+                             f"{self.rescue_gate_chi2}")
 
 
 @dataclass(frozen=True)

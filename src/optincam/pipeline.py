@@ -104,12 +104,14 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
 
 def person_tracker_config(config: RunConfig, online: bool) -> PersonTrackerConfig:
     """The person tracker's settings for a run: online, no backfill beyond the output
-    delay and the online contest margin (``config.online.contest_margin``)."""
+    delay, the online contest margin and rescue gate (``config.online.contest_margin``,
+    ``config.online.rescue_gate_chi2``)."""
     tc = config.person_tracking
     if not online:
         return tc
     return replace(tc, backfill=False, causal_delay_s=config.online.delay_s,
-                   kalman=replace(tc.kalman, contest_margin=config.online.contest_margin))
+                   kalman=replace(tc.kalman, contest_margin=config.online.contest_margin,
+                                  rescue_gate_chi2=config.online.rescue_gate_chi2))
 
 
 def make_tracklets(recording: Recording, calibration: Calibration, config: RunConfig,

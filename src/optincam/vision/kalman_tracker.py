@@ -35,6 +35,10 @@ stages):
 3. tentative tracks x the high-score detections left;
 4. every high-score detection still left starts a tentative track.
 
+With ``rescue_gate_chi2`` (online by default) a confirmed track left without a detection
+after stages 1-3 first gets a second chance at a wider gate, where it and the detection
+are isolated (see :class:`KalmanTrackerParams`).
+
 A tentative track is confirmed (gets the next id) after ``min_hits`` updates and dies when
 it misses a frame before that; a confirmed track dies after ``lost_track_s`` without an
 update. Everything is causal: :meth:`KalmanPersonTracker.step` only sees the frames so far.
@@ -90,6 +94,21 @@ class KalmanTrackerParams:
             simulated tags 2.6% -> 7.5% (``benchmarks/configs/
             contest_margin_2_offline.json``); online it raised misidentification too
             (``benchmarks/configs/contest_margin_2_positions_only.json``). Privacy first.
+        rescue_gate_chi2: A second chance for a confirmed track that got no detection in
+            a frame (after the stages above and the contest): it takes the one detection
+            left (score at least ``low_score_threshold``) within this wider squared
+            distance, where no other track, tentative or confirmed, and no other
+            detection is within it of either (nobody else it could be). The
+            detector's box for a person jumps beyond ``gate_chi2`` now and then (a
+            partly occluded box): without this the detection starts a tentative track,
+            which in the next frame contests the person's own detection with the
+            person's track, and the track ends (a fragment). Rescued associations are
+            not contested (the isolation is the stronger test). None (default offline):
+            off; online runs use ``OnlineConfig.rescue_gate_chi2`` (16.3, the 99.9%
+            point of chi-square with 3 degrees of freedom). Offline it raised recall on
+            the simulator but more of the extra revealed boxes were the wrong person
+            than the 2% goal allows; online, where ``tag_away`` masks a track that
+            switched people within a second, few (docs/RESULTS.md).
     """
 
     low_score_threshold: float = 0.35
@@ -107,6 +126,7 @@ class KalmanTrackerParams:
     init_log_size_velocity: float = 0.3
     max_coast_velocity_s: float = 0.5
     contest_margin: float | None = 4.0
+    rescue_gate_chi2: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("gate_chi2", "head_pos_sigma_px", "head_pos_sigma_rel",
@@ -117,6 +137,9 @@ class KalmanTrackerParams:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.contest_margin is not None and not self.contest_margin >= 0:
             raise ValueError("contest_margin must be >= 0 or None")
+        if self.rescue_gate_chi2 is not None and not float(self.rescue_gate_chi2) > 0:
+            raise ValueError(f"rescue_gate_chi2 must be positive or None, got "
+                             f"{self.rescue_gate_chi2}")
 
 
 @dataclass
@@ -231,10 +254,7 @@ class KalmanPersonTracker:
         """(T, N) negative log-likelihood costs, ``_INF`` outside the gate."""
         if len(tracks) == 0 or len(z) == 0:
             return np.full((len(tracks), len(z)), _INF)
-        S = self._P[tracks][:, None, :3, :3] + r[None, :, :, None] * np.eye(3)  # (T, N, 3, 3)
-        y = z[None, :, :] - self._x[tracks][:, None, :3]
-        Sinv = np.linalg.inv(S)
-        d2 = np.einsum("tni,tnij,tnj->tn", y, Sinv, y)
+        d2, S = self._innovations(tracks, z, r)
         logdet = np.log(np.maximum(np.linalg.det(S), 1e-300))
         cost = d2 + logdet
         return np.where(d2 <= self.params.gate_chi2, cost, _INF)
@@ -363,6 +383,9 @@ class KalmanPersonTracker:
                 free[md[contested]] = True
                 keep = ~contested
                 matched_tracks, matched_dets = [mt[keep]], [md[keep]]
+        if p.rescue_gate_chi2 is not None:
+            self._rescue(z, r, ok & (scores >= p.low_score_threshold), free, track_free,
+                         confirmed, matched_tracks, matched_dets)
         if matched_tracks:
             mt, md = np.concatenate(matched_tracks), np.concatenate(matched_dets)
             zm = z[md].copy()
@@ -397,6 +420,39 @@ class KalmanPersonTracker:
                     self._next_id += 1
         tid = np.array([self.key_to_id.get(int(k), -1) for k in det_key], np.int64)
         return StepOutput(key=det_key, track_id=tid)
+
+    def _rescue(self, z: np.ndarray, r: np.ndarray, det_ok: np.ndarray, free: np.ndarray,
+                track_free: np.ndarray, confirmed: np.ndarray,
+                matched_tracks: list[np.ndarray], matched_dets: list[np.ndarray]) -> None:
+        """Second chance for a confirmed track left without a detection: the one detection
+        left within the wider ``rescue_gate_chi2``, where no other track and no other
+        detection is within that gate of either (isolated: nobody else it could be)."""
+        g = float(self.params.rescue_gate_chi2)  # type: ignore[arg-type]
+        ti = np.flatnonzero(confirmed & track_free)
+        di = np.flatnonzero(det_ok & free)
+        if len(ti) == 0 or len(di) == 0:
+            return
+        all_d = np.flatnonzero(det_ok)
+        near = self._innovations(np.arange(len(self._key)), z[all_d], r[all_d])[0] <= g
+        row = near[ti]
+        k = row.argmax(axis=1)  # the one detection near each candidate track
+        d = all_d[k]
+        take = (row.sum(axis=1) == 1) & free[d] & (near[:, k].sum(axis=0) == 1)
+        ta, da = ti[take], d[take]
+        if len(ta):
+            a, b = ta.astype(np.int64), da.astype(np.int64)
+            track_free[a] = False
+            free[b] = False
+            matched_tracks.append(a)
+            matched_dets.append(b)
+
+    def _innovations(self, tracks: np.ndarray, z: np.ndarray, r: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """(T, N) squared Mahalanobis distances of the innovations of tracks x detections
+        and (T, N, 3, 3) their covariances."""
+        S = self._P[tracks][:, None, :3, :3] + r[None, :, :, None] * np.eye(3)
+        y = z[None, :, :] - self._x[tracks][:, None, :3]
+        return np.einsum("tni,tnij,tnj->tn", y, np.linalg.inv(S), y), S
 
     def _keep(self, m: np.ndarray) -> None:
         if m.all():
