@@ -48,3 +48,15 @@ def test_online_runs_track_with_the_online_contest_margin():
     assert off.backfill
     with pytest.raises(ValueError, match="contest_margin"):
         OnlineConfig(contest_margin=-1.0)
+
+
+def test_online_runs_track_with_the_online_rescue_gate():
+    from optincam.config import OnlineConfig
+    from optincam.pipeline import person_tracker_config
+
+    cfg = RunConfig(online=OnlineConfig(rescue_gate_chi2=16.3))
+    assert person_tracker_config(cfg, online=False).kalman.rescue_gate_chi2 is None
+    assert person_tracker_config(cfg, online=True).kalman.rescue_gate_chi2 == 16.3
+    assert person_tracker_config(RunConfig(), online=True).kalman.rescue_gate_chi2 is None
+    with pytest.raises(ValueError, match="rescue_gate_chi2"):
+        OnlineConfig(rescue_gate_chi2=-1.0)

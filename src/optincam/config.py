@@ -114,16 +114,19 @@ class OnlineConfig:
             runs use ``person_tracking.kalman.contest_margin``; both 4.0 by default, see
             ``KalmanTrackerParams``).
         rescue_gate_chi2: The Kalman person tracker's ``rescue_gate_chi2`` online
-            (offline runs use ``person_tracking.kalman.rescue_gate_chi2``, off by default).
-            Default 16.3; None: off (``benchmarks/configs/rescue_off.json``; measured in
-            docs/RESULTS.md).
+            (offline runs use ``person_tracking.kalman.rescue_gate_chi2``). Default None:
+            off. With 16.3 (``benchmarks/configs/rescue_online.json``) held-out simulator
+            recall online rose 0.182 -> 0.215, but on the real PETS video (YOLOX-Nano
+            boxes, eight simulated tag layouts) recall fell a little and more of the
+            revealed boxes were the wrong person (docs/RESULTS.md): the simulator's box
+            jumps are not the real detector's. Off.
     """
 
     delay_s: float = 0.0
     window_s: float = 20.0
     refine_lag_s: float | None = None
     contest_margin: float | None = 4.0
-    rescue_gate_chi2: float | None = 16.3
+    rescue_gate_chi2: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):

@@ -197,3 +197,101 @@ def test_head_size_smoothing_cuts_the_depth_noise_and_is_causal_at_lag_zero():
     np.testing.assert_allclose(va[:60], vb)
     full, vfull = smooth_log_head_width(tr.track_id, t, w, GroundConfig())
     assert (vfull <= va + 1e-12).all()
+
+
+def _shifted(p: tuple[np.ndarray, np.ndarray], du: float) -> tuple[np.ndarray, np.ndarray]:
+    box, head = p
+    d = np.array([du, 0.0, du, 0.0])
+    return box + d, head + d
+
+
+def _offset_at(tracker: KalmanPersonTracker, t: float, p: tuple[np.ndarray, np.ndarray],
+               track: int, d2_target: float) -> float:
+    """Horizontal shift of ``p`` at which its squared distance to ``track``'s prediction
+    at ``t`` is ``d2_target`` (bisection on a copy of the tracker)."""
+    import copy
+
+    from optincam.vision.kalman_tracker import measurements
+
+    probe = copy.deepcopy(tracker)
+    probe._predict(t)
+
+    def d2(du: float) -> float:
+        box, head = _shifted(p, du)
+        z, r = measurements(box[None], head[None], probe.params)
+        return float(probe._innovations(np.array([track]), z, r)[0][0, 0])
+
+    lo, hi = 0.0, 400.0
+    assert d2(hi) > d2_target
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if d2(mid) < d2_target else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _walk(tracker: KalmanPersonTracker, n: int, xs: list[float]) -> list[np.ndarray]:
+    return run_from(tracker, 0, [[person(x + 5.0 * k, 100, 24.0) for x in xs]
+                                 for k in range(n)])
+
+
+def run_from(tracker: KalmanPersonTracker, k0: int,
+             frames: list[list[tuple[np.ndarray, np.ndarray]]]) -> list[np.ndarray]:
+    """As :func:`run`, the first frame being frame ``k0``."""
+    out = []
+    for k, dets in enumerate(frames, start=k0):
+        b = np.array([d[0] for d in dets]).reshape(-1, 4)
+        h = np.array([d[1] for d in dets]).reshape(-1, 4)
+        out.append(tracker.step(k / FPS, b, np.full(len(b), 0.9), h).key)
+    return out
+
+
+@pytest.mark.parametrize("rescue", [None, 16.3])
+def test_an_isolated_jump_beyond_the_gate_is_rescued_by_the_wider_gate(rescue):
+    """A person's box jumps beyond ``gate_chi2`` (a partly occluded box) and goes on
+    from there: with ``rescue_gate_chi2`` the track keeps it, nobody else being near;
+    without, the box starts a new track."""
+    tr = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=rescue))
+    keys = _walk(tr, 15, [200.0])
+    own = int(keys[-1][0])
+    p15 = person(200.0 + 5.0 * 15, 100, 24.0)
+    du = _offset_at(tr, 1.5, p15, 0, 13.5)  # between 11.3 and 16.3
+    k15 = run_from(tr, 15, [[_shifted(p15, du)]])[0]
+    # the box stays where it jumped to (the person's visible part) and moves on
+    later = run_from(tr, 16, [[_shifted(person(200.0 + 5.0 * k, 100, 24.0), du)]
+                              for k in range(16, 30)])
+    if rescue is None:
+        assert int(k15[0]) != own
+    else:
+        assert int(k15[0]) == own
+        assert {int(k[0]) for k in later} == {own}
+
+
+def test_no_rescue_where_another_detection_or_track_is_near():
+    """The wider gate is used only where the track and the detection are isolated: with
+    a second detection within the wider gate of the track, or a second coasting track
+    within it of the detection, the jumped box starts a track of its own."""
+    base = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    _walk(base, 15, [200.0])
+    p15 = person(275.0, 100, 24.0)
+    du = _offset_at(base, 1.5, p15, 0, 13.5)
+    # a second detection on the other side, also beyond the gate but within the wider one
+    tr = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    own = int(_walk(tr, 15, [200.0])[-1][0])
+    k15 = run_from(tr, 15, [[_shifted(p15, du), _shifted(p15, -du * 1.02)]])[0]
+    assert own not in {int(k) for k in k15}
+    # two tracks, both unseen in frame 15, and one box between them within the wider gate
+    # of each: it could be either person
+    two = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    keys = _walk(two, 15, [200.0, 200.0 + 2 * du])
+    mid = _shifted(p15, du)
+    k15 = run_from(two, 15, [[mid]])[0]
+    assert int(k15[0]) not in {int(keys[-1][0]), int(keys[-1][1])}
+    # the same box with only the first person tracked is rescued
+    one = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    own = int(_walk(one, 15, [200.0])[-1][0])
+    assert int(run_from(one, 15, [[mid]])[0][0]) == own
+
+
+def test_rescue_gate_is_validated():
+    with pytest.raises(ValueError, match="rescue_gate_chi2"):
+        KalmanTrackerParams(rescue_gate_chi2=0.0)

@@ -35,7 +35,7 @@ stages):
 3. tentative tracks x the high-score detections left;
 4. every high-score detection still left starts a tentative track.
 
-With ``rescue_gate_chi2`` (online by default) a confirmed track left without a detection
+With ``rescue_gate_chi2`` (off by default) a confirmed track left without a detection
 after stages 1-3 first gets a second chance at a wider gate, where it and the detection
 are isolated (see :class:`KalmanTrackerParams`).
 
@@ -103,12 +103,13 @@ class KalmanTrackerParams:
             partly occluded box): without this the detection starts a tentative track,
             which in the next frame contests the person's own detection with the
             person's track, and the track ends (a fragment). Rescued associations are
-            not contested (the isolation is the stronger test). None (default offline):
-            off; online runs use ``OnlineConfig.rescue_gate_chi2`` (16.3, the 99.9%
-            point of chi-square with 3 degrees of freedom). Offline it raised recall on
-            the simulator but more of the extra revealed boxes were the wrong person
-            than the 2% goal allows; online, where ``tag_away`` masks a track that
-            switched people within a second, few (docs/RESULTS.md).
+            not contested (the isolation is the stronger test). None (default): off
+            (online runs use ``OnlineConfig.rescue_gate_chi2``, also off). Measured with
+            16.3 (the 99.9% point of chi-square with 3 degrees of freedom): on the
+            simulator offline recall rose but more of the extra revealed boxes were the
+            wrong person than the 2% goal allows, online recall rose with few; on the
+            real PETS video online it helped nothing and revealed more wrong boxes
+            (docs/RESULTS.md).
     """
 
     low_score_threshold: float = 0.35
