@@ -10,6 +10,7 @@ from optincam.io.tables import Identities, TagTracks, Tracklets
 from optincam.matching.matcher import (
     MatchingConfig,
     alternative_lead,
+    away_rows,
     chain_evidence,
     chain_links,
     match,
@@ -604,3 +605,48 @@ def test_chain_evidence_unique_when_two_could_precede_one():
 def test_new_matching_settings_are_validated(kw):
     with pytest.raises(ValueError):
         MatchingConfig(**kw)
+
+
+def test_away_rows_match_their_definition():
+    """The centred window of each row, by brute force: same tracklet, within half_s,
+    the valid moments' mean distance above the limit."""
+    rng = np.random.default_rng(5)
+    R, J, K = 400, 7, 2
+    t = np.round(rng.uniform(0, 20, R), 1)
+    track = rng.integers(0, J, R)
+    tag_of_track = rng.integers(-1, K, J)
+    row_tag = tag_of_track[track]
+    dist = rng.exponential(1.5, (K, R))
+    dist[rng.random((K, R)) < 0.3] = np.nan
+    got = away_rows(t, track, row_tag, dist, 0.5, 2.0)
+    for i in range(R):
+        if row_tag[i] < 0:
+            assert not got[i]
+            continue
+        near = (track == track[i]) & (np.abs(t - t[i]) <= 0.5 + 1e-9)
+        d = dist[row_tag[i], near]
+        d = d[np.isfinite(d)]
+        assert got[i] == (len(d) > 0 and d.mean() > 2.0), i
+
+
+def test_offline_a_track_that_switched_people_is_masked_after_the_switch():
+    """A track follows the carrier for 30 s and then, for 3 s, a person 1 m beside: the
+    tracklet as a whole still fits the tag, but the rows after the switch are masked
+    (``tag_away``) offline; without ``away_factor_offline`` they would be shown."""
+    rng = np.random.default_rng(8)
+    tu = uwb_times(0, 34)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tf = frame_times(0.0, 33.0)
+    xy = noisy(rng, walk(tf), 0.05)
+    switched = tf > 30.0
+    xy[switched, 1] += 1.0
+    tr = track_table({1: (tf, xy)})
+    ids = match(tags, tr, PARAMS, MatchingConfig())
+    reason = ids.extra["mask_reason"]
+    assert (ids.tag_id[tf < 29.4] == "A").all()
+    assert (ids.tag_id[tf > 30.6] == "").all()
+    assert set(reason[tf > 30.6]) == {"tag_away"}
+    off = match(tags, tr, PARAMS, MatchingConfig(away_factor_offline=None))
+    assert (off.tag_id[switched] == "A").all()
+    with pytest.raises(ValueError, match="away_factor_offline"):
+        MatchingConfig(away_factor_offline=0.0)

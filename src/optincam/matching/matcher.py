@@ -64,11 +64,12 @@ The rules:
     (:func:`alternative_lead`: it stayed distinguishably closer to the tag than anyone
     else present, summed over its moments) has no rival: someone beside the carrier for
     a while cannot explain the tag over the carrier's whole track.
-``tag_away`` (online; ``away_window_s``)
-    The tracklet's recent moments with its tag are far from it on average (the track may
-    have switched people), or the track reappeared less than ``away_window_s`` ago after
-    going unseen for more than ``reacquire_gap_s`` (it may have been picked up on
-    someone else).
+``tag_away`` (``away_window_s``)
+    Online: the tracklet's recent moments with its tag are far from it on average (the
+    track may have switched people), or the track reappeared less than ``away_window_s``
+    ago after going unseen for more than ``reacquire_gap_s`` (it may have been picked up
+    on someone else). Offline (``away_factor_offline``): its moments around the row are
+    far from the tag on average.
 ``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
@@ -232,6 +233,16 @@ class MatchingConfig:
             misidentified boxes 0.70% -> 0.50% of those revealed, the worst case 5.2% ->
             1.6%; docs/RESULTS.md); None: off.
         away_factor: See ``away_window_s``. Default 1.0.
+        away_factor_offline: Offline: mask a revealed row (``tag_away``) where its
+            tracklet's valid moments with the tag within ``away_window_s / 2`` of the row
+            (the window centred on it) have a mean distance above this times ``c_th``:
+            the tracklet as a whole fits the tag, but around this row the tag is
+            clearly not near it (a track that switched people for the rest of it). On
+            the real PETS video (``benchmarks/pets_layouts.py``, eight tag layouts) the
+            revealed boxes of another person offline halved for about a point of recall;
+            on the simulator, whose tracks switch far less, about a point of recall.
+            1.0 and 1.25 masked more of both (docs/RESULTS.md). Default 1.5; None: off
+            (as before session 6).
         stale_u_factor: For ``tag_stale``, a tag reading counts (the tag is still being
             read and its carrier checked) if it came from a measurement and its
             covariance's largest eigenvalue is at most this times ``u_th``; None: any
@@ -317,6 +328,7 @@ class MatchingConfig:
     rival_cost_factor: float | None = 1.5
     away_window_s: float | None = 1.0
     away_factor: float = 1.0
+    away_factor_offline: float | None = 1.5
     stale_u_factor: float | None = 1.0
     isolated_unverified_s: float | None = 10.0
     alternative_margin: float | None = 10.0
@@ -387,6 +399,9 @@ class MatchingConfig:
             raise ValueError(f"contact_head_sizes must be >= 0, got {self.contact_head_sizes}")
         if not float(self.away_factor) > 0:
             raise ValueError(f"away_factor must be > 0, got {self.away_factor}")
+        if self.away_factor_offline is not None and not float(self.away_factor_offline) > 0:
+            raise ValueError(f"away_factor_offline must be > 0 or None, got "
+                             f"{self.away_factor_offline}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
             raise ValueError(f"rival_cost_factor must be > 0 or None, got "
                              f"{self.rival_cost_factor}")
@@ -772,6 +787,46 @@ def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n
     return out
 
 
+def away_rows(t: np.ndarray, row_track: np.ndarray, row_tag: np.ndarray,
+              row_dist: np.ndarray, half_s: float, limit: float) -> np.ndarray:
+    """Rows whose tracklet's valid moments with the row's tag within ``half_s`` of the
+    row (same tracklet, the window centred on the row) have a mean distance above
+    ``limit`` (False where the window has no valid moment or the row no tag).
+
+    Args:
+        t: (R,) row times.
+        row_track: (R,) tracklet index of every row.
+        row_tag: (R,) tag index of every row (-1: none).
+        row_dist: (K, R) per-moment distances, NaN where not valid.
+        half_s: Half the window, seconds.
+        limit: Mean distance above which the row is away.
+
+    Returns:
+        (R,) bool.
+    """
+    out = np.zeros(len(t), bool)
+    r = np.flatnonzero(row_tag >= 0)
+    if len(r) == 0:
+        return out
+    r = r[np.lexsort((t[r], row_track[r]))]
+    tt, g = t[r], row_track[r]
+    d = row_dist[row_tag[r], r]
+    ok = np.isfinite(d)
+    # one sorted key: tracklets one after the other, far enough apart in "time"
+    span = float(tt.max() - tt.min()) + 2.0 * half_s + 1.0
+    _, grp = np.unique(g, return_inverse=True)
+    key = grp * span + (tt - tt.min())
+    lo = np.searchsorted(key, key - half_s, side="left")
+    hi = np.searchsorted(key, key + half_s, side="right")
+    cs = np.concatenate([[0.0], np.cumsum(np.where(ok, d, 0.0))])
+    cn = np.concatenate([[0], np.cumsum(ok)])
+    n = cn[hi] - cn[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (cs[hi] - cs[lo]) / n
+    out[r] = (n > 0) & (mean > limit)
+    return out
+
+
 def _recent(t_valid: np.ndarray, t_query: np.ndarray, max_gap_s: float) -> np.ndarray:
     """(m,) bool: a time in the sorted ``t_valid`` lies within ``max_gap_s`` of each query."""
     n = len(t_valid)
@@ -924,6 +979,12 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             r = np.nonzero(row_tag == i)[0]
             rival_rows[r] = hits[frame_idx[r], col_of[pc.row_track[r]]]
         reason = np.where((reason == _R_OK) & rival_rows, _R_TRACKRIVAL, reason)
+    # Around this row the tag is clearly not near the tracklet.
+    if cfg.away_window_s is not None and cfg.away_factor_offline is not None:
+        away = away_rows(t_rows, pc.row_track, row_tag, pc.row_dist,
+                         0.5 * float(cfg.away_window_s),
+                         float(cfg.away_factor_offline) * params.c_th)
+        reason = np.where((reason == _R_OK) & away, _R_AWAY, reason)
     # Near-equally close to another tag at this moment.
     if cfg.check_moment_ambiguity and K > 1:
         r = np.nonzero(reason == _R_OK)[0]
