@@ -52,7 +52,7 @@ from optincam.evaluation.metrics import (
     match_boxes_per_frame,
 )
 from optincam.io.recording import load_recording
-from optincam.io.tables import GroundTruth
+from optincam.io.tables import GroundTruth, Identities, Tracklets
 from optincam.pipeline import detect_video_frames, run_recording
 from optincam.sim.pets import make_pets_recording
 from optincam.vision.detectors import KNOWN_MODELS, default_models_dir, load_detector
@@ -62,7 +62,8 @@ DEFAULT_DATA = SHARED / "data" / "pets2009_s2l1"
 TAG_COUNTS = (2, 4)
 
 
-def no_one_on_carrier(identities, tracklets, gt: GroundTruth) -> int:
+def no_one_on_carrier(identities: Identities, tracklets: Tracklets, gt: GroundTruth
+                      ) -> int:
     """Revealed boxes that match no ground-truth box (as ``evaluate_identities`` matches
     them) but overlap their tag's carrier's box in that frame at IoU >= 0.3."""
     cfg = EvaluationConfig()

@@ -140,7 +140,7 @@ class OnlineConfig:
                              f"{self.contest_margin}")
         if self.rescue_gate_chi2 is not None and not float(self.rescue_gate_chi2) > 0:
             raise ValueError(f"rescue_gate_chi2 must be positive or None, got "
-                             f"{self.rescue_gate_chi2}")
+                             f"{self.rescue_gate_chi2}")  # >= gate_chi2: KalmanTrackerParams
 
 
 @dataclass(frozen=True)

@@ -607,23 +607,30 @@ def test_new_matching_settings_are_validated(kw):
         MatchingConfig(**kw)
 
 
-def test_away_rows_match_their_definition():
-    """The centred window of each row, by brute force: same tracklet, within half_s,
-    the valid moments' mean distance above the limit."""
-    rng = np.random.default_rng(5)
+@pytest.mark.parametrize("seed", range(12))
+def test_away_rows_match_their_definition(seed):
+    """The centred window of each row, by brute force on frame indices (exact): same
+    tracklet, at most half_s away (inclusive), the valid moments' mean distance above the
+    limit. Frame times k / fps are not exact in binary, so rows exactly half_s apart test
+    the boundary."""
+    rng = np.random.default_rng(seed)
     R, J, K = 400, 7, 2
-    t = np.round(rng.uniform(0, 20, R), 1)
+    fps = [10.0, 20.0, 30.0, 7.0][seed % 4]
+    k = rng.integers(3, int(20 * fps), R)
+    t = k / fps
     track = rng.integers(0, J, R)
     tag_of_track = rng.integers(-1, K, J)
     row_tag = tag_of_track[track]
     dist = rng.exponential(1.5, (K, R))
     dist[rng.random((K, R)) < 0.3] = np.nan
-    got = away_rows(t, track, row_tag, dist, 0.5, 2.0)
+    half_frames = int(0.5 * fps)
+    half_s = half_frames / fps
+    got = away_rows(t, track, row_tag, dist, half_s, 2.0)
     for i in range(R):
         if row_tag[i] < 0:
             assert not got[i]
             continue
-        near = (track == track[i]) & (np.abs(t - t[i]) <= 0.5 + 1e-9)
+        near = (track == track[i]) & (np.abs(k - k[i]) <= half_frames)
         d = dist[row_tag[i], near]
         d = d[np.isfinite(d)]
         assert got[i] == (len(d) > 0 and d.mean() > 2.0), i

@@ -33,13 +33,7 @@ def person(cx: float, top: float, head_w: float, body_h_heads: float = 8.0
 def run(tracker: KalmanPersonTracker, frames: list[list[tuple[np.ndarray, np.ndarray]]]
         ) -> list[np.ndarray]:
     """Track frames of (box, head) lists; returns per frame the keys of the inputs."""
-    out = []
-    for k, dets in enumerate(frames):
-        b = np.array([d[0] for d in dets]).reshape(-1, 4)
-        h = np.array([d[1] for d in dets]).reshape(-1, 4)
-        res = tracker.step(k / FPS, b, np.full(len(b), 0.9), h)
-        out.append(res.key)
-    return out
+    return run_from(tracker, 0, frames)
 
 
 def test_people_crossing_at_different_depths_keep_their_tracks():
@@ -236,7 +230,8 @@ def _walk(tracker: KalmanPersonTracker, n: int, xs: list[float]) -> list[np.ndar
 
 def run_from(tracker: KalmanPersonTracker, k0: int,
              frames: list[list[tuple[np.ndarray, np.ndarray]]]) -> list[np.ndarray]:
-    """As :func:`run`, the first frame being frame ``k0``."""
+    """Track frames of (box, head) lists from frame ``k0`` on; returns per frame the keys
+    of the inputs."""
     out = []
     for k, dets in enumerate(frames, start=k0):
         b = np.array([d[0] for d in dets]).reshape(-1, 4)
@@ -295,3 +290,5 @@ def test_no_rescue_where_another_detection_or_track_is_near():
 def test_rescue_gate_is_validated():
     with pytest.raises(ValueError, match="rescue_gate_chi2"):
         KalmanTrackerParams(rescue_gate_chi2=0.0)
+    with pytest.raises(ValueError, match="gate_chi2"):
+        KalmanTrackerParams(rescue_gate_chi2=10.0)  # narrower than the gate (11.3)

@@ -231,7 +231,8 @@ class MatchingConfig:
             now: a track that switched to the person beside the carrier is masked within
             a few frames). Default 1.0 s (held out at delay 0: recall 0.174 -> 0.160,
             misidentified boxes 0.70% -> 0.50% of those revealed, the worst case 5.2% ->
-            1.6%; docs/RESULTS.md); None: off.
+            1.6%; docs/RESULTS.md); offline see ``away_factor_offline``. None: off
+            (online and offline).
         away_factor: See ``away_window_s``. Default 1.0.
         away_factor_offline: Offline: mask a revealed row (``tag_away``) where its
             tracklet's valid moments with the tag within ``away_window_s / 2`` of the row
@@ -816,8 +817,10 @@ def away_rows(t: np.ndarray, row_track: np.ndarray, row_tag: np.ndarray,
     span = float(tt.max() - tt.min()) + 2.0 * half_s + 1.0
     _, grp = np.unique(g, return_inverse=True)
     key = grp * span + (tt - tt.min())
-    lo = np.searchsorted(key, key - half_s, side="left")
-    hi = np.searchsorted(key, key + half_s, side="right")
+    # a little beyond half_s (the key's rounding), so rows exactly half_s apart count
+    slack = 1e-9 * (1.0 + np.abs(key) + half_s)
+    lo = np.searchsorted(key, key - half_s - slack, side="left")
+    hi = np.searchsorted(key, key + half_s + slack, side="right")
     cs = np.concatenate([[0.0], np.cumsum(np.where(ok, d, 0.0))])
     cn = np.concatenate([[0], np.cumsum(ok)])
     n = cn[hi] - cn[lo]

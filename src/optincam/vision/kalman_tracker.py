@@ -138,9 +138,11 @@ class KalmanTrackerParams:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.contest_margin is not None and not self.contest_margin >= 0:
             raise ValueError("contest_margin must be >= 0 or None")
-        if self.rescue_gate_chi2 is not None and not float(self.rescue_gate_chi2) > 0:
-            raise ValueError(f"rescue_gate_chi2 must be positive or None, got "
-                             f"{self.rescue_gate_chi2}")
+        if self.rescue_gate_chi2 is not None and not (
+                float(self.rescue_gate_chi2) >= float(self.gate_chi2)):
+            # a narrower one would let a rival take a detection freed by the contest
+            raise ValueError(f"rescue_gate_chi2 must be >= gate_chi2 ({self.gate_chi2}) "
+                             f"or None, got {self.rescue_gate_chi2}")
 
 
 @dataclass
