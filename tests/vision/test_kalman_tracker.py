@@ -287,6 +287,35 @@ def test_no_rescue_where_another_detection_or_track_is_near():
     assert int(run_from(one, 15, [[mid]])[0][0]) == own
 
 
+def test_no_rescue_where_a_detection_given_to_another_track_is_near():
+    """A detection already given to someone else in this frame still counts against the
+    isolation: another person crossing fast from the left is, in frame 15, within the
+    wider gate of the first track (their own track takes their box), so the first
+    person's jumped box is not given to the first track."""
+    base = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    _walk(base, 15, [200.0])
+    p15 = person(275.0, 100, 24.0)
+    du = _offset_at(base, 1.5, p15, 0, 13.5)
+    x_other = 275.0 - 1.05 * du  # the crosser's place in frame 15
+    v_other = 20.0
+
+    def frame(k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [person(200.0 + 5.0 * k, 100, 24.0),
+                person(x_other - v_other * (15 - k), 100, 24.0)]
+
+    tr = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    keys = run_from(tr, 0, [frame(k) for k in range(15)])
+    own, other = int(keys[-1][0]), int(keys[-1][1])
+    assert own != other
+    k15 = run_from(tr, 15, [[_shifted(p15, du), frame(15)[1]]])[0]
+    assert int(k15[1]) == other  # the crosser keeps their track
+    assert int(k15[0]) != own  # the jumped box is not given to the first track
+    # without the crosser the same jumped box is rescued
+    one = KalmanPersonTracker(KalmanTrackerParams(rescue_gate_chi2=16.3))
+    own = int(_walk(one, 15, [200.0])[-1][0])
+    assert int(run_from(one, 15, [[_shifted(p15, du)]])[0][0]) == own
+
+
 def test_rescue_gate_is_validated():
     with pytest.raises(ValueError, match="rescue_gate_chi2"):
         KalmanTrackerParams(rescue_gate_chi2=0.0)
