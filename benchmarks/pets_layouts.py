@@ -20,7 +20,7 @@ Figures per mode, over all layouts:
   against PETS' hand-drawn ones);
 - ``mis_no_one_on_carrier_pooled``: the revealed boxes matched to no one at IoU 0.5 that
   overlap their tag's carrier's annotated box at IoU 0.3 or more (the carrier shown,
-  boxed loosely);
+  boxed loosely: ``evaluate_identities``' ``misidentified_no_person_on_carrier``);
 - ``max_mis_other_person``: the largest per layout;
 - ``leak``: the mean of the layouts' leak rates (non-consenting people's visible parts
   inside the revealed pixels).
@@ -43,16 +43,9 @@ from pathlib import Path
 import numpy as np
 
 from optincam.config import RunConfig
-from optincam.evaluation.metrics import (
-    EvaluationConfig,
-    evaluate_identities,
-    gt_head_boxes,
-    identity_head_boxes,
-    iou_matrix,
-    match_boxes_per_frame,
-)
+from optincam.evaluation.metrics import evaluate_identities
 from optincam.io.recording import load_recording
-from optincam.io.tables import GroundTruth, Identities, Tracklets
+from optincam.io.tables import GroundTruth
 from optincam.pipeline import detect_video_frames, run_recording
 from optincam.sim.pets import make_pets_recording
 from optincam.vision.detectors import KNOWN_MODELS, default_models_dir, load_detector
@@ -60,26 +53,6 @@ from optincam.vision.detectors import KNOWN_MODELS, default_models_dir, load_det
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DEFAULT_DATA = SHARED / "data" / "pets2009_s2l1"
 TAG_COUNTS = (2, 4)
-
-
-def no_one_on_carrier(identities: Identities, tracklets: Tracklets, gt: GroundTruth
-                      ) -> int:
-    """Revealed boxes that match no ground-truth box (as ``evaluate_identities`` matches
-    them) but overlap their tag's carrier's box in that frame at IoU >= 0.3."""
-    cfg = EvaluationConfig()
-    heads_gt = gt_head_boxes(gt) if cfg.match_heads else None
-    heads_id = identity_head_boxes(identities, tracklets) if heads_gt is not None else None
-    match = match_boxes_per_frame(gt.frame, gt.xyxy, identities.frame, identities.xyxy,
-                                  cfg.iou_threshold, heads_gt, heads_id)
-    matched = np.zeros(len(identities), bool)
-    matched[match[match >= 0]] = True
-    n = 0
-    for r in np.flatnonzero(identities.revealed & ~matched):
-        g = np.flatnonzero((gt.frame == identities.frame[r])
-                           & (gt.tag_id == identities.tag_id[r]))
-        if len(g) and iou_matrix(identities.xyxy[r:r + 1], gt.xyxy[g]).max() >= 0.3:
-            n += 1
-    return n
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                                        "revealed": c["revealed_boxes"],
                                        "other": c["misidentified_other_person"],
                                        "nobody": c["misidentified_no_person"],
-                                       "on_carrier": no_one_on_carrier(
-                                           res.identities, res.tracklets, gt)})
+                                       "on_carrier":
+                                           c["misidentified_no_person_on_carrier"]})
                     line.append(f"{mode} recall {ev['recall']:.3f}, misidentified "
                                 f"{c['misidentified_other_person']} other person + "
                                 f"{c['misidentified_no_person']} no one "

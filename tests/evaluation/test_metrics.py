@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from optincam.evaluation.metrics import (
+    EvaluationConfig,
     evaluate_ground_positions,
     evaluate_identities,
     evaluate_tag_tracks,
@@ -64,6 +65,22 @@ def test_revealed_box_on_nobody_counts_as_misidentification():
                             gt_two_frames().select(np.array([0, 1])))
     assert r["misidentification_rate"] == 0.5
     assert r["counts"]["misidentified_no_person"] == 1
+    assert r["counts"]["misidentified_no_person_on_carrier"] == 0
+
+
+def test_a_loose_box_on_the_carrier_is_counted_apart():
+    """A revealed box that overlaps its carrier's box below the matching IoU (0.5) but at
+    least ``loose_iou`` is still a misidentification, counted as on the carrier."""
+    gt = gt_two_frames().select(np.array([0, 1]))
+    x1, y1, x2, y2 = gt.xyxy[0]
+    w = x2 - x1
+    loose = [x1 + 0.45 * w, y1, x2 + 0.45 * w, y2]  # IoU about 0.38 with the carrier's
+    r = evaluate_identities(ids([0], [loose], [gt.tag_id[0]]), gt)
+    assert r["counts"]["misidentified_no_person"] == 1
+    assert r["counts"]["misidentified_no_person_on_carrier"] == 1
+    strict = evaluate_identities(ids([0], [loose], [gt.tag_id[0]]), gt,
+                                 EvaluationConfig(loose_iou=0.45))
+    assert strict["counts"]["misidentified_no_person_on_carrier"] == 0
 
 
 def test_leak_by_coverage_of_a_neighbour():

@@ -47,6 +47,9 @@ class EvaluationConfig:
         dilate_px: Extra dilation in pixels per side.
         hide_occluders: Masked people in front of a revealed one stay hidden (as masked).
         occluder_dilate_px: Their boxes' dilation.
+        loose_iou: A revealed box that matches no one but overlaps its tag's carrier's
+            box in that frame at least this much counts in
+            ``misidentified_no_person_on_carrier`` (the carrier, boxed loosely).
     """
 
     iou_threshold: float = 0.5
@@ -56,6 +59,7 @@ class EvaluationConfig:
     dilate_px: float = 4.0
     hide_occluders: bool = True
     occluder_dilate_px: float = 2.0
+    loose_iou: float = 0.3
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -225,6 +229,14 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
     n_rev = len(rev_idx)
     mis_other = int(((matched_gt >= 0) & ~ok).sum())
     mis_nobody = int((matched_gt < 0).sum())
+    # of those, boxes on their own carrier but drawn loosely (below iou_threshold)
+    on_carrier = 0
+    for r in rev_idx[matched_gt < 0].tolist():
+        g = np.flatnonzero((gt.frame == identities.frame[r])
+                           & (gt.tag_id == identities.tag_id[r]))
+        if len(g) and iou_matrix(identities.xyxy[r:r + 1], gt.xyxy[g]).max() \
+                >= config.loose_iou:
+            on_carrier += 1
 
     # Leaks: the visible parts of non-consenting people inside the revealed pixels.
     leaked = np.zeros(len(gt), bool)
@@ -257,6 +269,7 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
             "gt_person_frames": len(gt), "opt_in_person_frames": n_carrier,
             "correct": int(correct.sum()), "revealed_boxes": n_rev,
             "misidentified_other_person": mis_other, "misidentified_no_person": mis_nobody,
+            "misidentified_no_person_on_carrier": on_carrier,
             "non_consenting_person_frames": int(non.sum()), "leaked_person_frames":
                 int(leaked.sum()), "leaked_people": leaked_people,
             "gt_boxes_tracked": int((match >= 0).sum()),
