@@ -788,6 +788,36 @@ def alternative_lead(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n
     return out
 
 
+def lead_admitted(moments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None],
+                  gated: np.ndarray, n_cols: int, cols: np.ndarray, config: MatchingConfig
+                  ) -> np.ndarray | None:
+    """The pairs ``config.lead_admit`` makes variables whatever their evidence.
+
+    Args:
+        moments: Per tag its valid moments ``(frame index, column, distance)`` (None:
+            none), as :func:`alternative_lead` takes them.
+        gated: (K, C) costs of the candidate columns ``cols``, inf where not admissible.
+        n_cols: Number of columns the moments refer to.
+        cols: (C,) the candidate columns.
+        config: ``lead_admit``, ``lead_admit_cap`` and the ambiguity settings.
+
+    Returns:
+        (K, C) bool: admissible pairs whose lead (alternatives capped at
+        ``lead_admit_cap``, moments with no one else present counting nothing) reaches
+        ``lead_admit``; None where ``lead_admit`` is off.
+    """
+    if config.lead_admit is None:
+        return None
+    out = np.zeros(gated.shape, bool)
+    for i, m in enumerate(moments):
+        if m is None:
+            continue
+        lead = alternative_lead(*m, n_cols, config.lead_admit_cap, config.ambiguity_ratio,
+                                config.ambiguity_floor, count_alone=False)
+        out[i] = np.isfinite(gated[i]) & (lead[cols] >= config.lead_admit)
+    return out
+
+
 def away_rows(t: np.ndarray, row_track: np.ndarray, row_tag: np.ndarray,
               row_dist: np.ndarray, half_s: float, limit: float) -> np.ndarray:
     """Rows whose tracklet's valid moments with the row's tag within ``half_s`` of the
@@ -919,16 +949,12 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     t_rows = tracklets.t_s
     _, frame_idx = np.unique(t_rows, return_inverse=True)
     gated = pc.gated(params.c_th)
-    admitted = None
-    if cfg.lead_admit is not None:
-        admitted = np.zeros((K, J), bool)
-        for i in range(K):
-            valid = np.isfinite(pc.row_dist[i])
-            lead = alternative_lead(frame_idx[valid], pc.row_track[valid],
-                                    pc.row_dist[i][valid], J, cfg.lead_admit_cap,
-                                    cfg.ambiguity_ratio, cfg.ambiguity_floor,
-                                    count_alone=False)
-            admitted[i] = np.isfinite(gated[i]) & (lead >= cfg.lead_admit)
+    moments = []
+    for i in range(K):
+        valid = np.isfinite(pc.row_dist[i])
+        moments.append((frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid])
+                       if valid.any() else None)
+    admitted = lead_admitted(moments, gated, J, np.arange(J), cfg)
     asg = solve_assignment(gated, pc.start_s, pc.end_s, params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                            method=cfg.solver,  # type: ignore[arg-type]
@@ -961,17 +987,15 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         rival_rows = np.zeros(R, bool)
         for i in range(K):
             a = np.nonzero(asg.tag_of == i)[0]
-            if len(a) == 0:
+            if len(a) == 0 or moments[i] is None:
                 continue
-            valid = np.isfinite(pc.row_dist[i])
-            riv = _rival_matrix(frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid],
-                                F, J, a, cfg.rival_min_common, cfg.ambiguity_ratio,
-                                cfg.ambiguity_floor, cfg.rival_margin)
+            fidx, cols, dist = moments[i]
+            riv = _rival_matrix(fidx, cols, dist, F, J, a, cfg.rival_min_common,
+                                cfg.ambiguity_ratio, cfg.ambiguity_floor, cfg.rival_margin)
             if cfg.rival_cost_factor is not None:
                 riv &= ~(pc.cost[i] > cfg.rival_cost_factor * params.c_th)[None, :]
             if cfg.alternative_margin is not None and riv.any():
-                lead = alternative_lead(frame_idx[valid], pc.row_track[valid],
-                                        pc.row_dist[i][valid], J, cfg.alternative_cap,
+                lead = alternative_lead(fidx, cols, dist, J, cfg.alternative_cap,
                                         cfg.ambiguity_ratio, cfg.ambiguity_floor)
                 riv[lead[a] >= cfg.alternative_margin] = False
             if not riv.any():
@@ -1526,17 +1550,7 @@ class OnlineMatcher:
             return
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
         window = [self._window_moments(st) for st in self._tags]
-        admitted = None
-        if cfg.lead_admit is not None:
-            admitted = np.zeros((K, len(cand)), bool)
-            for i, wm in enumerate(window):
-                if wm is None:
-                    continue
-                fidx, ms, md = wm
-                lead = alternative_lead(fidx, ms, md, n, cfg.lead_admit_cap,
-                                        cfg.ambiguity_ratio, cfg.ambiguity_floor,
-                                        count_alone=False)
-                admitted[i] = np.isfinite(gated[i]) & (lead[cand] >= cfg.lead_admit)
+        admitted = lead_admitted(window, gated, n, cand, cfg)
         asg = solve_assignment(gated, self._first[cand], self._last[cand], params.c_th,
                                eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                                method=cfg.solver,  # type: ignore[arg-type]
