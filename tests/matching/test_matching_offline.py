@@ -12,7 +12,7 @@ from optincam.matching.matcher import (
     alternative_lead,
     away_rows,
     chain_evidence,
-    chain_links,
+    chain_link_pairs,
     match,
     match_online,
 )
@@ -450,6 +450,14 @@ def test_chain_evidence_both_ways_counts_what_follows():
     ev2[0, 4] = -5.0
     both2 = chain_evidence(ev2, ok, start, end, 1.0, unique=True, both_ways=True)
     np.testing.assert_allclose(both2[0, 3:], [40, 35])
+
+
+def chain_links(start: np.ndarray, end: np.ndarray, *gate) -> np.ndarray:
+    """(J, J) bool: ``links[p, j]`` from :func:`chain_link_pairs`."""
+    links = np.zeros((len(start), len(start)), bool)
+    p, j = chain_link_pairs(start, end, *gate)
+    links[p, j] = True
+    return links
 
 
 def test_chain_links_match_their_definition():

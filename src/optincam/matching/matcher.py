@@ -422,13 +422,16 @@ def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
         return np.where(np.isfinite(cost), n * (c_th - cost), 0.0)
 
 
-def _link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
-                first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                jump_m: float = math.inf, speed_mps: float = 0.0
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """The links of :func:`chain_links` as index arrays ``(p, j)`` (``j`` may continue
-    ``p``), found by sorting start times: work and memory grow with the links, not with
-    the square of the tracklets."""
+def chain_link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
+                     first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
+                     jump_m: float = math.inf, speed_mps: float = 0.0
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The chain links ``(p, j)`` (index arrays): tracklet ``j`` may continue ``p`` in a
+    chain: it starts at most ``gap_s`` after ``p`` ended and, with ``first_xy`` /
+    ``last_xy`` (each tracklet's first and last ground position) and a finite
+    ``jump_m``, within ``jump_m + speed_mps * gap`` of where ``p`` stopped (a tracklet
+    without positions links nothing). Found by sorting start times: work and memory grow
+    with the links, not with the square of the tracklets."""
     start = np.asarray(start, float)
     end = np.asarray(end, float)
     if gap_s <= 0 or len(start) == 0:
@@ -455,21 +458,6 @@ def _link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
     return p, j
 
 
-def chain_links(start: np.ndarray, end: np.ndarray, gap_s: float,
-                first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                jump_m: float = math.inf, speed_mps: float = 0.0) -> np.ndarray:
-    """(J, J) bool: ``links[p, j]``, tracklet ``j`` may continue ``p`` in a chain: it
-    starts at most ``gap_s`` after ``p`` ended and, with ``first_xy`` / ``last_xy`` (each
-    tracklet's first and last ground position) and a finite ``jump_m``, within ``jump_m +
-    speed_mps * gap`` of where ``p`` stopped (a tracklet without positions links
-    nothing)."""
-    J = len(start)
-    links = np.zeros((J, J), bool)
-    p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
-    links[p, j] = True
-    return links
-
-
 def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: float,
                     first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
                     jump_m: float = math.inf, speed_mps: float = 0.0, unique: bool = False
@@ -479,7 +467,7 @@ def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: f
     Args:
         start, end: (J,) first and last time of each tracklet.
         ok: (K, J) bool, the pairs that may be part of a chain.
-        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_links`).
+        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_link_pairs`).
         unique: Keep a link for a tag only where the fragment has no other plausible
             predecessor and its predecessor no other plausible successor.
 
@@ -488,7 +476,7 @@ def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: f
         some tag, and (K, P) bool, for which tags.
     """
     K, J = ok.shape
-    p, j = _link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
+    p, j = chain_link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
     valid = ok[:, p] & ok[:, j]  # (K, P): a link between two plausible fragments of a tag
     if unique and len(p):
         n_out = np.zeros((K, J), np.int64)
@@ -520,7 +508,7 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
         ev: (K, J) evidence of each pair.
         ok: (K, J) bool, the pairs that may be part of a chain.
         start, end: (J,) first and last time of each tracklet.
-        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_links`).
+        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_link_pairs`).
         unique: Only links without an alternative count: for the tag, the fragment has
             no other plausible predecessor and its predecessor no other plausible
             successor (where two fragments could continue one, or one could continue two,

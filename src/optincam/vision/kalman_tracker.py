@@ -432,8 +432,7 @@ class KalmanPersonTracker:
         detection is within that gate of either (isolated: nobody else it could be)."""
         g = float(self.params.rescue_gate_chi2)  # type: ignore[arg-type]
         ti = np.flatnonzero(confirmed & track_free)
-        di = np.flatnonzero(det_ok & free)
-        if len(ti) == 0 or len(di) == 0:
+        if len(ti) == 0 or not (det_ok & free).any():
             return
         all_d = np.flatnonzero(det_ok)
         near = self._innovations(np.arange(len(self._key)), z[all_d], r[all_d])[0] <= g
@@ -441,9 +440,8 @@ class KalmanPersonTracker:
         k = row.argmax(axis=1)  # the one detection near each candidate track
         d = all_d[k]
         take = (row.sum(axis=1) == 1) & free[d] & (near[:, k].sum(axis=0) == 1)
-        ta, da = ti[take], d[take]
-        if len(ta):
-            a, b = ta.astype(np.int64), da.astype(np.int64)
+        if take.any():
+            a, b = ti[take], d[take]
             track_free[a] = False
             free[b] = False
             matched_tracks.append(a)
