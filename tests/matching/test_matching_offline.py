@@ -13,6 +13,7 @@ from optincam.matching.matcher import (
     away_rows,
     chain_evidence,
     chain_link_pairs,
+    chain_sums,
     match,
     match_online,
 )
@@ -450,6 +451,52 @@ def test_chain_evidence_both_ways_counts_what_follows():
     ev2[0, 4] = -5.0
     both2 = chain_evidence(ev2, ok, start, end, 1.0, unique=True, both_ways=True)
     np.testing.assert_allclose(both2[0, 3:], [40, 35])
+
+
+def test_chain_sums_add_up_each_unambiguous_chain():
+    """0 -> {1, 2} is ambiguous (no link), 3 -> 4 -> 5 a chain of three: its fragments
+    share one sum, negative values included; a fragment that is not plausible keeps its
+    own value and cuts the chain; the other fragments stay alone."""
+    start = np.array([0.0, 10.5, 10.6, 20.0, 30.5, 40.2])
+    end = np.array([10.0, 13.0, 13.0, 30.0, 40.0, 50.0])
+    val = np.array([[5.0, -1.0, 2.0, 3.0, -4.0, 6.0]])
+    ok = np.ones_like(val, bool)
+    np.testing.assert_allclose(chain_sums(val, ok, start, end, 1.0)[0],
+                               [5, -1, 2, 5, 5, 5])
+    ok2 = ok.copy()
+    ok2[0, 4] = False
+    np.testing.assert_allclose(chain_sums(val, ok2, start, end, 1.0)[0],
+                               [5, -1, 2, 3, -4, 6])
+    # per tag: a second tag for which only 1 could continue 0
+    val2 = np.vstack([val, val])
+    ok3 = np.vstack([ok, ok])
+    ok3[1, 2] = False
+    got = chain_sums(val2, ok3, start, end, 1.0)
+    np.testing.assert_allclose(got[1, :3], [4, 4, 2])
+    np.testing.assert_allclose(got[0], [5, -1, 2, 5, 5, 5])
+
+
+def test_a_bystander_beside_a_fragment_of_a_clear_carrier_is_no_rival_of_its_chain():
+    """The carrier's track is cut at 14 s; a bystander walks beside them from 15 to 18 s.
+    The second fragment alone has too little lead to outweigh the bystander (masked as
+    ``tracklet_rival`` with ``chain_lead`` off), but with the first fragment it continues
+    (one person's track, cut) the carrier stayed clearly closest to the tag: revealed."""
+    rng = np.random.default_rng(23)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    t1, t2, tb = frame_times(0, 13.9), frame_times(14, 20), frame_times(15, 18)
+    tr = track_table({1: (t1, noisy(rng, walk(t1), 0.05)),
+                      2: (t2, noisy(rng, walk(t2), 0.05)),
+                      3: (tb, noisy(rng, walk(tb, y0=0.1), 0.05))})
+    beside = (tr.track_id == 2) & (tr.t_s >= 15.0) & (tr.t_s <= 18.0)
+    off = match(tags, tr, PARAMS, MatchingConfig(chain_lead=False))
+    assert set(off.extra["mask_reason"][beside]) == {"tracklet_rival"}
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id[(tr.track_id == 1) | (tr.track_id == 2)] == "A").all()
+    assert (ids.tag_id[tr.track_id == 3] == "").all()
+    # no chain without the link (a gap beyond chain_gap_s): the fragment is judged alone
+    far = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.05))
+    assert set(far.extra["mask_reason"][beside]) == {"tracklet_rival"}
 
 
 def chain_links(start: np.ndarray, end: np.ndarray, *gate) -> np.ndarray:

@@ -263,6 +263,12 @@ class MatchingConfig:
             defaults: 40 clearly separated moments or more); None: off.
         alternative_cap: The cap of the alternative's distance in the lead (what no one
             near, or the carrier untracked, scores). Default 1.5.
+        chain_lead: Offline: the lead that ``alternative_margin`` asks of a tracklet is
+            that of its whole chain (:func:`chain_sums`: the fragments of the tag joined
+            by unambiguous chain links, each with ``c <= c_th`` and at least
+            ``chain_min_moments`` moments, their leads summed, negative ones included):
+            one person's track cut into fragments is judged over all of it, as an uncut
+            track would be. Default True; False: each fragment alone.
         isolated_unverified_s: Online: a row that ``tag_stale`` would mask only because
             its tag's states are too uncertain (its readings go on: a measured reading
             within ``max_tag_gap_s``) stays revealed for up to this long after the
@@ -334,6 +340,7 @@ class MatchingConfig:
     isolated_unverified_s: float | None = 10.0
     alternative_margin: float | None = 10.0
     alternative_cap: float = 1.5
+    chain_lead: bool = True
     lead_admit: float | None = 15.0
     lead_admit_cap: float = 3.0
     contact_head_sizes: float = 1.0
@@ -564,6 +571,45 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
             anchored[:, q] |= v & (strong[:, nxt] | anchored[:, nxt])
         through = np.where(anchored, through, back)
     return np.where(ok, through, out)
+
+
+def chain_sums(values: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
+               gap_s: float, first_xy: np.ndarray | None = None,
+               last_xy: np.ndarray | None = None, jump_m: float = math.inf,
+               speed_mps: float = 0.0) -> np.ndarray:
+    """Per pair, the sum of ``values`` over the tag's chain through the fragment.
+
+    The chain is the connected set of the tag's plausible fragments (``ok``) joined by
+    unambiguous links (:func:`plausible_links` with ``unique``: no other plausible
+    predecessor or successor), so each fragment is in exactly one chain (alone if it has
+    no such link).
+
+    Args:
+        values: (K, J) a per-pair quantity (e.g. each fragment's lead for the tag).
+        ok: (K, J) bool, the pairs that may be part of a chain.
+        start, end, gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate
+            (:func:`chain_link_pairs`).
+
+    Returns:
+        (K, J) the chain sums where ``ok``; ``values`` elsewhere.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    K, J = values.shape
+    out = np.array(values, dtype=float, copy=True)
+    if K == 0 or J == 0 or gap_s <= 0:
+        return out
+    p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
+                                  speed_mps, unique=True)
+    for i in range(K):
+        v = valid[i]
+        if not v.any():
+            continue
+        g = sp.coo_matrix((np.ones(int(v.sum())), (p[v], j[v])), shape=(J, J))
+        _, lab = connected_components(g, directed=False)
+        total = np.bincount(lab, weights=np.where(ok[i], values[i], 0.0))
+        out[i] = np.where(ok[i], total[lab], values[i])
+    return out
 
 
 def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
@@ -937,6 +983,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     t_rows = tracklets.t_s
     _, frame_idx = np.unique(t_rows, return_inverse=True)
     gated = pc.gated(params.c_th)
+    ends = end_positions(tracklets, pc.row_track, len(pc.track_ids))
     moments = []
     for i in range(K):
         valid = np.isfinite(pc.row_dist[i])
@@ -947,9 +994,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                            method=cfg.solver,  # type: ignore[arg-type]
                            weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
-                                                pc.start_s, pc.end_s,
-                                                *end_positions(tracklets, pc.row_track,
-                                                               len(pc.track_ids)),
+                                                pc.start_s, pc.end_s, *ends,
                                                 both_ways=cfg.chain_both_ways,
                                                 admitted=admitted))
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
@@ -973,6 +1018,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         F = int(frame_idx.max()) + 1
         present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
         rival_rows = np.zeros(R, bool)
+        chain_ok = (np.isfinite(pc.cost) & (pc.cost <= params.c_th)
+                    & (pc.n_common >= cfg.chain_min_moments))
         for i in range(K):
             a = np.nonzero(asg.tag_of == i)[0]
             if len(a) == 0 or moments[i] is None:
@@ -985,6 +1032,10 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             if cfg.alternative_margin is not None and riv.any():
                 lead = alternative_lead(fidx, cols, dist, J, cfg.alternative_cap,
                                         cfg.ambiguity_ratio, cfg.ambiguity_floor)
+                if cfg.chain_lead and cfg.chain_gap_s > 0:
+                    lead = chain_sums(lead[None, :], chain_ok[i:i + 1], pc.start_s,
+                                      pc.end_s, cfg.chain_gap_s, *ends, cfg.chain_jump_m,
+                                      cfg.chain_speed_mps)[0]
                 riv[lead[a] >= cfg.alternative_margin] = False
             if not riv.any():
                 continue
