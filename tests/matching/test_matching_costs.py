@@ -15,6 +15,7 @@ from optincam.matching.costs import (
     mahalanobis_2d,
     max_eig_2x2,
     moment_distances,
+    moment_frames,
 )
 from optincam.matching.synthetic import synthetic_matching
 
@@ -253,3 +254,55 @@ def test_no_velocity_across_a_dropout():
     # without the guard the dropout leaks a 5 m jump into the velocity
     v = finite_difference_velocity(t, xy, g, 0.5, max_gap_s=np.inf)
     assert np.nanmax(v[:, 0]) > 1.0
+
+
+def _greedy_moments(t, period, last=-np.inf):
+    """The definition, one frame at a time."""
+    out = []
+    for tk in t:
+        ok = tk >= last + 0.75 * period or tk == last
+        if ok:
+            last = tk
+        out.append(ok)
+    return np.array(out, bool), last
+
+
+@pytest.mark.parametrize("fps,per_s", [(7.0, 7), (10.0, 10), (20.0, 10), (25.0, 12.5),
+                                       (30.0, 10), (60.0, 12)])
+def test_moment_grid_keeps_about_ten_moments_a_second_at_any_frame_rate(fps, per_s):
+    rng = np.random.default_rng(int(fps))
+    t = np.arange(0, 20, 1 / fps) + rng.uniform(-0.08, 0.08, int(round(20 * fps))) / fps
+    t = np.sort(t)
+    keep, last = moment_frames(t, 0.1)
+    assert abs(keep.sum() / 20.0 - per_s) <= 0.6
+    ref, ref_last = _greedy_moments(t, 0.1)
+    np.testing.assert_array_equal(keep, ref)
+    assert last == ref_last
+    assert moment_frames(t, None)[0].all()
+
+
+def test_moment_grid_is_the_same_streamed_and_shared_by_rows_of_one_frame():
+    rng = np.random.default_rng(3)
+    frames = np.cumsum(rng.uniform(0.01, 0.12, 400))
+    rows = np.repeat(frames, rng.integers(1, 4, len(frames)))  # several people per frame
+    whole, _ = moment_frames(rows, 0.1)
+    got, last = [], -np.inf
+    for chunk in np.split(rows, np.sort(rng.choice(np.arange(1, len(rows)), 30, False))):
+        k, last = moment_frames(chunk, 0.1, last)
+        got.append(k)
+    streamed = np.concatenate(got)
+    # a chunk boundary inside one frame time: the frame's flag must not change
+    same = np.flatnonzero(np.diff(rows) == 0)
+    np.testing.assert_array_equal(whole[same], whole[same + 1])
+    np.testing.assert_array_equal(whole, _greedy_moments(rows, 0.1)[0])
+    np.testing.assert_array_equal(streamed, whole)
+
+
+def test_costs_count_grid_moments_only():
+    tg = tags(np.arange(0, 6.01, 0.2), "A", [0.0, 0.0], np.eye(2) * 0.01)
+    tr = tracklet(np.round(np.arange(0, 6.0, 1 / 30), 6), 1, [0.0, 0.0])
+    every = compute_costs(tg, tr, u_th=1.5)
+    grid = compute_costs(tg, tr, u_th=1.5, moment_period_s=0.1)
+    assert every.n_common[0, 0] == 180
+    assert grid.n_common[0, 0] == 60
+    assert np.isnan(grid.row_dist[0, 1]) and np.isfinite(grid.row_dist[0, 3])

@@ -497,3 +497,41 @@ def test_a_track_that_switches_away_from_the_tag_is_masked_within_the_window():
     assert "tag_away" in set(guard.extra["mask_reason"][t >= 12.6])
     with pytest.raises(ValueError, match="away_window_s"):
         MatchingConfig(away_window_s=0.0)
+
+
+def _lone_carrier(fps: float, seed: int = 4) -> tuple[TagTracks, Tracklets]:
+    """One tag walking at 1 m/s (5 Hz states), its carrier tracked at ``fps``."""
+    rng = np.random.default_rng(seed)
+    tu = np.arange(0.0, 12.0, 0.2)
+    n = len(tu)
+    xy = np.column_stack([tu, np.zeros(n)]) + rng.normal(0, 0.05, (n, 2))
+    tags = TagTracks(t_s=tu, tag_id=np.full(n, "A", object),
+                     xyz_world_m=np.column_stack([xy, np.ones(n)]),
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * 0.15**2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+    tf = np.round(np.arange(1.0, 12.0, 1.0 / fps), 6)
+    m = len(tf)
+    pxy = np.column_stack([tf, np.zeros(m)]) + rng.normal(0, 0.05, (m, 2))
+    tr = Tracklets(frame=np.arange(m), t_s=tf, track_id=np.ones(m, np.int64),
+                   xyxy=np.tile([0.0, 0.0, 10.0, 20.0], (m, 1)), score=np.ones(m),
+                   xy_world_m=pxy,
+                   ground_cov_m2=np.broadcast_to(np.eye(2) * 0.2**2, (m, 2, 2)).copy())
+    return tags, tr
+
+
+def test_a_young_track_is_masked_for_the_same_time_at_any_frame_rate():
+    """Too young to judge means the same time at 10 and 30 fps (the moment grid): the
+    lone carrier is first shown within a frame or two of the same moment; counting every
+    frame, the 30 fps track was judged after a third of the time."""
+    def first_shown(fps, cfg):
+        tags, tr = _lone_carrier(fps)
+        ids = match_online(tags, tr, PARAMS, cfg)
+        return float(tr.t_s[ids.tag_id == "A"].min())
+
+    t10 = first_shown(10.0, MatchingConfig())
+    assert t10 >= 1.0 + 1.5  # min_common_moments and min_evidence: about 2 s at 10 fps
+    assert abs(first_shown(30.0, MatchingConfig()) - t10) <= 0.15
+    assert abs(first_shown(25.0, MatchingConfig()) - t10) <= 0.5
+    every = first_shown(30.0, MatchingConfig(moment_period_s=None))
+    assert every < t10 - 1.0
+    assert first_shown(10.0, MatchingConfig(moment_period_s=None)) == t10

@@ -18,6 +18,16 @@ pair is the mean of ``D`` over its valid moments; pairs with fewer than ``min_co
 valid moments are inadmissible (too young to judge: a privacy rule, not only a statistical
 one).
 
+Moments on a time grid (beyond the paper, ``moment_period_s``; the matcher's default
+0.1 s): only frames at least ``(1 - MOMENT_TOLERANCE)`` of a period after the previous
+moment frame are moments (:func:`moment_frames`: one grid for the whole recording, so two
+tracklets seen in the same frames share their moments). The counts the privacy rules ask
+for (``min_common`` moments, evidence, leads) then mean the same time at any frame rate:
+a 30 fps camera's consecutive frames see the same few tag readings, and without the grid
+it reached every threshold in a third of the time (on the simulator at 30 fps, several
+times more wrong boxes online than at 10 fps). Frames in between are still decided (as
+their tracklet); they only add no moment. At 10 fps or less every frame is a moment.
+
 Beyond the paper (``velocity_sd_mps``, the matcher's default offline): when both the tag
 and the tracklet row have a ground velocity (finite differences of their positions,
 :func:`finite_difference_velocity`), a moment's distance is
@@ -36,6 +46,46 @@ from optincam.io.tables import TagTracks, Tracklets
 from optincam.uwb.tracker import REFINED_COLUMNS, SMOOTH_COLUMNS
 
 # --------------------------------------------------------------------------- kernels
+
+MOMENT_TOLERANCE = 0.25
+"""A frame is a moment when it comes at least ``1 - MOMENT_TOLERANCE`` periods after the
+previous moment (frame-time jitter of a camera at the grid's own rate keeps every frame)."""
+
+
+def moment_frames(frame_t: np.ndarray, period_s: float | None,
+                  last_moment_t: float = -np.inf) -> tuple[np.ndarray, float]:
+    """Which frames are matching moments: greedily, in time order, a frame at least
+    ``(1 - MOMENT_TOLERANCE) * period_s`` after the previous moment frame.
+
+    Args:
+        frame_t: (F,) frame times, non-decreasing (equal times: the same frame).
+        period_s: The grid period; None or 0: every frame.
+        last_moment_t: Time of the last moment frame before these (streaming; rows at
+            that very time belong to that frame and are moments too).
+
+    Returns:
+        ``(is_moment, last)``: (F,) bool and the time of the last moment frame (for the
+        next call).
+    """
+    t = np.asarray(frame_t, float).reshape(-1)
+    if not period_s or len(t) == 0:
+        return np.ones(len(t), bool), (float(t[-1]) if len(t) else last_moment_t)
+    step = (1.0 - MOMENT_TOLERANCE) * float(period_s)
+    u, inv = np.unique(t, return_inverse=True)
+    keep = np.zeros(len(u), bool)
+    last = float(last_moment_t)
+    if len(u) > 1 and np.diff(u).min() >= step:  # every frame a moment (the common case)
+        keep[:] = True
+        keep[0] = u[0] >= last + step or u[0] == last
+    else:
+        for k, tk in enumerate(u.tolist()):
+            if tk >= last + step or tk == last:  # (== last: more rows of that frame)
+                keep[k] = True
+                last = tk
+    if keep.any():
+        last = max(last, float(u[keep][-1]))
+    return keep[inv], last
+
 
 
 def max_eig_2x2(cov: np.ndarray) -> np.ndarray:
@@ -496,7 +546,8 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
                   max_interp_gap_s: float = 1.0, smoothed: bool | str = False,
                   max_moment_distance: float = np.inf, camera_xy_m: np.ndarray | None = None,
                   scale_sd: float = 0.0, velocity_sd_mps: float | None = None,
-                  velocity_half_s: float = 0.5) -> PairCosts:
+                  velocity_half_s: float = 0.5,
+                  moment_period_s: float | None = None) -> PairCosts:
     """All tag-tracklet costs of a recording (vectorised over rows, one pass per tag).
 
     Args:
@@ -521,6 +572,8 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
             velocity term (module docstring); None: positions only. Not combined with
             the depth-scale fit (with ``scale_sd`` > 0 positions only).
         velocity_half_s: Half-width of the velocities' central differences.
+        moment_period_s: Only the frames of the moment grid are moments
+            (:func:`moment_frames`; None: every row).
 
     Returns:
         The costs (see :class:`PairCosts`).
@@ -560,6 +613,8 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
         row_dist[i] = scaled_distances(a, b, c, scale[row_track])
     if np.isfinite(max_moment_distance):
         row_dist = np.minimum(row_dist, max_moment_distance)  # NaN stays NaN
+    if moment_period_s:
+        row_dist[:, ~moment_frames(t_rows, moment_period_s)[0]] = np.nan
     valid = np.isfinite(row_dist)
     flat = (np.arange(K)[:, None] * J + row_track[None, :]).ravel()
     n_common = np.bincount(flat, weights=valid.ravel(), minlength=K * J).reshape(K, J)

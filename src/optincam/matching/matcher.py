@@ -106,6 +106,7 @@ from optincam.matching.costs import (
     ground_covariances,
     has_smoothed,
     max_eig_2x2,
+    moment_frames,
     pack_states,
     refined_states,
     spans_gap,
@@ -299,6 +300,14 @@ class MatchingConfig:
             development scenes; see docs/RESULTS.md); None: evidence only.
         lead_admit_cap: The cap of the alternative for ``lead_admit``. Default 3.0
             (a person 3 Mahalanobis units from the tag is told apart at once).
+        moment_period_s: Moments are the frames of a grid of this period
+            (:func:`~optincam.matching.costs.moment_frames`): every count above that is
+            made of moments (``min_common_moments``, ``min_evidence``, the leads,
+            ``rival_min_common``, ``chain_min_moments``) then means the same time at any
+            frame rate (the thresholds were set at 10 fps, where every frame is a
+            moment; at 30 fps without the grid they were reached in a third of the time
+            with the same few tag readings, and more wrong people were shown). Default
+            0.1 s; None: every frame.
     """
 
     min_common_moments: int = 20
@@ -345,6 +354,7 @@ class MatchingConfig:
     lead_admit_cap: float = 3.0
     contact_head_sizes: float = 1.0
     reacquire_gap_s: float | None = 0.5
+    moment_period_s: float | None = 0.1
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -377,6 +387,10 @@ class MatchingConfig:
         for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.moment_period_s is not None and not (
+                math.isfinite(float(self.moment_period_s)) and float(self.moment_period_s) >= 0):
+            raise ValueError(f"moment_period_s must be finite and >= 0 or None, got "
+                             f"{self.moment_period_s}")
         if self.online_velocity not in (True, False, "auto"):
             raise ValueError(f"online_velocity must be true, false or 'auto', got "
                              f"{self.online_velocity!r}")
@@ -978,7 +992,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                        smoothed=cfg.smoothed_tags, max_moment_distance=cfg.max_moment_distance,
                        camera_xy_m=camera_xy_m, scale_sd=cfg.scale_sd,
                        velocity_sd_mps=cfg.velocity_sd_mps,
-                       velocity_half_s=cfg.velocity_half_s)
+                       velocity_half_s=cfg.velocity_half_s,
+                       moment_period_s=cfg.moment_period_s)
     K, J = pc.cost.shape
     t_rows = tracklets.t_s
     _, frame_idx = np.unique(t_rows, return_inverse=True)
@@ -1209,6 +1224,7 @@ class OnlineMatcher:
         self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
         self._last_frame_t = -math.inf
         self._frame_dt = math.inf
+        self._moment_t = -math.inf  # last frame of the moment grid
         self.stats = {"updates": 0, "solves": 0, "solve_ms": 0.0, "update_ms": 0.0}
 
     @property
@@ -1382,8 +1398,12 @@ class OnlineMatcher:
             rev = fin[::-1]
             unset = ~np.isfinite(self._first_xy[slots[rev], 0])
             self._first_xy[slots[rev[unset]]] = xy[rev[unset]]  # the first one stays
-        self._rows.append(t=t, slot=slots, p=self._with_velocity(
-            pack_states(xy, cov), self._row_velocities(t, slots, xy), self._row_velocity_sd))
+        p = self._with_velocity(pack_states(xy, cov), self._row_velocities(t, slots, xy),
+                                self._row_velocity_sd)
+        moment, self._moment_t = moment_frames(t, self.config.moment_period_s,
+                                               self._moment_t)
+        p[~moment] = np.nan  # off the moment grid: never a moment
+        self._rows.append(t=t, slot=slots, p=p)
 
     def _stream_velocity_sd(self, lag_s: float | None) -> float | None:
         cfg = self.config
