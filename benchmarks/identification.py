@@ -155,7 +155,7 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
 
 
 def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir: Path,
-                  budget: int = 240) -> tuple[np.random.Generator, dict]:
+                  budget: int = 240, fps: float = 10.0) -> tuple[np.random.Generator, dict]:
     """Simulate a scene (``rec_dir``, no video) and its walk, and write its
     ``calibration.json`` (:func:`true_geometry_calibration`).
 
@@ -164,7 +164,8 @@ def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir
         info.
     """
     rng = np.random.default_rng(seed)
-    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds)
+    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds, fps=fps,
+                      dt_s=min(SceneConfig.dt_s, 0.5 / fps))
     scene = simulate(cfg, rng)
     walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
     scene.write(rec_dir, video=False)
@@ -186,10 +187,10 @@ def run_jobs(fn: Callable[[tuple], T], jobs: list[tuple], workers: int) -> list[
 
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
              delays: tuple[float, ...] = DELAYS, budget: int = 240,
-             config_path: str | None = None) -> dict[str, dict]:
+             config_path: str | None = None, fps: float = 10.0) -> dict[str, dict]:
     """Simulate one scene and its walk, calibrate, run offline and online at each delay."""
     rec = work / f"rec_{n_people}_{n_tags}_{seed}"
-    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget)
+    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps)
     gt = GroundTruth.from_csv(rec / "gt.csv")
     out: dict[str, dict] = {"calibration": info}
     base = RunConfig.from_json(config_path) if config_path else RunConfig()
@@ -210,9 +211,10 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
 
 
 def _job(args: tuple) -> tuple[tuple[int, int], dict]:
-    n, k, seed, seconds, tmp, budget, config_path = args
+    n, k, seed, seconds, tmp, budget, config_path, fps = args
     with tempfile.TemporaryDirectory(dir=tmp) as work:
-        return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget, config_path)
+        return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget, config_path,
+                                fps)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,13 +227,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write all figures here")
     p.add_argument("--config", type=str, default=None,
                    help="a run configuration file (as for optincam run --config)")
+    p.add_argument("--fps", type=float, default=10.0,
+                   help="camera frame rate of the scenes (default 10; the crowd's time step "
+                        "is at most half a frame)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = str(Path(args.config).resolve()) if args.config else None
-        jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg)
-                for n, k in CASES for s in range(args.seeds)]
+        jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg,
+                 args.fps) for n, k in CASES for s in range(args.seeds)]
         results = run_jobs(_job, jobs, args.workers)
     for (n, k), r in results:
         for mode, v in r.items():
