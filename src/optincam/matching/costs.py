@@ -1,6 +1,7 @@
 """Tag-tracklet costs: time-averaged Mahalanobis distances (paper Sec. III-C, Eq. 6).
 
-A *moment* is one row of a tracklet (one frame) seen against one tag. The tag's filtered
+A *moment* is one row of a tracklet (one frame; with ``moment_period_s``, one frame of
+the moment grid below) seen against one tag. The tag's filtered
 state is brought to the frame time by linear interpolation, position and covariance alike,
 between the two UKF outputs that bracket it; there is no extrapolation: a frame before the
 tag's first output, after its last one, or between two outputs more than
@@ -26,7 +27,10 @@ for (``min_common`` moments, evidence, leads) then mean the same time at any fra
 a 30 fps camera's consecutive frames see the same few tag readings, and without the grid
 it reached every threshold in a third of the time (on the simulator at 30 fps, several
 times more wrong boxes online than at 10 fps). Frames in between are still decided (as
-their tracklet); they only add no moment. At 10 fps or less every frame is a moment.
+their tracklet); they only add no moment. At 10 fps or less every frame is a moment
+(with frame times within 12.5 ms of a regular 10 fps clock). Moments per second: 10 at
+10, 20, 30 or 60 fps, 12.5 at 25 fps, between 7 and 13.3 at other rates above 10 fps
+(the grid keeps whole frames), the frame rate itself below that.
 
 Beyond the paper (``velocity_sd_mps``, the matcher's default offline): when both the tag
 and the tracklet row have a ground velocity (finite differences of their positions,
@@ -49,7 +53,9 @@ from optincam.uwb.tracker import REFINED_COLUMNS, SMOOTH_COLUMNS
 
 MOMENT_TOLERANCE = 0.25
 """A frame is a moment when it comes at least ``1 - MOMENT_TOLERANCE`` periods after the
-previous moment (frame-time jitter of a camera at the grid's own rate keeps every frame)."""
+previous moment: at the grid's own rate (10 fps) every frame whose time is within 12.5 ms
+of its slot stays a moment; a frame that comes earlier than that after the previous
+moment is skipped (fewer moments: slower to reveal, never faster)."""
 
 
 def moment_frames(frame_t: np.ndarray, period_s: float | None,
@@ -58,7 +64,8 @@ def moment_frames(frame_t: np.ndarray, period_s: float | None,
     ``(1 - MOMENT_TOLERANCE) * period_s`` after the previous moment frame.
 
     Args:
-        frame_t: (F,) frame times, non-decreasing (equal times: the same frame).
+        frame_t: (F,) frame times, any order (equal times: the same frame; the result
+            follows the input's order).
         period_s: The grid period; None or 0: every frame.
         last_moment_t: Time of the last moment frame before these (streaming; rows at
             that very time belong to that frame and are moments too).
@@ -74,7 +81,7 @@ def moment_frames(frame_t: np.ndarray, period_s: float | None,
     u, inv = np.unique(t, return_inverse=True)
     keep = np.zeros(len(u), bool)
     last = float(last_moment_t)
-    if len(u) > 1 and np.diff(u).min() >= step:  # every frame a moment (the common case)
+    if len(u) > 1 and u[0] >= last and np.diff(u).min() >= step:  # every frame (common)
         keep[:] = True
         keep[0] = u[0] >= last + step or u[0] == last
     else:
@@ -613,7 +620,7 @@ def compute_costs(tag_tracks: TagTracks, tracklets: Tracklets, u_th: float, *,
         row_dist[i] = scaled_distances(a, b, c, scale[row_track])
     if np.isfinite(max_moment_distance):
         row_dist = np.minimum(row_dist, max_moment_distance)  # NaN stays NaN
-    if moment_period_s:
+    if moment_period_s:  # (the depth-scale fit above still sees every row)
         row_dist[:, ~moment_frames(t_rows, moment_period_s)[0]] = np.nan
     valid = np.isfinite(row_dist)
     flat = (np.arange(K)[:, None] * J + row_track[None, :]).ravel()

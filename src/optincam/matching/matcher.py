@@ -10,6 +10,12 @@ over the output delay online; ``smoothed_tags``), solve the program of
 all of the following hold; otherwise the row is masked (``tag_id == ""``) and the
 ``mask_reason`` column says why (the first rule that failed).
 
+Moments (``moment_period_s``, default 0.1 s): only the frames of a 0.1 s grid are moments
+(:func:`~optincam.matching.costs.moment_frames`), so every count of moments below (the
+minimum of valid moments, evidence, leads, the rivals' common moments) means the same
+time at any camera frame rate (about; see :mod:`optincam.matching.costs`); at 10 fps or
+less every frame is a moment.
+
 Evidence (beyond the paper, ``objective="evidence"``, ``min_evidence``). A pair's
 *evidence* is ``n (c_th - c)``: the summed margin of its ``n`` valid moments below
 ``c_th`` (``c`` their mean distance). The program maximises the total evidence of the
@@ -63,7 +69,8 @@ The rules:
     track id. A tracklet whose lead over every alternative reaches ``alternative_margin``
     (:func:`alternative_lead`: it stayed distinguishably closer to the tag than anyone
     else present, summed over its moments) has no rival: someone beside the carrier for
-    a while cannot explain the tag over the carrier's whole track.
+    a while cannot explain the tag over the carrier's whole track. Offline
+    (``chain_lead``) the lead is that of the tracklet's chain of fragments.
 ``tag_away`` (``away_window_s``)
     Online: the tracklet's recent moments with its tag are far from it on average (the
     track may have switched people), or the track reappeared less than ``away_window_s``
@@ -267,7 +274,8 @@ class MatchingConfig:
         chain_lead: Offline: the lead that ``alternative_margin`` asks of a tracklet is
             that of its whole chain (:func:`chain_sums`: the fragments of the tag joined
             by unambiguous chain links, each with ``c <= c_th`` and at least
-            ``chain_min_moments`` moments, their leads summed, negative ones included):
+            ``chain_min_moments`` moments, assigned or not, their leads summed, negative
+            ones included):
             one person's track cut into fragments is judged over all of it, as an uncut
             track would be. Default True; False: each fragment alone.
         isolated_unverified_s: Online: a row that ``tag_stale`` would mask only because
@@ -1149,9 +1157,10 @@ class OnlineMatcher:
     a decision uses only what was fed so far, and is returned, never revised.
 
     The window: at ``now_s`` the costs are the means of the moments with
-    ``now_s - window_s <= t <= now_s``. A moment (tracklet row x tag) is made once, when
-    the tag's next output after the row's time has arrived (interpolation, as offline),
-    or as invalid once no future output can bracket it (``now_s - max_interp_gap_s``
+    ``now_s - window_s <= t <= now_s``. A moment (tracklet row on the moment grid x tag)
+    is made once, when the tag's next output after the row's time has arrived
+    (interpolation, as offline), or as invalid once no future output can bracket it
+    (``now_s - max_interp_gap_s``
     passed the row without one). Per pair the matcher keeps running sums of the moments'
     distances and counts, adding moments as they are made and subtracting them as they
     leave the window, so an update costs work proportional to the new data. The program
