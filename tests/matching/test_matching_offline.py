@@ -12,6 +12,7 @@ from optincam.matching.matcher import (
     alternative_lead,
     away_rows,
     chain_evidence,
+    chain_labels,
     chain_link_pairs,
     chain_sums,
     match,
@@ -461,17 +462,17 @@ def test_chain_sums_add_up_each_unambiguous_chain():
     end = np.array([10.0, 13.0, 13.0, 30.0, 40.0, 50.0])
     val = np.array([[5.0, -1.0, 2.0, 3.0, -4.0, 6.0]])
     ok = np.ones_like(val, bool)
-    np.testing.assert_allclose(chain_sums(val, ok, start, end, 1.0)[0],
+    np.testing.assert_allclose(chain_sums(val, chain_labels(ok, start, end, 1.0))[0],
                                [5, -1, 2, 5, 5, 5])
     ok2 = ok.copy()
     ok2[0, 4] = False
-    np.testing.assert_allclose(chain_sums(val, ok2, start, end, 1.0)[0],
+    np.testing.assert_allclose(chain_sums(val, chain_labels(ok2, start, end, 1.0))[0],
                                [5, -1, 2, 3, -4, 6])
     # per tag: a second tag for which only 1 could continue 0
     val2 = np.vstack([val, val])
     ok3 = np.vstack([ok, ok])
     ok3[1, 2] = False
-    got = chain_sums(val2, ok3, start, end, 1.0)
+    got = chain_sums(val2, chain_labels(ok3, start, end, 1.0))
     np.testing.assert_allclose(got[1, :3], [4, 4, 2])
     np.testing.assert_allclose(got[0], [5, -1, 2, 5, 5, 5])
 

@@ -81,18 +81,11 @@ def moment_frames(frame_t: np.ndarray, period_s: float | None,
     u, inv = np.unique(t, return_inverse=True)
     keep = np.zeros(len(u), bool)
     last = float(last_moment_t)
-    if len(u) > 1 and u[0] >= last and np.diff(u).min() >= step:  # every frame (common)
-        keep[:] = True
-        keep[0] = u[0] >= last + step or u[0] == last
-    else:
-        for k, tk in enumerate(u.tolist()):
-            if tk >= last + step or tk == last:  # (== last: more rows of that frame)
-                keep[k] = True
-                last = tk
-    if keep.any():
-        last = max(last, float(u[keep][-1]))
+    for k, tk in enumerate(u.tolist()):
+        if tk >= last + step or tk == last:  # (== last: more rows of that frame)
+            keep[k] = True
+            last = tk
     return keep[inv], last
-
 
 
 def max_eig_2x2(cov: np.ndarray) -> np.ndarray:

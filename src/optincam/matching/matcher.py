@@ -272,7 +272,7 @@ class MatchingConfig:
         alternative_cap: The cap of the alternative's distance in the lead (what no one
             near, or the carrier untracked, scores). Default 1.5.
         chain_lead: Offline: the lead that ``alternative_margin`` asks of a tracklet is
-            that of its whole chain (:func:`chain_sums`: the fragments of the tag joined
+            that of its whole chain (:func:`chain_labels`: the fragments of the tag joined
             by unambiguous chain links, each with ``c <= c_th`` and at least
             ``chain_min_moments`` moments, assigned or not, their leads summed, negative
             ones included):
@@ -595,42 +595,57 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     return np.where(ok, through, out)
 
 
-def chain_sums(values: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.ndarray,
-               gap_s: float, first_xy: np.ndarray | None = None,
-               last_xy: np.ndarray | None = None, jump_m: float = math.inf,
-               speed_mps: float = 0.0) -> np.ndarray:
-    """Per pair, the sum of ``values`` over the tag's chain through the fragment.
+def chain_fragments(cost: np.ndarray, n: np.ndarray, c_th: float, min_moments: int
+                    ) -> np.ndarray:
+    """(K, J) bool: the pairs that may be part of a chain (``c <= c_th`` with at least
+    ``min_moments`` valid moments)."""
+    return np.isfinite(cost) & (cost <= c_th) & (n >= min_moments)
 
-    The chain is the connected set of the tag's plausible fragments (``ok``) joined by
+
+def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: float,
+                 first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
+                 jump_m: float = math.inf, speed_mps: float = 0.0) -> np.ndarray:
+    """Per tag, the chain of each plausible fragment.
+
+    A chain is the connected set of the tag's plausible fragments (``ok``) joined by
     unambiguous links (:func:`plausible_links` with ``unique``: no other plausible
     predecessor or successor), so each fragment is in exactly one chain (alone if it has
     no such link).
 
     Args:
-        values: (K, J) a per-pair quantity (e.g. each fragment's lead for the tag).
         ok: (K, J) bool, the pairs that may be part of a chain.
         start, end, gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate
             (:func:`chain_link_pairs`).
 
     Returns:
-        (K, J) the chain sums where ``ok``; ``values`` elsewhere.
+        (K, J) int: a chain label per pair (fragments of one tag with the same label are
+        one chain), -1 where not ``ok``.
     """
     from scipy.sparse.csgraph import connected_components
 
-    K, J = values.shape
-    out = np.array(values, dtype=float, copy=True)
+    K, J = ok.shape
+    labels = np.where(ok, np.arange(J)[None, :], -1)
     if K == 0 or J == 0 or gap_s <= 0:
-        return out
+        return labels
     p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
                                   speed_mps, unique=True)
     for i in range(K):
         v = valid[i]
-        if not v.any():
-            continue
-        g = sp.coo_matrix((np.ones(int(v.sum())), (p[v], j[v])), shape=(J, J))
-        _, lab = connected_components(g, directed=False)
-        total = np.bincount(lab, weights=np.where(ok[i], values[i], 0.0))
-        out[i] = np.where(ok[i], total[lab], values[i])
+        if v.any():
+            g = sp.coo_matrix((np.ones(int(v.sum())), (p[v], j[v])), shape=(J, J))
+            labels[i] = np.where(ok[i], connected_components(g, directed=False)[1], -1)
+    return labels
+
+
+def chain_sums(values: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(K, J) per pair the sum of ``values`` (K, J) over its chain (``labels`` from
+    :func:`chain_labels`); ``values`` where the label is -1."""
+    out = np.array(values, dtype=float, copy=True)
+    for i in range(len(labels)):
+        m = labels[i] >= 0
+        if m.any():
+            total = np.bincount(labels[i][m], weights=out[i][m])
+            out[i][m] = total[labels[i][m]]
     return out
 
 
@@ -670,7 +685,7 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
-        ok = np.isfinite(cost) & (cost <= c_th) & (n >= config.chain_min_moments)
+        ok = chain_fragments(cost, n, c_th, config.chain_min_moments)
         ev_min = np.where(ok, chain_evidence(np.where(ok, ev, 0.0), ok, start, end,
                                              config.chain_gap_s, first_xy, last_xy,
                                              config.chain_jump_m, config.chain_speed_mps,
@@ -1041,8 +1056,12 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         F = int(frame_idx.max()) + 1
         present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
         rival_rows = np.zeros(R, bool)
-        chain_ok = (np.isfinite(pc.cost) & (pc.cost <= params.c_th)
-                    & (pc.n_common >= cfg.chain_min_moments))
+        chains = None
+        if cfg.chain_lead and cfg.chain_gap_s > 0 and cfg.alternative_margin is not None:
+            chains = chain_labels(chain_fragments(pc.cost, pc.n_common, params.c_th,
+                                                  cfg.chain_min_moments),
+                                  pc.start_s, pc.end_s, cfg.chain_gap_s, *ends,
+                                  cfg.chain_jump_m, cfg.chain_speed_mps)
         for i in range(K):
             a = np.nonzero(asg.tag_of == i)[0]
             if len(a) == 0 or moments[i] is None:
@@ -1055,10 +1074,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             if cfg.alternative_margin is not None and riv.any():
                 lead = alternative_lead(fidx, cols, dist, J, cfg.alternative_cap,
                                         cfg.ambiguity_ratio, cfg.ambiguity_floor)
-                if cfg.chain_lead and cfg.chain_gap_s > 0:
-                    lead = chain_sums(lead[None, :], chain_ok[i:i + 1], pc.start_s,
-                                      pc.end_s, cfg.chain_gap_s, *ends, cfg.chain_jump_m,
-                                      cfg.chain_speed_mps)[0]
+                if chains is not None:
+                    lead = chain_sums(lead[None, :], chains[i:i + 1])[0]
                 riv[lead[a] >= cfg.alternative_margin] = False
             if not riv.any():
                 continue
