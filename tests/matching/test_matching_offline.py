@@ -713,3 +713,38 @@ def test_offline_a_track_that_switched_people_is_masked_after_the_switch():
     assert (off.tag_id[switched] == "A").all()
     with pytest.raises(ValueError, match="away_factor_offline"):
         MatchingConfig(away_factor_offline=0.0)
+
+
+def test_offline_a_bystander_is_not_shown_in_the_carriers_short_gaps():
+    # The carrier's track is cut every 1.8 s (fragments too young to judge, 0.4 s gaps),
+    # and one fragment misses 0.5 s in its middle (no rows: the track coasts); someone
+    # walks 0.3 m beside the carrier throughout and gets the tag. Beside a fragment they
+    # are masked as its rival; in the gaps the carrier is still there.
+    rng = np.random.default_rng(5)
+    tu = uwb_times(0, 24)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tracks = {}
+    for k, t0 in enumerate(np.arange(0.0, 22.0, 1.8)):
+        tf = frame_times(t0, t0 + 1.4)
+        if k == 5:
+            tf = tf[(tf < t0 + 0.45) | (tf > t0 + 0.95)]
+        tracks[10 + k] = (tf, noisy(rng, walk(tf), 0.05))
+    tb = frame_times(0, 23)
+    tracks[1] = (tb, noisy(rng, walk(tb, y0=0.3), 0.05))
+    tr = track_table(tracks)
+    bystander = tr.track_id == 1
+    t5 = tracks[15][0]
+    missed = bystander & (tr.t_s > t5[0]) & (tr.t_s < t5[-1]) & ~np.isin(tr.t_s, t5)
+    between = bystander & ~np.any([(tr.t_s >= v[0][0]) & (tr.t_s <= v[0][-1])
+                                   for k, v in tracks.items() if k >= 10], axis=0)
+    assert missed.sum() == 5 and between.sum() > 30
+    ids = match(tags, tr, PARAMS, MatchingConfig())
+    assert (ids.tag_id == "").all()
+    assert set(ids.extra["mask_reason"][bystander]) == {"tracklet_rival"}
+    # Rivals only at the frames where their track has a row: shown in every gap.
+    old = match(tags, tr, PARAMS, MatchingConfig(rival_span_s=None))
+    assert (old.tag_id[missed | between] == "A").all()
+    assert (old.tag_id[bystander & ~(missed | between)] == "").all()
+    # Over the rivals' spans only: the missed frames masked, the gaps between them not.
+    span = match(tags, tr, PARAMS, MatchingConfig(rival_span_s=0.0))
+    assert (span.tag_id[missed] == "").all() and (span.tag_id[between] == "A").all()

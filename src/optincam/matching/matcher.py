@@ -62,7 +62,9 @@ The rules:
     its mean distance is below ``ambiguity_ratio * max(m, ambiguity_floor)``, ``m`` this
     tracklet's mean (or, with ``rival_margin`` set, its summed distance exceeds this
     tracklet's by less than that margin). (Someone walking right beside the carrier: we
-    cannot tell who carries the tag.) Online (``rival_persists``) a rival also counts for
+    cannot tell who carries the tag.) Offline (``rival_span_s``) a rival counts over its
+    track's whole span and half a second around it, frames it missed included. Online
+    (``rival_persists``) a rival also counts for
     ``chain_gap_s`` after its track ended, and a tracklet too young for the comparison
     (fewer than ``rival_min_common`` moments) counts as a rival while its mean distance so
     far passes the same test: the person beside the carrier may be back under a new
@@ -225,8 +227,16 @@ class MatchingConfig:
             ``rival_min_common`` moments with the tag) counts as a rival while its mean
             distance so far passes the ratio test (the person beside the carrier, just
             appeared or back under a new track id after a cut). Offline every tracklet
-            is compared over the whole recording, so this is not needed.
+            is compared over the whole recording, so this is not needed (but see
+            ``rival_span_s``).
             Default True (privacy first; it costs online recall, see docs/RESULTS.md).
+        rival_span_s: Offline: a ``tracklet_rival`` counts at every frame from this long
+            before its track's first row to this long after its last, not only at the
+            frames where it has a row. A rival's track has no row where the person was
+            missed for a few frames, and none in the short gaps where the tracker cut it
+            (the same person, just before or after under another id): the person beside
+            the carrier (or the carrier, beside whoever got the tag) is still there. None:
+            only frames with a row (session 7's rule). Default 0.5 s.
         rival_cost_factor: A tracklet whose cost with the tag over all its valid moments
             (offline the whole recording, online the window) exceeds this times ``c_th``
             is no ``tracklet_rival``: it cannot be the carrier, however near it came
@@ -357,6 +367,7 @@ class MatchingConfig:
     isolated_unverified_s: float | None = 10.0
     alternative_margin: float | None = 10.0
     alternative_cap: float = 1.5
+    rival_span_s: float | None = 0.5
     chain_lead: bool = True
     lead_admit: float | None = 15.0
     lead_admit_cap: float = 3.0
@@ -432,6 +443,10 @@ class MatchingConfig:
         if self.away_factor_offline is not None and not float(self.away_factor_offline) > 0:
             raise ValueError(f"away_factor_offline must be > 0 or None, got "
                              f"{self.away_factor_offline}")
+        if self.rival_span_s is not None and not (math.isfinite(float(self.rival_span_s))
+                                                  and float(self.rival_span_s) >= 0):
+            raise ValueError(f"rival_span_s must be finite and >= 0 or None, got "
+                             f"{self.rival_span_s}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
             raise ValueError(f"rival_cost_factor must be > 0 or None, got "
                              f"{self.rival_cost_factor}")
@@ -788,6 +803,17 @@ def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_fr
     return out
 
 
+def _span_presence(frame_t: np.ndarray, start: np.ndarray, end: np.ndarray, pad_s: float
+                   ) -> sp.csr_matrix:
+    """(F, J) 0/1: frame ``f`` lies within tracklet ``j``'s span padded by ``pad_s``."""
+    lo = np.searchsorted(frame_t, start - pad_s, side="left")
+    hi = np.searchsorted(frame_t, end + pad_s, side="right")
+    cnt = np.maximum(hi - lo, 0)
+    cols = np.repeat(np.arange(len(start)), cnt)
+    rows = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(frame_t), len(start)))
+
+
 def head_points(xyxy: np.ndarray, head_xyxy: np.ndarray | None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) head centres and (N,) head sizes (``sqrt(w h)``) of person boxes: from the
@@ -1054,7 +1080,11 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     # Another tracklet in the same frame about as close to the tag.
     if cfg.check_tracklet_rivals and assigned_rows.any():
         F = int(frame_idx.max()) + 1
-        present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
+        if cfg.rival_span_s is None:
+            present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
+        else:
+            present = _span_presence(np.unique(t_rows), pc.start_s, pc.end_s,
+                                     float(cfg.rival_span_s))
         rival_rows = np.zeros(R, bool)
         chains = None
         if cfg.chain_lead and cfg.chain_gap_s > 0 and cfg.alternative_margin is not None:
