@@ -206,7 +206,10 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
                      "recall_box": box["recall"], "mis_box": box["misidentification_rate"],
                      "revealed": ev["counts"]["revealed_boxes"],
                      "wrong": ev["counts"]["misidentified_other_person"]
-                     + ev["counts"]["misidentified_no_person"]}
+                     + ev["counts"]["misidentified_no_person"],
+                     "uncertain": float(np.mean([
+                         f for f in res.summary["counts"]["tag_states_uncertain_fraction"]
+                         .values() if f is not None] or [np.nan]))}
     return out
 
 
@@ -279,6 +282,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"max_mis_pooled_{label}: {max(pooled(mode, [c]) for c in CASES):.4f}")
         print(f"mis_pooled_{label}: {pooled(mode, CASES):.4f}")
         print(f"max_leak_{label}: {max(leak):.4f}")
+        # Tag states too uncertain to count as moments (largest eigenvalue > u_th), by
+        # crowd: offline the smoothed states, online at delay 0 the filtered ones.
+        for n in sorted({n for n, _ in CASES}):
+            u = [v["uncertain"] for c in CASES if c[0] == n for v in table[c][mode]]
+            print(f"tag_states_uncertain_{label}_{n}_people: {np.nanmean(u):.4f}")
         # The same runs scored by person boxes alone (session 1's figures were these).
         print(f"mean_recall_{label}_person_boxes_only: "
               f"{np.mean([mean(mode, 'recall_box', n, k) for n, k in CASES]):.4f}")

@@ -172,6 +172,39 @@ def make_identities(tag_tracks: TagTracks, tracklets: Tracklets, calibration: Ca
                  camera_xy_m=calibration.camera.centre_world_m[:2])
 
 
+def mask_reason_counts(identities: Identities) -> dict[str, int]:
+    """Masked identity rows per ``mask_reason`` (rows without that column: ``unknown``)."""
+    reason = identities.extra.get("mask_reason")
+    masked = ~identities.revealed
+    if reason is None:
+        return {"unknown": int(masked.sum())} if masked.any() else {}
+    names, counts = np.unique(np.asarray(reason, object)[masked].astype(str),
+                              return_counts=True)
+    return {str(k): int(v) for k, v in zip(names, counts, strict=True)}
+
+
+def uncertain_fractions(tag_tracks: TagTracks, u_th: float | None,
+                        smoothed: bool | str = True) -> dict[str, float | None]:
+    """Per tag, the fraction of its states too uncertain to count as moments: largest
+    covariance eigenvalue above ``u_th`` (None without a threshold or a finite state).
+
+    The states are those the matcher uses (``smoothed`` as ``MatchingConfig.smoothed_tags``:
+    smoothed where the table has them). A tag that is uncertain most of the time cannot
+    reveal its carrier for long: the first thing to check when a carrier stays masked.
+    """
+    from optincam.matching.costs import max_eig_2x2, tag_states
+
+    _, cov = tag_states(tag_tracks, smoothed)
+    with np.errstate(invalid="ignore"):
+        eig = max_eig_2x2(cov)
+    out: dict[str, float | None] = {}
+    for tag_id in tag_tracks.tag_ids:
+        sel = (tag_tracks.tag_id == tag_id) & np.isfinite(eig)
+        out[str(tag_id)] = (None if u_th is None or not sel.any()
+                            else round(float(np.mean(eig[sel] > u_th)), 4))
+    return out
+
+
 def run_recording(recording_dir: str | Path, calibration: Calibration | str | Path,
                   out_dir: str | Path, *, online: bool = False,
                   detector_path: str | Path | None = None,
@@ -256,6 +289,10 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
             "identity_rows": len(identities),
             "revealed_rows": int(revealed.sum()),
             "revealed_tracklets": int(len(np.unique(identities.track_id[revealed]))),
+            "masked_rows_by_reason": mask_reason_counts(identities),
+            "tag_states_uncertain_fraction": uncertain_fractions(
+                tag_tracks, calib.matching.u_th if calib.matching is not None else None,
+                config.matching.smoothed_tags),
         },
         "video": {k: v for k, v in video_info.items() if isinstance(v, (int, float, str))},
         "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},

@@ -37,6 +37,18 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     assert len(ids) == len(tracklets) and tags.tag_ids == ["tag0", "tag1"]
     # identities name only real tags
     assert set(ids.tag_id.tolist()) <= {"", "tag0", "tag1"}
+    # run.json says why rows were masked and how often each tag was too uncertain
+    reasons, counts = np.unique(ids.extra["mask_reason"][ids.tag_id == ""].astype(str),
+                                return_counts=True)
+    assert summary["counts"]["masked_rows_by_reason"] == dict(
+        zip(reasons.tolist(), counts.tolist(), strict=True))
+    cov = np.stack([np.stack([tags.extra["cov_smooth_xx"], tags.extra["cov_smooth_xy"]], -1),
+                    np.stack([tags.extra["cov_smooth_xy"], tags.extra["cov_smooth_yy"]], -1)],
+                   -2)
+    u_th = summary["calibration"]["matching"]["u_th"]
+    for tag_id, frac in summary["counts"]["tag_states_uncertain_fraction"].items():
+        eig = np.linalg.eigvalsh(cov[tags.tag_id == tag_id])[:, -1]
+        assert frac == pytest.approx(np.mean(eig > u_th), abs=1e-4)
     cap = cv2.VideoCapture(str(run / "masked.mp4"))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
