@@ -185,6 +185,12 @@ def run_jobs(fn: Callable[[tuple], T], jobs: list[tuple], workers: int) -> list[
         return pool.map(fn, jobs, chunksize=1)
 
 
+def _mean_fraction(fractions: dict[str, float | None]) -> float | None:
+    """Mean of a run's per-tag fractions (None where no tag has one)."""
+    vals = [f for f in fractions.values() if f is not None]
+    return float(np.mean(vals)) if vals else None
+
+
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
              delays: tuple[float, ...] = DELAYS, budget: int = 240,
              config_path: str | None = None, fps: float = 10.0) -> dict[str, dict]:
@@ -207,9 +213,8 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
                      "revealed": ev["counts"]["revealed_boxes"],
                      "wrong": ev["counts"]["misidentified_other_person"]
                      + ev["counts"]["misidentified_no_person"],
-                     "uncertain": float(np.mean([
-                         f for f in res.summary["counts"]["tag_states_uncertain_fraction"]
-                         .values() if f is not None] or [np.nan]))}
+                     "uncertain": _mean_fraction(
+                         res.summary["counts"]["tag_states_uncertain_fraction"])}
     return out
 
 
@@ -283,10 +288,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mis_pooled_{label}: {pooled(mode, CASES):.4f}")
         print(f"max_leak_{label}: {max(leak):.4f}")
         # Tag states too uncertain to count as moments (largest eigenvalue > u_th), by
-        # crowd: offline the smoothed states, online at delay 0 the filtered ones.
+        # crowd: offline the smoothed states, online at delay 0 the filtered ones. The
+        # mean over the crowd's scenes (all its tag counts) of each scene's mean over its
+        # tags of run.json's tag_states_uncertain_fraction.
         for n in sorted({n for n, _ in CASES}):
             u = [v["uncertain"] for c in CASES if c[0] == n for v in table[c][mode]]
-            print(f"tag_states_uncertain_{label}_{n}_people: {np.nanmean(u):.4f}")
+            u = [x for x in u if x is not None]
+            print(f"tag_states_uncertain_{label}_{n}_people: "
+                  f"{np.mean(u) if u else float('nan'):.4f}")
         # The same runs scored by person boxes alone (session 1's figures were these).
         print(f"mean_recall_{label}_person_boxes_only: "
               f"{np.mean([mean(mode, 'recall_box', n, k) for n, k in CASES]):.4f}")

@@ -30,13 +30,20 @@ def test_uncertain_fraction_counts_states_above_u_th_per_tag():
     tags = _tags([0.5, 2.0, 3.0, 1.5], [0.2, 0.3])
     assert uncertain_fractions(tags, 1.5, smoothed=False) == {"a": 0.5, "b": 0.0}
     assert uncertain_fractions(tags, 0.25, smoothed=False) == {"a": 1.0, "b": 0.5}
-    assert uncertain_fractions(tags, None, smoothed=False) == {"a": None, "b": None}
 
 
 def test_uncertain_fraction_uses_the_smoothed_states_the_matcher_uses():
     tags = _tags([4.0, 4.0, 4.0], [4.0], smooth_var=[0.5, 2.0, 0.5, 0.5])
     assert uncertain_fractions(tags, 1.5, smoothed=True) == {"a": 0.3333, "b": 0.0}
     assert uncertain_fractions(tags, 1.5, smoothed=False) == {"a": 1.0, "b": 1.0}
+
+
+def test_uncertain_fraction_leaves_out_rows_without_a_state():
+    # rows without a smoothed state (NaN) are not the matcher's states: left out, and a
+    # tag with none at all has no fraction
+    nan = float("nan")
+    tags = _tags([4.0, 4.0, 4.0, 4.0], [4.0], smooth_var=[2.0, nan, 0.5, nan, nan])
+    assert uncertain_fractions(tags, 1.5, smoothed=True) == {"a": 0.5, "b": None}
 
 
 def test_mask_reason_counts_count_masked_rows_only():

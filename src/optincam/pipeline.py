@@ -183,25 +183,24 @@ def mask_reason_counts(identities: Identities) -> dict[str, int]:
     return {str(k): int(v) for k, v in zip(names, counts, strict=True)}
 
 
-def uncertain_fractions(tag_tracks: TagTracks, u_th: float | None,
+def uncertain_fractions(tag_tracks: TagTracks, u_th: float,
                         smoothed: bool | str = True) -> dict[str, float | None]:
     """Per tag, the fraction of its states too uncertain to count as moments: largest
-    covariance eigenvalue above ``u_th`` (None without a threshold or a finite state).
+    covariance eigenvalue above ``u_th`` (None for a tag without a usable state).
 
-    The states are those the matcher uses (``smoothed`` as ``MatchingConfig.smoothed_tags``:
-    smoothed where the table has them). A tag that is uncertain most of the time cannot
-    reveal its carrier for long: the first thing to check when a carrier stays masked.
+    The states are those the matcher uses (:func:`~optincam.matching.costs.tag_arrays`:
+    ``smoothed`` as ``MatchingConfig.smoothed_tags``, smoothed where the table has them;
+    rows with a finite time, position and covariance). A tag that is uncertain most of
+    the time cannot reveal its carrier for long: the first thing to check when a carrier
+    stays masked.
     """
-    from optincam.matching.costs import max_eig_2x2, tag_states
+    from optincam.matching.costs import max_eig_2x2, tag_arrays
 
-    _, cov = tag_states(tag_tracks, smoothed)
-    with np.errstate(invalid="ignore"):
-        eig = max_eig_2x2(cov)
     out: dict[str, float | None] = {}
     for tag_id in tag_tracks.tag_ids:
-        sel = (tag_tracks.tag_id == tag_id) & np.isfinite(eig)
-        out[str(tag_id)] = (None if u_th is None or not sel.any()
-                            else round(float(np.mean(eig[sel] > u_th)), 4))
+        _, _, cov, _ = tag_arrays(tag_tracks, tag_id, smoothed)
+        out[str(tag_id)] = (round(float(np.mean(max_eig_2x2(cov) > u_th)), 4)
+                            if len(cov) else None)
     return out
 
 
@@ -291,8 +290,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
             "revealed_tracklets": int(len(np.unique(identities.track_id[revealed]))),
             "masked_rows_by_reason": mask_reason_counts(identities),
             "tag_states_uncertain_fraction": uncertain_fractions(
-                tag_tracks, calib.matching.u_th if calib.matching is not None else None,
-                config.matching.smoothed_tags),
+                tag_tracks, calib.matching.u_th, config.matching.smoothed_tags),
         },
         "video": {k: v for k, v in video_info.items() if isinstance(v, (int, float, str))},
         "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},

@@ -47,7 +47,8 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
                    -2)
     u_th = summary["calibration"]["matching"]["u_th"]
     for tag_id, frac in summary["counts"]["tag_states_uncertain_fraction"].items():
-        eig = np.linalg.eigvalsh(cov[tags.tag_id == tag_id])[:, -1]
+        c = cov[(tags.tag_id == tag_id) & np.isfinite(cov).all(axis=(1, 2))]
+        eig = np.linalg.eigvalsh(c)[:, -1]
         assert frac == pytest.approx(np.mean(eig > u_th), abs=1e-4)
     cap = cv2.VideoCapture(str(run / "masked.mp4"))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -61,6 +62,32 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     assert set(ident["per_tag"]) == {"tag0", "tag1"}
     assert (run / "evaluation.png").is_file()
     assert "recall" in capsys.readouterr().out
+
+
+def test_run_json_counts_a_tag_too_uncertain_to_check_anyone(recording, tmp_path):
+    # the same recording with a tiny u_th: the tag states are mostly "too uncertain",
+    # nobody can be checked against them, and run.json says so
+    cal = json.loads((recording / "calibration_true.json").read_text())
+    cal["matching"]["u_th"] = 0.01
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(cal))
+    if cal.get("nlos_model"):
+        (tmp_path / cal["nlos_model"]).write_bytes(
+            (recording / cal["nlos_model"]).read_bytes())
+    run = tmp_path / "run"
+    assert main(["run", str(recording), "--calibration", str(path), "--out", str(run),
+                 "--no-video", "--quiet"]) == 0
+    counts = json.loads((run / "run.json").read_text())["counts"]
+    tags = TagTracks.from_csv(run / "tag_tracks.csv")
+    xx, xy, yy = (tags.extra[k] for k in ("cov_smooth_xx", "cov_smooth_xy", "cov_smooth_yy"))
+    eig = 0.5 * (xx + yy) + np.sqrt(0.25 * (xx - yy) ** 2 + xy**2)
+    for tag_id in ("tag0", "tag1"):
+        e = eig[(tags.tag_id == tag_id) & np.isfinite(eig)]
+        assert counts["tag_states_uncertain_fraction"][tag_id] == pytest.approx(
+            np.mean(e > 0.01), abs=1e-4)
+        assert counts["tag_states_uncertain_fraction"][tag_id] > 0.5
+    assert counts["revealed_rows"] == 0
+    assert counts["masked_rows_by_reason"] == {"unassigned": counts["identity_rows"]}
 
 
 def test_online_run_is_causal_and_writes_outputs(recording, tmp_path):

@@ -657,7 +657,8 @@ def test_chain_evidence_unique_when_two_could_precede_one():
 
 @pytest.mark.parametrize("kw", [{"lead_admit": 0.0}, {"lead_admit": float("nan")},
                                 {"lead_admit_cap": 0.0}, {"reacquire_gap_s": -1.0},
-                                {"reacquire_gap_s": float("nan")}])
+                                {"reacquire_gap_s": float("nan")}, {"rival_span_s": -0.1},
+                                {"rival_span_s": float("inf")}])
 def test_new_matching_settings_are_validated(kw):
     with pytest.raises(ValueError):
         MatchingConfig(**kw)

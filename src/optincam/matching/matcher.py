@@ -805,9 +805,10 @@ def _rival_matrix(frame_idx: np.ndarray, col: np.ndarray, dist: np.ndarray, n_fr
 
 def _span_presence(frame_t: np.ndarray, start: np.ndarray, end: np.ndarray, pad_s: float
                    ) -> sp.csr_matrix:
-    """(F, J) 0/1: frame ``f`` lies within tracklet ``j``'s span padded by ``pad_s``."""
-    lo = np.searchsorted(frame_t, start - pad_s, side="left")
-    hi = np.searchsorted(frame_t, end + pad_s, side="right")
+    """(F, J) 0/1: frame ``f`` lies within tracklet ``j``'s span padded by ``pad_s``
+    (bounds included, with 1e-9 s of slack for the rounding of frame times)."""
+    lo = np.searchsorted(frame_t, start - pad_s - 1e-9, side="left")
+    hi = np.searchsorted(frame_t, end + pad_s + 1e-9, side="right")
     cnt = np.maximum(hi - lo, 0)
     cols = np.repeat(np.arange(len(start)), cnt)
     rows = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
@@ -1045,7 +1046,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                        moment_period_s=cfg.moment_period_s)
     K, J = pc.cost.shape
     t_rows = tracklets.t_s
-    _, frame_idx = np.unique(t_rows, return_inverse=True)
+    frame_t, frame_idx = np.unique(t_rows, return_inverse=True)
     gated = pc.gated(params.c_th)
     ends = end_positions(tracklets, pc.row_track, len(pc.track_ids))
     moments = []
@@ -1083,7 +1084,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         if cfg.rival_span_s is None:
             present = sp.csr_matrix((np.ones(R), (frame_idx, pc.row_track)), shape=(F, J))
         else:
-            present = _span_presence(np.unique(t_rows), pc.start_s, pc.end_s,
+            present = _span_presence(frame_t, pc.start_s, pc.end_s,
                                      float(cfg.rival_span_s))
         rival_rows = np.zeros(R, bool)
         chains = None
