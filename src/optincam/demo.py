@@ -108,6 +108,15 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
     if "ground_positions" in ev:
         lines.append(f"| ground position error, median | "
                      f"{_fmt(ev['ground_positions']['median_m'])} m |")
+    counts = s["counts"]
+    lines += ["", "Why rows were masked (`run.json`'s `masked_rows_by_reason`; "
+              "`identities.csv`'s `mask_reason`, defined in `optincam.matching.matcher`):",
+              "", "| reason | rows |", "| --- | --- |"]
+    lines += [f"| {k} | {v} |" for k, v in counts["masked_rows_by_reason"].items()]
+    lines += ["", "Share of each tag's states too uncertain to check anyone against "
+              "(covariance above `u_th`; `tag_states_uncertain_fraction`): " + ", ".join(
+                  f"{k} {_fmt(v, True)}" for k, v in
+                  counts["tag_states_uncertain_fraction"].items()) + "."]
     lines += ["", "Time per stage (s):", "",
               "| stage | s |", "| --- | --- |"]
     lines += [f"| {k} | {v:.3f} |" for k, v in s["timings_s"].items()]
