@@ -64,7 +64,8 @@ The rules:
     tracklet's by less than that margin). (Someone walking right beside the carrier: we
     cannot tell who carries the tag.) Offline (``rival_span_s``) a rival counts over its
     track's whole span and half a second around it, frames it missed included. Online
-    (``rival_persists``) a rival also counts for
+    (``rival_persists``) a tracklet masked as a rival stays masked until no rival has
+    counted for a second (``rival_hold_s``), and a rival also counts for
     ``chain_gap_s`` after its track ended, and a tracklet too young for the comparison
     (fewer than ``rival_min_common`` moments) counts as a rival while its mean distance so
     far passes the same test: the person beside the carrier may be back under a new
@@ -237,6 +238,12 @@ class MatchingConfig:
             (the same person, just before or after under another id): the person beside
             the carrier (or the carrier, beside whoever got the tag) is still there. None:
             only frames with a row (session 7's rule). Default 0.5 s.
+        rival_hold_s: Online: a tracklet masked as ``tracklet_rival`` stays masked (same
+            reason) until no rival has counted for this long. The rival relation is
+            re-judged at every solve, and near its threshold it can lapse for a frame or
+            two while the person beside the carrier is still there; without the hold such
+            a lapse revealed whoever had the tag for those frames. None: no hold (session
+            7's rule). Default 1.0 s.
         rival_cost_factor: A tracklet whose cost with the tag over all its valid moments
             (offline the whole recording, online the window) exceeds this times ``c_th``
             is no ``tracklet_rival``: it cannot be the carrier, however near it came
@@ -368,6 +375,7 @@ class MatchingConfig:
     alternative_margin: float | None = 10.0
     alternative_cap: float = 1.5
     rival_span_s: float | None = 0.5
+    rival_hold_s: float | None = 1.0
     chain_lead: bool = True
     lead_admit: float | None = 15.0
     lead_admit_cap: float = 3.0
@@ -447,6 +455,10 @@ class MatchingConfig:
                                                   and float(self.rival_span_s) >= 0):
             raise ValueError(f"rival_span_s must be finite and >= 0 or None, got "
                              f"{self.rival_span_s}")
+        if self.rival_hold_s is not None and not (math.isfinite(float(self.rival_hold_s))
+                                                  and float(self.rival_hold_s) >= 0):
+            raise ValueError(f"rival_hold_s must be finite and >= 0 or None, got "
+                             f"{self.rival_hold_s}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
             raise ValueError(f"rival_cost_factor must be > 0 or None, got "
                              f"{self.rival_cost_factor}")
@@ -1278,6 +1290,7 @@ class OnlineMatcher:
         self._contact_t = np.full(64, -math.inf)  # last contact of each slot's box
         self._seen_t = np.full(64, -math.inf)     # last decided frame with the slot
         self._reacq_t = np.full(64, -math.inf)    # last re-acquisition after a gap
+        self._rival_t = np.full(64, -math.inf)    # last frame masked as tracklet_rival
         self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
         self._last_frame_t = -math.inf
         self._frame_dt = math.inf
@@ -1297,7 +1310,7 @@ class OnlineMatcher:
         for name, fill in (("_slot_track", 0), ("_first", 0.0), ("_last", 0.0),
                            ("_tag_of", -1), ("_conf", 0.0), ("_tag_rival", False),
                            ("_contact_t", -math.inf), ("_seen_t", -math.inf),
-                           ("_reacq_t", -math.inf),
+                           ("_reacq_t", -math.inf), ("_rival_t", -math.inf),
                            ("_lead", -math.inf)):
             old = getattr(self, name)
             arr = np.full(new, fill, old.dtype)
@@ -1852,6 +1865,12 @@ class OnlineMatcher:
             for r in np.nonzero(reason == _R_OK)[0]:
                 if self._rival_active(int(slots[r]), present, t_f, int(row_tag[r])):
                     reason[r] = _R_TRACKRIVAL
+            if cfg.rival_hold_s is not None:
+                sl = slots[reason == _R_TRACKRIVAL]
+                self._rival_t[sl] = t_f
+                r = np.nonzero(reason == _R_OK)[0]
+                held = t_f - self._rival_t[slots[r]] < float(cfg.rival_hold_s)
+                reason[r[held]] = _R_TRACKRIVAL
         if cfg.away_window_s is not None:
             for r in np.nonzero(reason == _R_OK)[0]:
                 sl, ti = int(slots[r]), int(row_tag[r])
