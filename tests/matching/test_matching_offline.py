@@ -749,3 +749,44 @@ def test_offline_a_bystander_is_not_shown_in_the_carriers_short_gaps():
     # Over the rivals' spans only: the missed frames masked, the gaps between them not.
     span = match(tags, tr, PARAMS, MatchingConfig(rival_span_s=0.0))
     assert (span.tag_id[missed] == "").all() and (span.tag_id[between] == "A").all()
+
+
+def test_online_a_masked_rival_stays_masked_for_rival_hold_s():
+    # Someone 0.15 m beside the carrier throughout gets the tag; the carrier's track is cut
+    # every 1.8 s (fragments too young to judge) until they leave the view at 15.8 s.
+    rng = np.random.default_rng(5)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tracks = {}
+    for k, t0 in enumerate(np.arange(0.0, 14.5, 1.8)):
+        tf = frame_times(t0, t0 + 1.4)
+        tracks[10 + k] = (tf, noisy(rng, walk(tf), 0.05))
+    tb = frame_times(0, 20)
+    tracks[1] = (tb, noisy(rng, walk(tb, y0=0.15), 0.05))
+    tr = track_table(tracks)
+    last = max(v[0][-1] for k, v in tracks.items() if k >= 10)
+    bystander = tr.track_id == 1
+
+    def first_shown(**kw):
+        ids = match_online(tags, tr, PARAMS, MatchingConfig(**kw))
+        shown = bystander & (ids.tag_id == "A")
+        return ids, float(tr.t_s[shown].min())
+
+    # the last fragment counts as a rival for chain_gap_s (1 s) after it ends, and the
+    # bystander stays masked for rival_hold_s (1 s) after that
+    assert first_shown()[1] >= last + 1.95
+    assert first_shown(rival_hold_s=None)[1] < last + 1.5
+    # without rival_persists the rivals lapse in the gaps between the fragments: with the
+    # hold a row is shown exactly where it was without it and no rival had counted for
+    # 1 s (the frames masked as tracklet_rival without the hold)
+    ids, _ = first_shown(rival_persists=False)
+    old, _ = first_shown(rival_persists=False, rival_hold_s=None)
+    t = tr.t_s[bystander]
+    rival_t = np.where(old.extra["mask_reason"][bystander] == "tracklet_rival", t, -np.inf)
+    since = t - np.maximum.accumulate(rival_t)
+    old_shown = old.tag_id[bystander] == "A"
+    shown = ids.tag_id[bystander] == "A"
+    np.testing.assert_array_equal(shown, old_shown & (since >= 1.0 - 1e-9))
+    assert 0 < shown.sum() < old_shown.sum()
+    held = old_shown & ~shown
+    assert set(ids.extra["mask_reason"][bystander][held]) == {"tracklet_rival"}
