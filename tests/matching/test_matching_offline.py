@@ -770,6 +770,7 @@ def test_online_a_masked_rival_stays_masked_for_rival_hold_s():
     def first_shown(**kw):
         ids = match_online(tags, tr, PARAMS, MatchingConfig(**kw))
         shown = bystander & (ids.tag_id == "A")
+        assert shown.any()
         return ids, float(tr.t_s[shown].min())
 
     # the last fragment counts as a rival for chain_gap_s (1 s) after it ends, and the

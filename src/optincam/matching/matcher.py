@@ -1290,7 +1290,7 @@ class OnlineMatcher:
         self._contact_t = np.full(64, -math.inf)  # last contact of each slot's box
         self._seen_t = np.full(64, -math.inf)     # last decided frame with the slot
         self._reacq_t = np.full(64, -math.inf)    # last re-acquisition after a gap
-        self._rival_t = np.full(64, -math.inf)    # last frame masked as tracklet_rival
+        self._rival_t = np.full(64, -math.inf)    # last frame a rival counted (not held)
         self._last_valid = np.full((0, 64), -math.inf)  # (K, slots) last valid moment
         self._last_frame_t = -math.inf
         self._frame_dt = math.inf
@@ -1867,7 +1867,7 @@ class OnlineMatcher:
                     reason[r] = _R_TRACKRIVAL
             if cfg.rival_hold_s is not None:
                 sl = slots[reason == _R_TRACKRIVAL]
-                self._rival_t[sl] = t_f
+                self._rival_t[sl] = np.maximum(self._rival_t[sl], t_f)
                 r = np.nonzero(reason == _R_OK)[0]
                 held = t_f - self._rival_t[slots[r]] < float(cfg.rival_hold_s)
                 reason[r[held]] = _R_TRACKRIVAL
