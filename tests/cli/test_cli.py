@@ -20,6 +20,13 @@ def recording(tmp_path_factory):
     return out
 
 
+def _smoothed_max_eig(tags: TagTracks) -> np.ndarray:
+    """(N,) largest eigenvalue of each row's smoothed ground covariance (NaN: none)."""
+    xx, xy, yy = (np.asarray(tags.extra[k], float)
+                  for k in ("cov_smooth_xx", "cov_smooth_xy", "cov_smooth_yy"))
+    return 0.5 * (xx + yy) + np.sqrt(0.25 * (xx - yy) ** 2 + xy**2)
+
+
 def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["run", str(recording), "--calibration",
@@ -42,14 +49,11 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
                                 return_counts=True)
     assert summary["counts"]["masked_rows_by_reason"] == dict(
         zip(reasons.tolist(), counts.tolist(), strict=True))
-    cov = np.stack([np.stack([tags.extra["cov_smooth_xx"], tags.extra["cov_smooth_xy"]], -1),
-                    np.stack([tags.extra["cov_smooth_xy"], tags.extra["cov_smooth_yy"]], -1)],
-                   -2)
+    eig = _smoothed_max_eig(tags)
     u_th = summary["calibration"]["matching"]["u_th"]
     for tag_id, frac in summary["counts"]["tag_states_uncertain_fraction"].items():
-        c = cov[(tags.tag_id == tag_id) & np.isfinite(cov).all(axis=(1, 2))]
-        eig = np.linalg.eigvalsh(c)[:, -1]
-        assert frac == pytest.approx(np.mean(eig > u_th), abs=1e-4)
+        e = eig[(tags.tag_id == tag_id) & np.isfinite(eig)]
+        assert frac == pytest.approx(np.mean(e > u_th), abs=1e-4)
     cap = cv2.VideoCapture(str(run / "masked.mp4"))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
@@ -71,16 +75,13 @@ def test_run_json_counts_a_tag_too_uncertain_to_check_anyone(recording, tmp_path
     cal["matching"]["u_th"] = 0.01
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(cal))
-    if cal.get("nlos_model"):
-        (tmp_path / cal["nlos_model"]).write_bytes(
-            (recording / cal["nlos_model"]).read_bytes())
+    assert cal["nlos_model"] is None  # nothing to copy beside the new file
     run = tmp_path / "run"
     assert main(["run", str(recording), "--calibration", str(path), "--out", str(run),
                  "--no-video", "--quiet"]) == 0
     counts = json.loads((run / "run.json").read_text())["counts"]
     tags = TagTracks.from_csv(run / "tag_tracks.csv")
-    xx, xy, yy = (tags.extra[k] for k in ("cov_smooth_xx", "cov_smooth_xy", "cov_smooth_yy"))
-    eig = 0.5 * (xx + yy) + np.sqrt(0.25 * (xx - yy) ** 2 + xy**2)
+    eig = _smoothed_max_eig(tags)
     for tag_id in ("tag0", "tag1"):
         e = eig[(tags.tag_id == tag_id) & np.isfinite(eig)]
         assert counts["tag_states_uncertain_fraction"][tag_id] == pytest.approx(

@@ -296,7 +296,7 @@ def test_moment_grid_is_the_same_streamed_and_shared_by_rows_of_one_frame():
     np.testing.assert_array_equal(whole[same], whole[same + 1])
     np.testing.assert_array_equal(whole, _greedy_moments(rows, 0.1)[0])
     np.testing.assert_array_equal(streamed, whole)
-    # a carried moment later than the first frame: the definition, not the fast path
+    # a carried moment later than the first frame (rows before it are no moments)
     np.testing.assert_array_equal(moment_frames(np.array([0.5, 0.6, 0.7]), 0.1, 0.55)[0],
                                   [False, False, True])
 

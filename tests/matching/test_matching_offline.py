@@ -716,23 +716,32 @@ def test_offline_a_track_that_switched_people_is_masked_after_the_switch():
         MatchingConfig(away_factor_offline=0.0)
 
 
+def _cut_carrier_with_bystander(t_end: float, bystander_end: float, cuts_until: float,
+                                offset_m: float, coasting: int | None = None):
+    """Tag A (read to ``t_end``) on a carrier whose track is cut every 1.8 s (1.4 s
+    fragments, ids 10, 11, ...; fragment ``coasting`` misses 0.45-0.95 s of its rows)
+    until ``cuts_until``, and a bystander (track 1) walking ``offset_m`` beside the
+    carrier to ``bystander_end``."""
+    rng = np.random.default_rng(5)
+    tu = uwb_times(0, t_end)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tracks = {}
+    for k, t0 in enumerate(np.arange(0.0, cuts_until, 1.8)):
+        tf = frame_times(t0, t0 + 1.4)
+        if k == coasting:
+            tf = tf[(tf < t0 + 0.45) | (tf > t0 + 0.95)]
+        tracks[10 + k] = (tf, noisy(rng, walk(tf), 0.05))
+    tb = frame_times(0, bystander_end)
+    tracks[1] = (tb, noisy(rng, walk(tb, y0=offset_m), 0.05))
+    return tags, tracks, track_table(tracks)
+
+
 def test_offline_a_bystander_is_not_shown_in_the_carriers_short_gaps():
     # The carrier's track is cut every 1.8 s (fragments too young to judge, 0.4 s gaps),
     # and one fragment misses 0.5 s in its middle (no rows: the track coasts); someone
     # walks 0.3 m beside the carrier throughout and gets the tag. Beside a fragment they
     # are masked as its rival; in the gaps the carrier is still there.
-    rng = np.random.default_rng(5)
-    tu = uwb_times(0, 24)
-    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
-    tracks = {}
-    for k, t0 in enumerate(np.arange(0.0, 22.0, 1.8)):
-        tf = frame_times(t0, t0 + 1.4)
-        if k == 5:
-            tf = tf[(tf < t0 + 0.45) | (tf > t0 + 0.95)]
-        tracks[10 + k] = (tf, noisy(rng, walk(tf), 0.05))
-    tb = frame_times(0, 23)
-    tracks[1] = (tb, noisy(rng, walk(tb, y0=0.3), 0.05))
-    tr = track_table(tracks)
+    tags, tracks, tr = _cut_carrier_with_bystander(24.0, 23.0, 22.0, 0.3, coasting=5)
     bystander = tr.track_id == 1
     t5 = tracks[15][0]
     missed = bystander & (tr.t_s > t5[0]) & (tr.t_s < t5[-1]) & ~np.isin(tr.t_s, t5)
@@ -754,16 +763,7 @@ def test_offline_a_bystander_is_not_shown_in_the_carriers_short_gaps():
 def test_online_a_masked_rival_stays_masked_for_rival_hold_s():
     # Someone 0.15 m beside the carrier throughout gets the tag; the carrier's track is cut
     # every 1.8 s (fragments too young to judge) until they leave the view at 15.8 s.
-    rng = np.random.default_rng(5)
-    tu = uwb_times(0, 20)
-    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
-    tracks = {}
-    for k, t0 in enumerate(np.arange(0.0, 14.5, 1.8)):
-        tf = frame_times(t0, t0 + 1.4)
-        tracks[10 + k] = (tf, noisy(rng, walk(tf), 0.05))
-    tb = frame_times(0, 20)
-    tracks[1] = (tb, noisy(rng, walk(tb, y0=0.15), 0.05))
-    tr = track_table(tracks)
+    tags, tracks, tr = _cut_carrier_with_bystander(20.0, 20.0, 14.5, 0.15)
     last = max(v[0][-1] for k, v in tracks.items() if k >= 10)
     bystander = tr.track_id == 1
 

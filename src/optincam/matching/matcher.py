@@ -63,9 +63,9 @@ The rules:
     tracklet's mean (or, with ``rival_margin`` set, its summed distance exceeds this
     tracklet's by less than that margin). (Someone walking right beside the carrier: we
     cannot tell who carries the tag.) Offline (``rival_span_s``) a rival counts over its
-    track's whole span and half a second around it, frames it missed included. Online
-    (``rival_persists``) a tracklet masked as a rival stays masked until no rival has
-    counted for a second (``rival_hold_s``), and a rival also counts for
+    track's whole span and half a second around it, frames it missed included. Online a
+    tracklet masked as a rival stays masked until no rival has counted for a second
+    (``rival_hold_s``); with ``rival_persists`` a rival also counts for
     ``chain_gap_s`` after its track ended, and a tracklet too young for the comparison
     (fewer than ``rival_min_common`` moments) counts as a rival while its mean distance so
     far passes the same test: the person beside the carrier may be back under a new
@@ -414,10 +414,10 @@ class MatchingConfig:
         for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.moment_period_s is not None and not (
-                math.isfinite(float(self.moment_period_s)) and float(self.moment_period_s) >= 0):
-            raise ValueError(f"moment_period_s must be finite and >= 0 or None, got "
-                             f"{self.moment_period_s}")
+        for name in ("moment_period_s", "rival_span_s", "rival_hold_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0 or None, got {v}")
         if self.online_velocity not in (True, False, "auto"):
             raise ValueError(f"online_velocity must be true, false or 'auto', got "
                              f"{self.online_velocity!r}")
@@ -451,14 +451,6 @@ class MatchingConfig:
         if self.away_factor_offline is not None and not float(self.away_factor_offline) > 0:
             raise ValueError(f"away_factor_offline must be > 0 or None, got "
                              f"{self.away_factor_offline}")
-        if self.rival_span_s is not None and not (math.isfinite(float(self.rival_span_s))
-                                                  and float(self.rival_span_s) >= 0):
-            raise ValueError(f"rival_span_s must be finite and >= 0 or None, got "
-                             f"{self.rival_span_s}")
-        if self.rival_hold_s is not None and not (math.isfinite(float(self.rival_hold_s))
-                                                  and float(self.rival_hold_s) >= 0):
-            raise ValueError(f"rival_hold_s must be finite and >= 0 or None, got "
-                             f"{self.rival_hold_s}")
         if self.rival_cost_factor is not None and not float(self.rival_cost_factor) > 0:
             raise ValueError(f"rival_cost_factor must be > 0 or None, got "
                              f"{self.rival_cost_factor}")
