@@ -44,7 +44,12 @@ Every scene is then run through ``optincam.pipeline.run_recording`` from its
 box, see its module docstring).
 
     .venv/bin/python benchmarks/identification.py [--seeds 5] [--seconds 60] [--workers 2]
-        [--config run_config.json]
+        [--config run_config.json] [--fps 10] [--video]
+
+With ``--video`` each scene also gets its rendered ``video.mp4`` (the simulator's people
+as flat-coloured figures): offline runs then re-link the person tracker's fragments by
+appearance and motion (``RunConfig.linking``), as ``optincam run`` does on any recording
+with a video; online runs are unchanged.
 
 Ends with ``name: value`` lines.
 """
@@ -155,9 +160,11 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
 
 
 def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir: Path,
-                  budget: int = 240, fps: float = 10.0) -> tuple[np.random.Generator, dict]:
-    """Simulate a scene (``rec_dir``, no video) and its walk, and write its
-    ``calibration.json`` (:func:`true_geometry_calibration`).
+                  budget: int = 240, fps: float = 10.0, video: bool = False
+                  ) -> tuple[np.random.Generator, dict]:
+    """Simulate a scene (``rec_dir``, with ``video.mp4`` only if ``video``) and its walk,
+    and write its ``calibration.json`` (:func:`true_geometry_calibration`). The video
+    takes no random draws: the scene is the same either way.
 
     Returns:
         ``(rng, info)``: the scene's generator, after these draws, and the calibration
@@ -168,7 +175,7 @@ def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir
                       dt_s=min(SceneConfig.dt_s, 0.5 / fps))
     scene = simulate(cfg, rng)
     walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
-    scene.write(rec_dir, video=False)
+    scene.write(rec_dir, video=video)
     calib, info = true_geometry_calibration(walk, scene.calibration, rng,
                                             rec_dir / "nlos_model.json", budget)
     calib.to_json(rec_dir / "calibration.json")
@@ -193,10 +200,12 @@ def _mean_fraction(fractions: dict[str, float | None]) -> float | None:
 
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
              delays: tuple[float, ...] = DELAYS, budget: int = 240,
-             config_path: str | None = None, fps: float = 10.0) -> dict[str, dict]:
-    """Simulate one scene and its walk, calibrate, run offline and online at each delay."""
+             config_path: str | None = None, fps: float = 10.0,
+             video: bool = False) -> dict[str, dict]:
+    """Simulate one scene and its walk, calibrate, run offline and online at each delay
+    (with ``video``, offline runs link the tracker's fragments by appearance)."""
     rec = work / f"rec_{n_people}_{n_tags}_{seed}"
-    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps)
+    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps, video)
     gt = GroundTruth.from_csv(rec / "gt.csv")
     out: dict[str, dict] = {"calibration": info}
     base = RunConfig.from_json(config_path) if config_path else RunConfig()
@@ -219,10 +228,10 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
 
 
 def _job(args: tuple) -> tuple[tuple[int, int], dict]:
-    n, k, seed, seconds, tmp, budget, config_path, fps = args
+    n, k, seed, seconds, tmp, budget, config_path, fps, video = args
     with tempfile.TemporaryDirectory(dir=tmp) as work:
         return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget, config_path,
-                                fps)
+                                fps, video)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,13 +247,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=10.0,
                    help="camera frame rate of the scenes (default 10; the crowd's time step "
                         "is at most half a frame)")
+    p.add_argument("--video", action="store_true",
+                   help="also render each scene's video: offline runs then link the "
+                        "tracker's fragments by appearance (optincam.vision.linking)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = str(Path(args.config).resolve()) if args.config else None
         jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg,
-                 args.fps) for n, k in CASES for s in range(args.seeds)]
+                 args.fps, args.video) for n, k in CASES for s in range(args.seeds)]
         results = run_jobs(_job, jobs, args.workers)
     for (n, k), r in results:
         for mode, v in r.items():

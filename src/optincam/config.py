@@ -21,6 +21,7 @@ from optincam.io.errors import InputFileError
 from optincam.matching.matcher import MatchingConfig
 from optincam.uwb.tracker import UwbTrackerConfig
 from optincam.vision.ground import GroundConfig
+from optincam.vision.linking import LinkConfig
 from optincam.vision.tracking import PersonTrackerConfig
 
 
@@ -151,6 +152,9 @@ class RunConfig:
     #: is the paper's fixed-R filter, which the noise calibration tunes).
     uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(adaptive_noise=True))
     person_tracking: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
+    #: Offline runs of recordings with a video re-link the tracker's fragments by
+    #: appearance and motion (:mod:`optincam.vision.linking`).
+    linking: LinkConfig = field(default_factory=LinkConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     masking: MaskingConfig = field(default_factory=MaskingConfig)

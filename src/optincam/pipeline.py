@@ -33,6 +33,7 @@ from optincam.io.tables import Detections, Frames, Identities, TagTracks, Trackl
 if TYPE_CHECKING:
     from optincam.masking.masker import Masker
     from optincam.vision.detectors import Detector
+    from optincam.vision.linking import LinkResult
     from optincam.vision.tracking import PersonTrackerConfig
 
 Progress = Callable[[str, float], None]
@@ -172,6 +173,32 @@ def make_identities(tag_tracks: TagTracks, tracklets: Tracklets, calibration: Ca
                  camera_xy_m=calibration.camera.centre_world_m[:2])
 
 
+def link_with_video(recording: Recording, tracklets: Tracklets, config: RunConfig,
+                    store: FrameStore | None = None) -> LinkResult:
+    """Offline: re-link the tracker's fragments by appearance and motion
+    (:func:`~optincam.vision.linking.link_fragments`) from the recording's video.
+
+    Frames already kept in ``store`` are used; an empty ``store`` is filled first (masking
+    then needs no decode of its own); without one the video is decoded for this alone.
+    """
+    from optincam.vision.linking import link_fragments
+    from optincam.vision.tracking import read_video_frames
+
+    if recording.video_path is None:
+        raise InputFileError(recording.folder, "linking by appearance needs the video")
+    frame_index = recording.frames.frame
+    if store is not None and store.rows_seen == 0:
+        decode_into(store, recording.video_path, recording.frames)
+    if store is not None and store.complete:
+        assert store.frames is not None
+        images = ((int(frame_index[i]), img) for i, img in enumerate(store.frames))
+    else:
+        images = ((int(f), img) for _, f, img in
+                  _prefetched(read_video_frames(recording.video_path, recording.frames)))
+    return link_fragments(tracklets, images, config.linking,
+                          config.person_tracking.kalman)
+
+
 def mask_reason_counts(identities: Identities) -> dict[str, int]:
     """Masked identity rows per ``mask_reason`` (rows without that column: ``unknown``)."""
     reason = identities.extra.get("mask_reason")
@@ -245,6 +272,11 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     with timer.stage("person_tracking"):
         tracklets = make_tracklets(recording, calib, config, detector_path, progress, online,
                                    frame_store=store, details=details)
+    n_links = None
+    if not online and config.linking.enabled and recording.video_path is not None:
+        with timer.stage("linking"):
+            linked = link_with_video(recording, tracklets, config, store)
+        tracklets, n_links = linked.tracklets, len(linked.links)
     tracklets.to_csv(out_dir / "tracklets.csv")
     with timer.stage("matching"):
         identities = make_identities(tag_tracks, tracklets, calib, config, online)
@@ -284,6 +316,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
             "tags": len(tag_tracks.tag_ids),
             "nlos_decisions": int(tag_tracks.nlos.sum()),
             "tracklets": int(len(tracklets.track_ids)),
+            "fragment_links": n_links,
             "tracklet_rows": len(tracklets),
             "identity_rows": len(identities),
             "revealed_rows": int(revealed.sum()),
