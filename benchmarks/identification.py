@@ -47,9 +47,10 @@ box, see its module docstring).
         [--config run_config.json] [--fps 10] [--video]
 
 With ``--video`` each scene also gets its rendered ``video.mp4`` (the simulator's people
-as flat-coloured figures): offline runs then re-link the person tracker's fragments by
-appearance and motion (``RunConfig.linking``), as ``optincam run`` does on any recording
-with a video; online runs are unchanged.
+as flat-coloured figures), and the runs use it as ``optincam run`` does on any recording
+with a video (``RunConfig.appearance``): offline the person tracker's fragments are
+re-linked by clothes colour and motion, and offline and online revealed rows whose look
+departs from their track's are masked.
 
 Ends with ``name: value`` lines.
 """
@@ -203,7 +204,7 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
              config_path: str | None = None, fps: float = 10.0,
              video: bool = False) -> dict[str, dict]:
     """Simulate one scene and its walk, calibrate, run offline and online at each delay
-    (with ``video``, offline runs link the tracker's fragments by appearance)."""
+    (with ``video``, the runs use the clothes' colour: ``RunConfig.appearance``)."""
     rec = work / f"rec_{n_people}_{n_tags}_{seed}"
     _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps, video)
     gt = GroundTruth.from_csv(rec / "gt.csv")
@@ -248,8 +249,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="camera frame rate of the scenes (default 10; the crowd's time step "
                         "is at most half a frame)")
     p.add_argument("--video", action="store_true",
-                   help="also render each scene's video: offline runs then link the "
-                        "tracker's fragments by appearance (optincam.vision.linking)")
+                   help="also render each scene's video: the runs then use clothes colour "
+                        "(RunConfig.appearance: fragment linking offline, the appearance "
+                        "check)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}

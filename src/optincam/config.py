@@ -20,8 +20,8 @@ from typing import Any
 from optincam.io.errors import InputFileError
 from optincam.matching.matcher import MatchingConfig
 from optincam.uwb.tracker import UwbTrackerConfig
+from optincam.vision.appearance import AppearanceConfig
 from optincam.vision.ground import GroundConfig
-from optincam.vision.linking import LinkConfig
 from optincam.vision.tracking import PersonTrackerConfig
 
 
@@ -152,9 +152,10 @@ class RunConfig:
     #: is the paper's fixed-R filter, which the noise calibration tunes).
     uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(adaptive_noise=True))
     person_tracking: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
-    #: Offline runs of recordings with a video re-link the tracker's fragments by
-    #: appearance and motion (:mod:`optincam.vision.linking`).
-    linking: LinkConfig = field(default_factory=LinkConfig)
+    #: Where a recording has a video: clothes colour re-links the tracker's fragments
+    #: (:mod:`optincam.vision.linking`) and masks rows whose look departs from their
+    #: track's (:mod:`optincam.vision.appearance`).
+    appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     masking: MaskingConfig = field(default_factory=MaskingConfig)

@@ -173,19 +173,19 @@ def make_identities(tag_tracks: TagTracks, tracklets: Tracklets, calibration: Ca
                  camera_xy_m=calibration.camera.centre_world_m[:2])
 
 
-def link_with_video(recording: Recording, tracklets: Tracklets, config: RunConfig,
-                    store: FrameStore | None = None) -> LinkResult:
-    """Offline: re-link the tracker's fragments by appearance and motion
-    (:func:`~optincam.vision.linking.link_fragments`) from the recording's video.
+def video_row_histograms(recording: Recording, tracklets: Tracklets, config: RunConfig,
+                         store: FrameStore | None = None) -> np.ndarray:
+    """(N, D) body histograms of every tracklet row from the recording's video
+    (:func:`~optincam.vision.appearance.row_histograms`).
 
     Frames already kept in ``store`` are used; an empty ``store`` is filled first (masking
     then needs no decode of its own); without one the video is decoded for this alone.
     """
-    from optincam.vision.linking import link_fragments
+    from optincam.vision.appearance import row_histograms
     from optincam.vision.tracking import read_video_frames
 
     if recording.video_path is None:
-        raise InputFileError(recording.folder, "linking by appearance needs the video")
+        raise InputFileError(recording.folder, "the appearance check needs the video")
     frame_index = recording.frames.frame
     if store is not None and store.rows_seen == 0:
         decode_into(store, recording.video_path, recording.frames)
@@ -195,8 +195,20 @@ def link_with_video(recording: Recording, tracklets: Tracklets, config: RunConfi
     else:
         images = ((int(f), img) for _, f, img in
                   _prefetched(read_video_frames(recording.video_path, recording.frames)))
-    return link_fragments(tracklets, images, config.linking,
-                          config.person_tracking.kalman)
+    return row_histograms(tracklets, images, config.appearance)
+
+
+def link_tracklets(tracklets: Tracklets, hist: np.ndarray, config: RunConfig,
+                   online: bool) -> LinkResult:
+    """Re-link the tracker's fragments by appearance and motion
+    (:mod:`optincam.vision.linking`; online, the causal form)."""
+    from optincam.vision.linking import link_fragments, link_fragments_online
+
+    if online:
+        return link_fragments_online(tracklets, hist, config.appearance,
+                                     config.person_tracking.kalman,
+                                     config.person_tracking.lost_track_s)
+    return link_fragments(tracklets, hist, config.appearance, config.person_tracking.kalman)
 
 
 def mask_reason_counts(identities: Identities) -> dict[str, int]:
@@ -272,14 +284,25 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     with timer.stage("person_tracking"):
         tracklets = make_tracklets(recording, calib, config, detector_path, progress, online,
                                    frame_store=store, details=details)
+    ap = config.appearance
+    link = ap.link_online if online else ap.link
+    hist = None
     n_links = None
-    if not online and config.linking.enabled and recording.video_path is not None:
-        with timer.stage("linking"):
-            linked = link_with_video(recording, tracklets, config, store)
-        tracklets, n_links = linked.tracklets, len(linked.links)
+    if recording.video_path is not None and (link or ap.check):
+        with timer.stage("appearance"):
+            hist = video_row_histograms(recording, tracklets, config, store)
+        if link:
+            with timer.stage("linking"):
+                linked = link_tracklets(tracklets, hist, config, online)
+            tracklets, n_links = linked.tracklets, len(linked.links)
     tracklets.to_csv(out_dir / "tracklets.csv")
     with timer.stage("matching"):
         identities = make_identities(tag_tracks, tracklets, calib, config, online)
+    if hist is not None and ap.check:
+        from optincam.vision.appearance import appearance_check
+
+        with timer.stage("appearance_check"):
+            identities = appearance_check(identities, tracklets, hist, ap, causal=online)
     identities.to_csv(out_dir / "identities.csv")
 
     video_info: dict = {}

@@ -54,6 +54,20 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     for tag_id, frac in summary["counts"]["tag_states_uncertain_fraction"].items():
         e = eig[(tags.tag_id == tag_id) & np.isfinite(eig)]
         assert frac == pytest.approx(np.mean(e > u_th), abs=1e-4)
+    # offline with a video: the tracker's fragments were re-linked by appearance; every
+    # fragment lies under one track, and a track's fragments follow one another
+    assert isinstance(summary["counts"]["fragment_links"], int)
+    frag = np.asarray(tracklets.extra["fragment_id"], float).astype(int)
+    assert summary["counts"]["fragment_links"] == len(np.unique(frag)) - len(
+        tracklets.track_ids)
+    for f in np.unique(frag):
+        assert len(np.unique(tracklets.track_id[frag == f])) == 1
+    for tid in tracklets.track_ids:
+        r = tracklets.track_id == tid
+        frames = tracklets.frame[r]
+        assert len(np.unique(frames)) == len(frames)  # no two rows in one frame
+        fr = frag[r][np.argsort(frames, kind="stable")]
+        assert len(np.unique(fr)) == 1 + int(np.count_nonzero(np.diff(fr)))  # contiguous
     cap = cv2.VideoCapture(str(run / "masked.mp4"))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
@@ -98,6 +112,7 @@ def test_online_run_is_causal_and_writes_outputs(recording, tmp_path):
                  "--no-video", "--quiet"]) == 0
     summary = json.loads((run / "run.json").read_text())
     assert summary["mode"] == "online" and not (run / "masked.mp4").exists()
+    assert summary["counts"]["fragment_links"] is None  # online linking is off by default
 
 
 def test_bad_inputs_give_a_message_and_exit_2(recording, tmp_path, capsys):

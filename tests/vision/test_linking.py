@@ -1,19 +1,12 @@
-"""Fragment linking by appearance and motion (offline)."""
+"""Fragment linking by appearance and motion, offline and online."""
 
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from optincam.io.tables import Tracklets
-from optincam.vision.linking import (
-    LinkConfig,
-    body_histograms,
-    end_states,
-    link_fragments,
-    link_pairs,
-    relabel,
-)
+from optincam.vision.appearance import AppearanceConfig, row_histograms
+from optincam.vision.linking import link_fragments, link_fragments_online, relabel
 
 RED, BLUE, GREY = (30, 30, 220), (220, 60, 30), (128, 128, 128)
 W, H = 320, 240
@@ -65,15 +58,18 @@ def _meeting(colour_a, colour_b, bounce: bool):
     return _scene([a1, b1, a2, b2])
 
 
+def _hist(trk: Tracklets, images) -> np.ndarray:
+    return row_histograms(trk, images)
+
+
 def test_appearance_links_the_right_continuations_where_motion_alone_errs():
     trk, images = _meeting(RED, BLUE, bounce=True)
-    cfg = LinkConfig()
-    # motion alone: each ended fragment's cheapest continuation is the other person's
-    states = end_states(trk, cfg)
-    nan = np.full((4, int(np.prod(cfg.hist_bins))), 1.0 / np.prod(cfg.hist_bins))
-    motion_only, _ = link_pairs(states, nan, nan, None, cfg)
+    # motion alone (everyone looks the same): each ended fragment's cheapest continuation
+    # is the other person's
+    same = np.full((len(trk), 128), 1.0 / 128)
+    motion_only = link_fragments(trk, same).links
     assert {tuple(x) for x in motion_only.tolist()} <= {(1, 4), (2, 3)}
-    res = link_fragments(trk, images, cfg)
+    res = link_fragments(trk, _hist(trk, images))
     assert {tuple(x) for x in res.links.tolist()} == {(1, 3), (2, 4)}
     ids = res.tracklets.track_id
     frag = res.tracklets.extra["fragment_id"]
@@ -83,39 +79,22 @@ def test_appearance_links_the_right_continuations_where_motion_alone_errs():
 
 def test_same_clothes_and_symmetric_motion_link_nothing():
     trk, images = _meeting(GREY, GREY, bounce=False)
-    assert len(link_fragments(trk, images).links) == 0
+    assert len(link_fragments(trk, _hist(trk, images)).links) == 0
     # the same geometry with different clothes is resolved
     trk, images = _meeting(RED, BLUE, bounce=False)
-    assert {tuple(x) for x in link_fragments(trk, images).links.tolist()} == {(1, 3), (2, 4)}
+    links = link_fragments(trk, _hist(trk, images)).links
+    assert {tuple(x) for x in links.tolist()} == {(1, 3), (2, 4)}
 
 
 def test_no_appearance_or_a_long_gap_links_nothing():
     trk, images = _meeting(RED, BLUE, bounce=False)
     # no usable image at the fragments' ends: fail closed
     blank = [(f, img) for f, img in images if not 10 <= f <= 35]
-    assert len(link_fragments(trk, blank).links) == 0
+    assert len(link_fragments(trk, _hist(trk, blank)).links) == 0
     # a gap longer than max_gap_s (0.5 s here; the cut lasts 0.6 s)
-    assert len(link_fragments(trk, images, LinkConfig(max_gap_s=0.5)).links) == 0
-    assert len(link_fragments(trk, images, LinkConfig(max_gap_s=0.6)).links) == 2
-
-
-def test_body_histogram_leaves_out_a_nearer_person():
-    img = np.full((H, W, 3), 90, np.uint8)
-    far = np.array([100.0, 40, 140, 140])   # bottom at 140
-    near = np.array([120.0, 60, 170, 180])  # bottom at 180: in front, covers far's right
-    img[40:140, 100:140] = RED
-    img[60:180, 120:170] = BLUE
-    h = body_histograms(img, np.stack([far, near]))
-    pure = np.full((H, W, 3), 90, np.uint8)
-    pure[:, :] = RED
-    ref = body_histograms(pure, far[None])[0]
-    np.testing.assert_allclose(h[0], ref, atol=1e-6)  # only far's own (red) pixels
-    blue = np.full((H, W, 3), 90, np.uint8)
-    blue[:, :] = BLUE
-    np.testing.assert_allclose(h[1], body_histograms(blue, near[None])[0], atol=1e-6)
-    # a box with too few pixels of its own: no histogram
-    tiny = body_histograms(img, np.array([[10.0, 10, 13, 14]]))
-    assert np.isnan(tiny).all()
+    hist = _hist(trk, images)
+    assert len(link_fragments(trk, hist, AppearanceConfig(max_gap_s=0.5)).links) == 0
+    assert len(link_fragments(trk, hist, AppearanceConfig(max_gap_s=0.6)).links) == 2
 
 
 def test_relabel_follows_chains_and_keeps_fragment_ids():
@@ -129,8 +108,31 @@ def test_relabel_follows_chains_and_keeps_fragment_ids():
     assert set(out.track_id[frag == 2]) == {2}
 
 
-def test_link_config_rejects_bad_values():
-    with pytest.raises(ValueError, match="margin"):
-        LinkConfig(margin=-1)
-    with pytest.raises(ValueError, match="end_rows"):
-        LinkConfig(end_rows=0)
+def test_online_linking_relabels_only_after_the_decision_and_is_causal():
+    trk, images = _meeting(RED, BLUE, bounce=True)
+    hist = _hist(trk, images)
+    res = link_fragments_online(trk, hist, AppearanceConfig(), lost_track_s=1.0)
+    assert {tuple(x) for x in res.links.tolist()} == {(1, 3), (2, 4)}
+    # decided at the first frame after 1.5 s (max(lost_track_s, max_gap_s)) from frame 19:
+    # frame 35; relabelled from frame 36 on
+    frag, ids, f = res.tracklets.extra["fragment_id"], res.tracklets.track_id, trk.frame
+    assert set(ids[(frag == 3) & (f < 36)]) == {3} and set(ids[(frag == 3) & (f >= 36)]) == {1}
+    assert set(ids[(frag == 4) & (f < 36)]) == {4} and set(ids[(frag == 4) & (f >= 36)]) == {2}
+    # the rows up to any frame come out the same from the recording cut there
+    for cut in (30, 35, 36, 40):
+        keep = trk.frame <= cut
+        part = Tracklets(frame=trk.frame[keep], t_s=trk.t_s[keep], track_id=trk.track_id[keep],
+                         xyxy=trk.xyxy[keep], score=trk.score[keep],
+                         xy_world_m=trk.xy_world_m[keep])
+        cut_res = link_fragments_online(part, hist[keep], AppearanceConfig(),
+                                        lost_track_s=1.0)
+        np.testing.assert_array_equal(cut_res.tracklets.track_id, ids[keep])
+
+
+def test_online_linking_needs_the_successor_seen_long_enough():
+    # the continuation starts 1.4 s after the cut: by the decision (1.5 s) it has one row
+    f1, f2 = np.arange(0, 20), np.arange(33, 50)
+    trk, images = _scene([(1, f1, 60 + 4.0 * f1, RED), (2, f2, 140 + 4.0 * (f2 - 33), RED)])
+    hist = _hist(trk, images)
+    assert len(link_fragments_online(trk, hist, AppearanceConfig()).links) == 0
+    assert len(link_fragments(trk, hist).links) == 1  # offline sees all of it

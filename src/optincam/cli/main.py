@@ -60,8 +60,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
                            write_video=not args.no_video, progress=Progress(args.quiet))
     s = result.summary
     c = s["counts"]
+    links = "" if c.get("fragment_links") is None else \
+        f" ({c['fragment_links']} fragments re-linked)"
     print(f"run ({s['mode']}): {c['frames']} frames, {c['tags']} tags, {c['tracklets']} "
-          f"tracklets, {c['revealed_tracklets']} revealed; {s['timings_s']['total']:.2f} s "
+          f"tracklets{links}, {c['revealed_tracklets']} revealed; "
+          f"{s['timings_s']['total']:.2f} s "
           f"({s['fps_total']} fps) -> {result.out_dir}")
     return 0
 

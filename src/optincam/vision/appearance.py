@@ -1,0 +1,274 @@
+"""Clothes colour from the video: body histograms and the appearance check.
+
+Where a recording has a video, the colour of a tracked person's clothes says whether two
+stretches of track are the same person, which the boxes alone often cannot: at a cut
+(:mod:`~optincam.vision.linking` re-links fragments across it) and inside a track, where
+the tracker may have moved from one person to another who was beside them. The *check*
+here masks a revealed row whose look departs from that of the track's revealed rows: the
+person shown must look like the person the track was identified as.
+
+The histogram of a box is HSV (``hist_bins`` bins) over its body region: the middle half
+of the box's width from 20% to 90% of its height (the clothes, not the head, the floor or
+the background beside a narrow person), leaving out the pixels of any nearer box (one
+whose bottom edge is lower in the image: it stands in front). Two histograms are compared
+by their Bhattacharyya distance: 0 the same, 1 disjoint.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from optincam.io.tables import Identities, Tracklets
+
+__all__ = ["AppearanceConfig", "appearance_check", "bhattacharyya", "body_histograms",
+           "row_histograms"]
+
+#: ``mask_reason`` of rows masked by :func:`appearance_check`.
+APPEARANCE_REASON = "appearance_changed"
+
+
+@dataclass(frozen=True)
+class AppearanceConfig:
+    """Appearance from the video: fragment linking and the appearance check.
+
+    Attributes:
+        link: Offline runs of recordings with a video re-link the tracker's fragments
+            (:func:`~optincam.vision.linking.link_fragments`).
+        link_online: Online runs do the causal form
+            (:func:`~optincam.vision.linking.link_fragments_online`). Off: on the
+            simulator's development scenes it added little online recall (the filtered tag
+            states, not the cuts, hold the online carrier back) and more scenes above 2%
+            misidentified (docs/RESULTS.md).
+        check: Mask revealed rows whose look departs from their track's
+            (:func:`appearance_check`), offline and online, where there is a video.
+        check_threshold: Largest Bhattacharyya distance between a row's (windowed) look
+            and its track's reference before the row is masked.
+        check_window_rows: The row's look is the mean histogram of its own row and up to
+            this many rows of its track before it (and, offline, after it).
+        max_gap_s: Linking: longest time from a fragment's last row to its successor's
+            first.
+        end_rows: Linking: rows at each end of a fragment for its look and motion state.
+        gate_chi2: Linking: largest squared Mahalanobis distance of the motion term (the
+            tracker's ``gate_chi2``, 99% for 3 degrees of freedom).
+        appearance_weight: Linking: weight of the Bhattacharyya distance in the link cost
+            (the motion term is a chi-square: 20 makes the typical gap between one
+            person's and two people's clothes, about 0.25 against 0.6 on the real PETS
+            video, worth some 7 units).
+        margin: Linking: least amount every other candidate of either fragment must cost
+            more (the tracker's ``contest_margin``).
+        whole_every: Linking: every this many rows of a fragment (with its end rows) make
+            its whole look, which must match too.
+        hist_bins: HSV histogram bins (hue, saturation, value).
+        min_pixels: Fewest unoccluded body pixels for a row's histogram.
+    """
+
+    link: bool = True
+    link_online: bool = False
+    check: bool = True
+    check_threshold: float = 0.6
+    check_window_rows: int = 5
+    max_gap_s: float = 1.5
+    end_rows: int = 7
+    gate_chi2: float = 11.3
+    appearance_weight: float = 20.0
+    margin: float = 4.0
+    whole_every: int = 5
+    hist_bins: tuple[int, int, int] = (8, 4, 4)
+    min_pixels: int = 20
+
+    def __post_init__(self) -> None:
+        for name in ("max_gap_s", "gate_chi2", "appearance_weight", "margin",
+                     "check_threshold"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"AppearanceConfig.{name} must be finite and >= 0, got {v}")
+        for name in ("end_rows", "whole_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"AppearanceConfig.{name} must be >= 1, got "
+                                 f"{getattr(self, name)}")
+        if int(self.check_window_rows) < 0:
+            raise ValueError(f"AppearanceConfig.check_window_rows must be >= 0, got "
+                             f"{self.check_window_rows}")
+        if len(self.hist_bins) != 3 or min(int(b) for b in self.hist_bins) < 1:
+            raise ValueError(f"AppearanceConfig.hist_bins must be 3 positive counts, got "
+                             f"{self.hist_bins}")
+
+
+def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
+    """Bhattacharyya distance of two histograms that sum to 1 (0 same, 1 disjoint; NaN
+    if either is NaN)."""
+    bc = float(np.sum(np.sqrt(np.maximum(p, 0) * np.maximum(q, 0))))
+    return float(np.sqrt(max(0.0, 1.0 - bc))) if math.isfinite(bc) else math.nan
+
+
+def body_histograms(image: np.ndarray, xyxy: np.ndarray,
+                    config: AppearanceConfig = AppearanceConfig()) -> np.ndarray:
+    """HSV colour histograms of the body regions of the boxes of one frame.
+
+    Args:
+        image: (H, W, 3) BGR uint8 frame.
+        xyxy: (N, 4) all person boxes of the frame, pixels.
+        config: Bins and the least pixel count.
+
+    Returns:
+        (N, prod(hist_bins)) histograms summing to 1; NaN rows where fewer than
+        ``min_pixels`` pixels are left.
+    """
+    import cv2
+
+    b = np.asarray(xyxy, float).reshape(-1, 4)
+    bins = [int(x) for x in config.hist_bins]
+    out = np.full((len(b), int(np.prod(bins))), np.nan, np.float32)
+    if len(b) == 0:
+        return out
+    h_img, w_img = image.shape[:2]
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+    with np.errstate(invalid="ignore"):
+        x0 = np.nan_to_num(np.clip(np.floor(b[:, 0] + 0.25 * w), 0, w_img)).astype(int)
+        x1 = np.nan_to_num(np.clip(np.ceil(b[:, 2] - 0.25 * w), 0, w_img)).astype(int)
+        y0 = np.nan_to_num(np.clip(np.floor(b[:, 1] + 0.2 * h), 0, h_img)).astype(int)
+        y1 = np.nan_to_num(np.clip(np.ceil(b[:, 1] + 0.9 * h), 0, h_img)).astype(int)
+    for i in range(len(b)):
+        if x1[i] - x0[i] < 2 or y1[i] - y0[i] < 2 or not np.isfinite(b[i]).all():
+            continue
+        mask = np.full((y1[i] - y0[i], x1[i] - x0[i]), 255, np.uint8)
+        for j in np.flatnonzero(b[:, 3] > b[i, 3]):  # nearer people occlude
+            xa = int(max(x0[i], math.floor(b[j, 0]))) - x0[i]
+            xb = int(min(x1[i], math.ceil(b[j, 2]))) - x0[i]
+            ya = int(max(y0[i], math.floor(b[j, 1]))) - y0[i]
+            yb = int(min(y1[i], math.ceil(b[j, 3]))) - y0[i]
+            if xb > xa and yb > ya:
+                mask[ya:yb, xa:xb] = 0
+        if int(np.count_nonzero(mask)) < config.min_pixels:
+            continue
+        hist = cv2.calcHist([hsv[y0[i]:y1[i], x0[i]:x1[i]]], [0, 1, 2], mask, bins,
+                            [0, 180, 0, 256, 0, 256]).ravel()
+        out[i] = hist / max(float(hist.sum()), 1e-12)
+    return out
+
+
+def row_histograms(tracklets: Tracklets, images: Iterable[tuple[int, np.ndarray]],
+                   config: AppearanceConfig = AppearanceConfig(),
+                   rows: np.ndarray | None = None) -> np.ndarray:
+    """Body histograms of tracklet rows.
+
+    Args:
+        tracklets: Tracked people.
+        images: ``(frame, BGR image)`` pairs, any order.
+        config: Bins, least pixel count.
+        rows: (M,) the rows wanted (None: all); frames without one are skipped.
+
+    Returns:
+        (N, D) histograms, NaN rows where none was wanted or usable (each box's
+        occluders are all the frame's boxes, wanted or not).
+    """
+    order = np.argsort(tracklets.frame, kind="stable")
+    f_sorted = tracklets.frame[order]
+    hist = np.full((len(tracklets), int(np.prod(config.hist_bins))), np.nan, np.float32)
+    frames = None if rows is None else set(tracklets.frame[np.asarray(rows, int)].tolist())
+    for f, img in images:
+        f = int(f)
+        if frames is not None and f not in frames:
+            continue
+        lo, hi = np.searchsorted(f_sorted, [f, f + 1])
+        if hi > lo:
+            sel = order[lo:hi]
+            hist[sel] = body_histograms(img, tracklets.xyxy[sel], config)
+    if rows is not None:
+        keep = np.zeros(len(tracklets), bool)
+        keep[np.asarray(rows, int)] = True
+        hist[~keep] = np.nan
+    return hist
+
+
+def appearance_check(identities: Identities, tracklets: Tracklets, hist: np.ndarray,
+                     config: AppearanceConfig = AppearanceConfig(),
+                     causal: bool = False) -> Identities:
+    """Mask revealed rows whose look departs from their track's.
+
+    Per track, a revealed row's look (the mean histogram of its row and the
+    ``check_window_rows`` rows of the track before it and, unless ``causal``, after it)
+    is compared with the track's reference: the mean histogram of its revealed rows
+    that, on their own, lie within ``check_threshold`` of the mean of all of them
+    (``causal``: of those before it that passed the check, on their own as well as in
+    their window). Beyond ``check_threshold``
+    the row is masked
+    (``mask_reason`` ``appearance_changed``). Rows without a histogram are left as they
+    are unless their window has one; nothing masked is revealed.
+
+    Args:
+        identities: The matcher's decisions, one row per tracklet row.
+        tracklets: The tracklets they were made from (same rows, same order).
+        hist: (N, D) row histograms (:func:`row_histograms`).
+        config: Threshold and window.
+        causal: Online: look only at rows up to each row (every decision stays made from
+            data up to its frame).
+
+    Returns:
+        The identities with those rows masked.
+    """
+    if len(identities) != len(tracklets) or not (
+            np.array_equal(identities.frame, tracklets.frame)
+            and np.array_equal(identities.track_id, tracklets.track_id)):
+        raise ValueError("identities and tracklets must have the same rows in the same order")
+    rev = identities.revealed
+    if not rev.any():
+        return identities
+    w = int(config.check_window_rows)
+    ok = np.isfinite(hist).all(1)
+    masked = np.zeros(len(identities), bool)
+    order = np.lexsort((tracklets.t_s, tracklets.track_id))
+    tid_sorted = tracklets.track_id[order]
+    bounds = np.flatnonzero(np.diff(tid_sorted)) + 1
+    for rows in np.split(order, bounds):
+        r_rev = rev[rows]
+        if not r_rev.any():
+            continue
+        good = ok[rows]
+        h = np.where(good[:, None], hist[rows], 0.0).astype(float)
+        c = np.vstack([np.zeros(h.shape[1]), np.cumsum(h, 0)])
+        n = np.concatenate([[0], np.cumsum(good)])
+        m = len(rows)
+        idx = np.arange(m)
+        lo = np.clip(idx - w, 0, m)
+        hi = idx + 1 if causal else np.clip(idx + w + 1, 0, m)
+        look = (c[hi] - c[lo]) / np.maximum(n[hi] - n[lo], 1)[:, None]
+        seen = n[hi] - n[lo] > 0
+        thr = float(config.check_threshold)
+        if causal:
+            # the reference grows with the rows kept so far, in time order
+            ref_sum, ref_n = np.zeros(h.shape[1]), 0
+            for i in np.flatnonzero(r_rev):
+                if ref_n and seen[i] and bhattacharyya(look[i], ref_sum / ref_n) > thr:
+                    masked[rows[i]] = True
+                elif good[i] and (ref_n == 0 or bhattacharyya(h[i], ref_sum / ref_n) <= thr):
+                    ref_sum += h[i]  # only rows that look like it on their own
+                    ref_n += 1
+            continue
+        ref_ok = r_rev & good
+        if not ref_ok.any():
+            continue
+        ref = h[ref_ok].mean(0)
+        # the rows that look like the mean on their own make the reference (a minority
+        # of another person's rows would draw the mean towards them)
+        own = np.sqrt(np.maximum(0.0, 1.0 - np.sqrt(np.maximum(h * ref, 0)).sum(1)))
+        if (ref_ok & (own <= thr)).any():
+            ref = h[ref_ok & (own <= thr)].mean(0)
+        dist = np.sqrt(np.maximum(0.0, 1.0 - np.sqrt(np.maximum(look * ref, 0)).sum(1)))
+        masked[rows[r_rev & seen & (dist > thr)]] = True
+    if not masked.any():
+        return identities
+    tag = identities.tag_id.copy()
+    tag[masked] = ""
+    conf = np.where(masked, 0.0, identities.confidence)
+    extra = dict(identities.extra)
+    if "mask_reason" in extra:
+        reason = np.asarray(extra["mask_reason"], dtype=object).copy()
+        reason[masked] = APPEARANCE_REASON
+        extra["mask_reason"] = reason
+    return replace(identities, tag_id=tag, confidence=conf, extra=extra)
