@@ -178,8 +178,9 @@ def video_row_histograms(recording: Recording, tracklets: Tracklets, config: Run
     """(N, D) body histograms of every tracklet row from the recording's video
     (:func:`~optincam.vision.appearance.row_histograms`).
 
-    Frames already kept in ``store`` are used; an empty ``store`` is filled first (masking
-    then needs no decode of its own); without one the video is decoded for this alone.
+    Frames already all kept in ``store`` (by detection) are used as they are; an empty
+    ``store`` is filled in the same decoding pass (masking then reuses what it kept);
+    otherwise the video is decoded for this alone.
     """
     from optincam.vision.appearance import row_histograms
     from optincam.vision.tracking import read_video_frames
@@ -187,14 +188,21 @@ def video_row_histograms(recording: Recording, tracklets: Tracklets, config: Run
     if recording.video_path is None:
         raise InputFileError(recording.folder, "the appearance check needs the video")
     frame_index = recording.frames.frame
-    if store is not None and store.rows_seen == 0:
-        decode_into(store, recording.video_path, recording.frames)
     if store is not None and store.complete:
         assert store.frames is not None
-        images = ((int(frame_index[i]), img) for i, img in enumerate(store.frames))
+        images: Iterator[tuple[int, np.ndarray]] = (
+            (int(frame_index[i]), img) for i, img in enumerate(store.frames))
     else:
-        images = ((int(f), img) for _, f, img in
-                  _prefetched(read_video_frames(recording.video_path, recording.frames)))
+        fill = store if store is not None and store.rows_seen == 0 else None
+
+        def decoded() -> Iterator[tuple[int, np.ndarray]]:
+            for row, f, img in _prefetched(read_video_frames(recording.video_path,
+                                                             recording.frames)):
+                if fill is not None:
+                    fill.add(row, img)
+                yield int(f), img
+
+        images = decoded()
     return row_histograms(tracklets, images, config.appearance)
 
 

@@ -80,9 +80,14 @@ def test_check_never_reveals_and_leaves_rows_without_a_look():
     ids.tag_id[(trk.track_id == 1) & (trk.frame % 3 == 0)] = ""  # masked by the matcher
     hist = row_histograms(trk, images)
     hist[(trk.track_id == 1) & (trk.frame >= 30)] = np.nan  # the blue rows unseen
+    ids.extra["mask_reason"][~ids.revealed] = "unassigned"
     out = appearance_check(ids, trk, hist, AppearanceConfig(check_window_rows=0))
-    assert not (out.revealed & ~ids.revealed).any()
     np.testing.assert_array_equal(out.tag_id, ids.tag_id)  # nothing to compare: unchanged
+    # with the blue rows seen they are masked, and the matcher's reasons stay as they were
+    out = appearance_check(ids, trk, row_histograms(trk, images))
+    assert (out.extra["mask_reason"][~ids.revealed] == "unassigned").all()
+    assert (out.extra["mask_reason"][ids.revealed & ~out.revealed] == "appearance_changed").all()
+    assert (~out.revealed & ids.revealed).any()
     short = Identities(frame=ids.frame[:-1], t_s=ids.t_s[:-1], track_id=ids.track_id[:-1],
                        xyxy=ids.xyxy[:-1], tag_id=ids.tag_id[:-1],
                        confidence=ids.confidence[:-1])
@@ -118,3 +123,15 @@ def test_body_histogram_leaves_out_a_nearer_person():
     assert np.isnan(tiny).all()
 
 
+
+
+def test_body_histogram_ignores_boxes_that_are_not_finite():
+    img = np.full((H, W, 3), 90, np.uint8)
+    img[40:140, 100:140] = RED
+    boxes = np.array([[100.0, 40, 140, 140], [np.nan, 50, 130, 200],
+                      [110.0, 50, np.inf, 210]])
+    h = body_histograms(img, boxes)
+    pure = np.full((H, W, 3), 90, np.uint8)
+    pure[:, :] = RED
+    np.testing.assert_allclose(h[0], body_histograms(pure, boxes[:1])[0], atol=1e-6)
+    assert np.isnan(h[1:]).all()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from optincam.io.tables import Tracklets
 from optincam.vision.appearance import AppearanceConfig, row_histograms
@@ -40,18 +41,18 @@ def _scene(fragments: list[tuple[int, np.ndarray, np.ndarray, tuple[int, int, in
     return trk, images
 
 
-def _meeting(colour_a, colour_b, bounce: bool):
+def _meeting(colour_a, colour_b, bounce: bool, resume: int = 25):
     """Two people walk towards each other (a from the left, b from the right), are cut
-    where they meet (frames 20-24 have no rows), and go on: ``bounce`` turns both back
-    (constant-velocity motion then prefers the wrong continuation); otherwise two new
-    fragments start symmetrically between where they stopped."""
+    where they meet (no rows from frame 20 to ``resume``), and go on: ``bounce`` turns
+    both back where they stopped; otherwise two new fragments start symmetrically
+    between where they stopped."""
     f1 = np.arange(0, 20)
-    f2 = np.arange(25, 45)
+    f2 = np.arange(resume, resume + 20)
     a1 = (1, f1, 60 + 4.0 * f1, colour_a)    # ends at 136, moving right
     b1 = (2, f1, 260 - 4.0 * f1, colour_b)   # ends at 184, moving left
     if bounce:
-        a2 = (3, f2, 136 - 4.0 * (f2 - 25), colour_a)   # a back to the left
-        b2 = (4, f2, 184 + 4.0 * (f2 - 25), colour_b)   # b back to the right
+        a2 = (3, f2, 136 - 4.0 * (f2 - resume), colour_a)   # a back to the left
+        b2 = (4, f2, 184 + 4.0 * (f2 - resume), colour_b)   # b back to the right
     else:
         a2 = (3, f2, np.full(len(f2), 150.0), colour_a)
         b2 = (4, f2, np.full(len(f2), 170.0), colour_b)
@@ -62,19 +63,30 @@ def _hist(trk: Tracklets, images) -> np.ndarray:
     return row_histograms(trk, images)
 
 
-def test_appearance_links_the_right_continuations_where_motion_alone_errs():
+def test_appearance_links_the_right_continuations_where_motion_cannot_tell():
     trk, images = _meeting(RED, BLUE, bounce=True)
-    # motion alone (everyone looks the same): each ended fragment's cheapest continuation
-    # is the other person's
+    # motion alone (everyone looks the same): each continuation is as likely as the other
     same = np.full((len(trk), 128), 1.0 / 128)
-    motion_only = link_fragments(trk, same).links
-    assert {tuple(x) for x in motion_only.tolist()} <= {(1, 4), (2, 3)}
+    assert len(link_fragments(trk, same).links) == 0
     res = link_fragments(trk, _hist(trk, images))
     assert {tuple(x) for x in res.links.tolist()} == {(1, 3), (2, 4)}
     ids = res.tracklets.track_id
     frag = res.tracklets.extra["fragment_id"]
     assert np.array_equal(frag, trk.track_id)
     assert set(ids[frag == 3]) == {1} and set(ids[frag == 4]) == {2}
+
+
+def test_clothes_refuse_the_link_that_motion_would_make():
+    # cut for 0.3 s; each continuation starts where the *other* person's motion leads
+    f1, f2 = np.arange(0, 20), np.arange(22, 42)
+    frags = [(1, f1, 60 + 4.0 * f1, RED),            # ends at 136 moving right
+             (2, f1, 260 - 4.0 * f1, BLUE),          # ends at 184 moving left
+             (3, f2, 148 + 4.0 * (f2 - 22), BLUE),   # where 1 was heading, but blue
+             (4, f2, 172 - 4.0 * (f2 - 22), RED)]    # where 2 was heading, but red
+    trk, images = _scene(frags)
+    same = np.full((len(trk), 128), 1.0 / 128)
+    assert {tuple(x) for x in link_fragments(trk, same).links.tolist()} == {(1, 3), (2, 4)}
+    assert len(link_fragments(trk, _hist(trk, images)).links) == 0
 
 
 def test_same_clothes_and_symmetric_motion_link_nothing():
@@ -111,6 +123,9 @@ def test_relabel_follows_chains_and_keeps_fragment_ids():
 def test_online_linking_relabels_only_after_the_decision_and_is_causal():
     trk, images = _meeting(RED, BLUE, bounce=True)
     hist = _hist(trk, images)
+    # the boxes grow after the decision: nothing decided before may depend on it
+    grow = trk.frame > 36
+    trk.xyxy[grow, 3] += 0.5 * (trk.frame[grow] - 36)
     res = link_fragments_online(trk, hist, AppearanceConfig(), lost_track_s=1.0)
     assert {tuple(x) for x in res.links.tolist()} == {(1, 3), (2, 4)}
     # decided at the first frame after 1.5 s (max(lost_track_s, max_gap_s)) from frame 19:
@@ -136,3 +151,18 @@ def test_online_linking_needs_the_successor_seen_long_enough():
     hist = _hist(trk, images)
     assert len(link_fragments_online(trk, hist, AppearanceConfig()).links) == 0
     assert len(link_fragments(trk, hist).links) == 1  # offline sees all of it
+
+
+def test_a_tie_links_nothing_and_no_frame_gets_one_id_twice():
+    # one fragment ends; two continue it from the same place, dressed alike: a tie
+    f1, f2 = np.arange(0, 20), np.arange(22, 40)
+    trk, images = _scene([(1, f1, np.full(20, 100.0), RED), (2, f2, np.full(18, 100.0), RED),
+                          (3, f2, np.full(18, 100.0), RED)])
+    hist = _hist(trk, images)
+    for res in (link_fragments(trk, hist),
+                link_fragments_online(trk, hist, AppearanceConfig(), lost_track_s=1.0)):
+        assert len(res.links) == 0
+        key = res.tracklets.frame * 1000 + res.tracklets.track_id
+        assert len(np.unique(key)) == len(key)
+    with pytest.raises(ValueError, match="margin"):
+        AppearanceConfig(margin=0.0)

@@ -81,11 +81,14 @@ class AppearanceConfig:
     min_pixels: int = 20
 
     def __post_init__(self) -> None:
-        for name in ("max_gap_s", "gate_chi2", "appearance_weight", "margin",
-                     "check_threshold"):
+        for name in ("max_gap_s", "gate_chi2", "appearance_weight", "check_threshold"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"AppearanceConfig.{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(float(self.margin)) and float(self.margin) > 0):
+            # 0 would let a tie link one fragment to two
+            raise ValueError(f"AppearanceConfig.margin must be finite and > 0, got "
+                             f"{self.margin}")
         for name in ("end_rows", "whole_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"AppearanceConfig.{name} must be >= 1, got "
@@ -115,8 +118,9 @@ def body_histograms(image: np.ndarray, xyxy: np.ndarray,
         config: Bins and the least pixel count.
 
     Returns:
-        (N, prod(hist_bins)) histograms summing to 1; NaN rows where fewer than
-        ``min_pixels`` pixels are left.
+        (N, prod(hist_bins)) histograms summing to 1; NaN rows for a box that is not
+        finite, whose region is under 2 pixels wide or high inside the image, or that
+        keeps fewer than ``min_pixels`` pixels of its own.
     """
     import cv2
 
@@ -126,7 +130,7 @@ def body_histograms(image: np.ndarray, xyxy: np.ndarray,
     if len(b) == 0:
         return out
     h_img, w_img = image.shape[:2]
-    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    finite = np.isfinite(b).all(1)
     w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
     with np.errstate(invalid="ignore"):
         x0 = np.nan_to_num(np.clip(np.floor(b[:, 0] + 0.25 * w), 0, w_img)).astype(int)
@@ -134,10 +138,10 @@ def body_histograms(image: np.ndarray, xyxy: np.ndarray,
         y0 = np.nan_to_num(np.clip(np.floor(b[:, 1] + 0.2 * h), 0, h_img)).astype(int)
         y1 = np.nan_to_num(np.clip(np.ceil(b[:, 1] + 0.9 * h), 0, h_img)).astype(int)
     for i in range(len(b)):
-        if x1[i] - x0[i] < 2 or y1[i] - y0[i] < 2 or not np.isfinite(b[i]).all():
+        if x1[i] - x0[i] < 2 or y1[i] - y0[i] < 2 or not finite[i]:
             continue
         mask = np.full((y1[i] - y0[i], x1[i] - x0[i]), 255, np.uint8)
-        for j in np.flatnonzero(b[:, 3] > b[i, 3]):  # nearer people occlude
+        for j in np.flatnonzero(finite & (b[:, 3] > b[i, 3])):  # nearer people occlude
             xa = int(max(x0[i], math.floor(b[j, 0]))) - x0[i]
             xb = int(min(x1[i], math.ceil(b[j, 2]))) - x0[i]
             ya = int(max(y0[i], math.floor(b[j, 1]))) - y0[i]
@@ -146,7 +150,9 @@ def body_histograms(image: np.ndarray, xyxy: np.ndarray,
                 mask[ya:yb, xa:xb] = 0
         if int(np.count_nonzero(mask)) < config.min_pixels:
             continue
-        hist = cv2.calcHist([hsv[y0[i]:y1[i], x0[i]:x1[i]]], [0, 1, 2], mask, bins,
+        hsv = cv2.cvtColor(np.ascontiguousarray(image[y0[i]:y1[i], x0[i]:x1[i]]),
+                           cv2.COLOR_BGR2HSV)
+        hist = cv2.calcHist([hsv], [0, 1, 2], mask, bins,
                             [0, 180, 0, 256, 0, 256]).ravel()
         out[i] = hist / max(float(hist.sum()), 1e-12)
     return out
@@ -194,10 +200,9 @@ def appearance_check(identities: Identities, tracklets: Tracklets, hist: np.ndar
     Per track, a revealed row's look (the mean histogram of its row and the
     ``check_window_rows`` rows of the track before it and, unless ``causal``, after it)
     is compared with the track's reference: the mean histogram of its revealed rows
-    that, on their own, lie within ``check_threshold`` of the mean of all of them
-    (``causal``: of those before it that passed the check, on their own as well as in
-    their window). Beyond ``check_threshold``
-    the row is masked
+    that, on their own, lie within ``check_threshold`` of the mean of all of them (the
+    plain mean where none does; ``causal``: of those before it that passed the check, on
+    their own as well as in their window). Beyond ``check_threshold`` the row is masked
     (``mask_reason`` ``appearance_changed``). Rows without a histogram are left as they
     are unless their window has one; nothing masked is revealed.
 

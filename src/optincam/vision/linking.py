@@ -20,7 +20,9 @@ A link from fragment ``a`` (ending) to fragment ``b`` (starting after it, within
   over ``b``'s first ones) with the tracker's noise; beyond ``gate_chi2``: no candidate;
 * ``dist``: the Bhattacharyya distance between the mean body histograms of ``a``'s last
   and ``b``'s first ``end_rows`` rows (offline, the larger of that and the distance of
-  the two fragments' whole looks). An end without a usable histogram links to nothing.
+  the two fragments' whole looks). An end without a usable histogram links to nothing,
+  and neither do looks farther apart than ``check_threshold`` (the appearance check
+  would take them for two people).
 
 A link is made only where it is the cheapest candidate of both fragments and every other
 candidate of either (another successor of ``a``, another predecessor of ``b``) costs at
@@ -73,22 +75,29 @@ class _Tracks:
         self.ids, start = np.unique(tracklets.track_id[order], return_index=True)
         stop = np.append(start[1:], len(order))
         self.rows = [order[a:b] for a, b in zip(start, stop, strict=True)]
+        self.times = [tracklets.t_s[r] for r in self.rows]
         self.t_first = tracklets.t_s[order[start]] if len(order) else np.zeros(0)
         self.t_last = tracklets.t_s[order[stop - 1]] if len(order) else np.zeros(0)
-        h = tracklets.xyxy[:, 3] - tracklets.xyxy[:, 1]
-        self.person_h = np.array([float(np.median(h[r])) for r in self.rows])
+        self.box_h = tracklets.xyxy[:, 3] - tracklets.xyxy[:, 1]
+        self.person_h = np.array([float(np.median(self.box_h[r])) for r in self.rows])
         self.z, self.r = measurements(tracklets.xyxy, tracklets.head_xyxy, tracker)
         self.p = tracker
 
-    def end_state(self, i: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """State at the last of ``rows`` (time order), filtered forwards."""
-        return _cv_filter(self.t[rows], self.z[rows], self.r[rows], self.person_h[i], self.p)
+    def known(self, i: int, t: float) -> np.ndarray:
+        """Track ``i``'s rows up to time ``t`` (time order)."""
+        return self.rows[i][:int(np.searchsorted(self.times[i], t + 1e-9, side="right"))]
 
-    def start_state(self, i: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def end_state(self, person_h: float, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """State at the last of ``rows`` (time order), filtered forwards; ``person_h``
+        (box height, pixels) scales the noise."""
+        return _cv_filter(self.t[rows], self.z[rows], self.r[rows], person_h, self.p)
+
+    def start_state(self, person_h: float, rows: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """State at the first of ``rows`` (time order), filtered backwards; rates per
         second forwards in time."""
         x, P = _cv_filter(self.t[rows][::-1], self.z[rows][::-1], self.r[rows][::-1],
-                          self.person_h[i], self.p)
+                          person_h, self.p)
         x[:, 1] *= -1.0
         P[:, 0, 1] *= -1.0
         P[:, 1, 0] *= -1.0
@@ -136,11 +145,15 @@ def _mean_hist(hist: np.ndarray, rows: np.ndarray) -> np.ndarray:
 def _link_cost(end: tuple[np.ndarray, np.ndarray], person_h: float, gap_s: float,
                start: tuple[np.ndarray, np.ndarray], dist: float, config: AppearanceConfig,
                p: KalmanTrackerParams) -> float:
-    """Cost of one link: inf outside the motion gate or without a look (``dist`` NaN)."""
+    """Cost of one link: inf outside the motion gate, without a look (``dist`` NaN) or
+    with looks farther apart than ``check_threshold`` (not one person, whatever else is
+    near)."""
+    if not (math.isfinite(dist) and dist <= config.check_threshold):
+        return math.inf
     x, P = _cv_predict(end[0], end[1], gap_s, _accel_var(person_h, p))
     y = x[:, 0] - start[0][:, 0]
     d2 = float(np.sum(y * y / (P[:, 0, 0] + start[1][:, 0, 0])))
-    if d2 > config.gate_chi2 or not math.isfinite(dist):
+    if d2 > config.gate_chi2:
         return math.inf
     return d2 + config.appearance_weight * dist
 
@@ -148,16 +161,20 @@ def _link_cost(end: tuple[np.ndarray, np.ndarray], person_h: float, gap_s: float
 def _decide(pairs: list[tuple[int, int]], costs: list[float], margin: float
             ) -> list[tuple[int, int]]:
     """The pairs that are the cheapest of both their fragments with every other candidate
-    of either at least ``margin`` dearer."""
-    if not pairs:
-        return []
-    pa, cost = np.array(pairs), np.array(costs)
+    of either at least ``margin`` (> 0) dearer: each fragment in at most one of them."""
+    inf = math.inf
+    best: dict[tuple[int, int], list[float]] = {}  # (side, fragment) -> [best, second]
+    for (a, b), c in zip(pairs, costs, strict=True):
+        for key in ((0, a), (1, b)):
+            v = best.setdefault(key, [inf, inf])
+            if c < v[0]:
+                v[0], v[1] = c, v[0]
+            elif c < v[1]:
+                v[1] = c
     out = []
-    for j, (a, b) in enumerate(pairs):
-        c = cost[j]
-        others = (pa[:, 0] == a) | (pa[:, 1] == b)
-        others[j] = False
-        if not others.any() or float(cost[others].min()) - c >= margin:
+    for (a, b), c in zip(pairs, costs, strict=True):
+        ba, bb = best[(0, a)], best[(1, b)]
+        if c == ba[0] and c == bb[0] and min(ba[1], bb[1]) - c >= margin:
             out.append((a, b))
     return out
 
@@ -202,20 +219,29 @@ def link_fragments(tracklets: Tracklets, hist: np.ndarray,
     tr = _Tracks(tracklets, p)
     k = int(config.end_rows)
     step = int(config.whole_every)
-    ends = [tr.end_state(i, r[-k:]) for i, r in enumerate(tr.rows)]
-    starts = [tr.start_state(i, r[:k]) for i, r in enumerate(tr.rows)]
+    ends = [tr.end_state(tr.person_h[i], r[-k:]) for i, r in enumerate(tr.rows)]
+    starts = [tr.start_state(tr.person_h[i], r[:k]) for i, r in enumerate(tr.rows)]
     end_h = [_mean_hist(hist, r[-k:]) for r in tr.rows]
     start_h = [_mean_hist(hist, r[:k]) for r in tr.rows]
     whole_h = [_mean_hist(hist, np.concatenate([r[:k], r[::step], r[-k:]])) for r in tr.rows]
-    gap = tr.t_first[None, :] - tr.t_last[:, None]
-    ai, bi = np.nonzero((gap > 0) & (gap <= config.max_gap_s + 1e-9))
+    by_start = np.argsort(tr.t_first, kind="stable")
+    t_sorted = tr.t_first[by_start]
     pairs, costs = [], []
-    for a, b in zip(ai.tolist(), bi.tolist(), strict=True):
-        dist = max(bhattacharyya(end_h[a], start_h[b]), bhattacharyya(whole_h[a], whole_h[b]))
-        c = _link_cost(ends[a], tr.person_h[a], float(gap[a, b]), starts[b], dist, config, p)
-        if math.isfinite(c):
-            pairs.append((a, b))
-            costs.append(c)
+    for a in range(len(tr.ids)):
+        lo, hi = np.searchsorted(t_sorted, [tr.t_last[a] + 1e-12,
+                                            tr.t_last[a] + config.max_gap_s + 1e-9],
+                                 side="right")
+        for b in by_start[lo:hi].tolist():
+            gap = float(tr.t_first[b] - tr.t_last[a])
+            d_end = bhattacharyya(end_h[a], start_h[b])
+            d_whole = bhattacharyya(whole_h[a], whole_h[b])
+            if not (gap > 0 and math.isfinite(d_end) and math.isfinite(d_whole)):
+                continue
+            c = _link_cost(ends[a], tr.person_h[a], gap, starts[b], max(d_end, d_whole),
+                           config, p)
+            if math.isfinite(c):
+                pairs.append((a, b))
+                costs.append(c)
     links = np.array([(tr.ids[a], tr.ids[b]) for a, b in _decide(pairs, costs, config.margin)],
                      np.int64).reshape(-1, 2)
     return LinkResult(relabel(tracklets, links), links, len(pairs))
@@ -233,7 +259,8 @@ def link_fragments_online(tracklets: Tracklets, hist: np.ndarray,
     ``lost_track_s``: it associates before it drops tracks) and every fragment that may
     continue it has started. Only the rows up to ``t_dec`` count: the candidate
     successors' first rows so far (a successor needs ``end_rows`` of them), their
-    candidate predecessors' last rows so far; the same costs, mutual best and margin as
+    candidate predecessors' last rows so far, the box heights that scale the motion
+    noise from those rows too; the same costs, mutual best and margin as
     offline, without the whole-fragment look (the successor's is not known yet). Only
     the successor's rows after ``t_dec`` take ``a``'s id: the rows up to any frame come
     out the same from the recording cut at that frame, so a matcher that decides each
@@ -247,7 +274,8 @@ def link_fragments_online(tracklets: Tracklets, hist: np.ndarray,
         lost_track_s: The tracker's ``lost_track_s``.
 
     Returns:
-        The relabelled tracklets and the links ``(earlier, later)`` fragment ids.
+        The relabelled tracklets and the links ``(earlier, later)`` fragment ids that
+        relabelled rows (a successor that ended before the decision counts none).
     """
     p = KalmanTrackerParams() if tracker is None else tracker
     if len(tracklets) == 0:
@@ -257,24 +285,33 @@ def link_fragments_online(tracklets: Tracklets, hist: np.ndarray,
     gap_max = float(config.max_gap_s) + 1e-9
     wait = max(float(lost_track_s), float(config.max_gap_s))
     times = np.unique(tracklets.t_s)
+    by_start = np.argsort(tr.t_first, kind="stable")
+    t_sorted = tr.t_first[by_start]
     taken = np.zeros(len(tr.ids), bool)
-    links: list[tuple[int, int, float]] = []
+    new = tracklets.track_id.copy()
+    root: dict[int, int] = {}
+    links: list[tuple[int, int]] = []
     n_cand = 0
+    end_cache: dict[tuple[int, int], tuple] = {}
     for a in np.argsort(tr.t_last, kind="stable").tolist():
         i_dec = int(np.searchsorted(times, tr.t_last[a] + wait + 1e-9, side="right"))
         if i_dec >= len(times):
             continue
         t_dec = float(times[i_dec])
-        succ = np.flatnonzero((tr.t_first > tr.t_last[a])
-                              & (tr.t_first - tr.t_last[a] <= gap_max))
+        lo, hi = np.searchsorted(t_sorted, [tr.t_last[a] + 1e-12, tr.t_last[a] + gap_max],
+                                 side="right")
+        succ = by_start[lo:hi]
         if len(succ) == 0:
             continue
-        # the rows known at t_dec, of the tracks that may take part
+        # the rows known at t_dec, of the tracks that may take part; everything from them
         near = np.flatnonzero((tr.t_first <= t_dec)
                               & (tr.t_last >= float(tr.t_first[succ].min()) - gap_max))
-        known = {i: tr.rows[i][tr.t[tr.rows[i]] <= t_dec] for i in near.tolist()}
-        start = {b: (tr.start_state(b, known[b][:k]), _mean_hist(hist, known[b][:k]),
-                     len(known[b])) for b in succ.tolist()}
+        known = {i: tr.known(i, t_dec) for i in near.tolist()}
+        start = {}
+        for b in succ.tolist():
+            rb = known[b][:k]
+            h_b = float(np.median(tr.box_h[known[b]]))
+            start[b] = (tr.start_state(h_b, rb), _mean_hist(hist, rb), len(known[b]))
         pairs, costs = [], []
         for a2, rows in known.items():
             if len(rows) == 0:
@@ -283,27 +320,31 @@ def link_fragments_online(tracklets: Tracklets, hist: np.ndarray,
             ok = (gaps > 0) & (gaps <= gap_max)
             if not ok.any():
                 continue
-            end = tr.end_state(a2, rows[-k:])
-            end_h = _mean_hist(hist, rows[-k:])
+            key = (a2, len(rows))
+            if key not in end_cache:  # the same known rows give the same end
+                h_a = float(np.median(tr.box_h[rows]))
+                end_cache[key] = (tr.end_state(h_a, rows[-k:]), h_a,
+                                  _mean_hist(hist, rows[-k:]))
+            end, h_a, end_h = end_cache[key]
             for b, g in zip(succ[ok].tolist(), gaps[ok].tolist(), strict=True):
-                (st, st_h, _) = start[b]
-                c = _link_cost(end, tr.person_h[a2], g, st, bhattacharyya(end_h, st_h),
-                               config, p)
+                st, st_h, _ = start[b]
+                c = _link_cost(end, h_a, g, st, bhattacharyya(end_h, st_h), config, p)
                 if math.isfinite(c):
                     pairs.append((a2, b))
                     costs.append(c)
         n_cand += sum(1 for a2, _ in pairs if a2 == a)
         for a2, b in _decide(pairs, costs, config.margin):
-            if a2 == a and not taken[b] and start[b][2] >= k:
-                taken[b] = True
-                links.append((int(tr.ids[a]), int(tr.ids[b]), t_dec))
-    new = tracklets.track_id.copy()
-    root: dict[int, int] = {}
-    for a_id, b_id, t_dec in sorted(links, key=lambda x: x[2]):
-        r_id = root.get(a_id, a_id)
-        root[b_id] = r_id
-        new[(tracklets.track_id == b_id) & (tracklets.t_s > t_dec)] = r_id
+            if a2 != a or taken[b] or start[b][2] < k:
+                continue
+            taken[b] = True
+            after = tr.rows[b][tr.times[b] > t_dec]
+            if len(after) == 0:
+                continue  # the successor ended before the decision: nothing to relabel
+            r_id = root.get(int(tr.ids[a]), int(tr.ids[a]))
+            root[int(tr.ids[b])] = r_id
+            new[after] = r_id
+            links.append((int(tr.ids[a]), int(tr.ids[b])))
     extra = dict(tracklets.extra)
     extra.setdefault("fragment_id", tracklets.track_id.copy())
     return LinkResult(replace(tracklets, track_id=new, extra=extra),
-                      np.array([(a, b) for a, b, _ in links], np.int64).reshape(-1, 2), n_cand)
+                      np.array(links, np.int64).reshape(-1, 2), n_cand)
