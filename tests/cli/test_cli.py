@@ -57,6 +57,7 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     # offline with a video: the tracker's fragments were re-linked by appearance; every
     # fragment lies under one track, and a track's fragments follow one another
     assert isinstance(summary["counts"]["fragment_links"], int)
+    assert {"appearance", "linking", "appearance_check"} <= set(summary["timings_s"])
     frag = np.asarray(tracklets.extra["fragment_id"], float).astype(int)
     assert summary["counts"]["fragment_links"] == len(np.unique(frag)) - len(
         tracklets.track_ids)
@@ -113,6 +114,9 @@ def test_online_run_is_causal_and_writes_outputs(recording, tmp_path):
     summary = json.loads((run / "run.json").read_text())
     assert summary["mode"] == "online" and not (run / "masked.mp4").exists()
     assert summary["counts"]["fragment_links"] is None  # online linking is off by default
+    # the video is there (not written): the causal appearance check still runs
+    assert "appearance_check" in summary["timings_s"]
+    assert "linking" not in summary["timings_s"]
 
 
 def test_bad_inputs_give_a_message_and_exit_2(recording, tmp_path, capsys):
@@ -173,3 +177,16 @@ def test_masked_video_hides_unrevealed_people(recording, tmp_path):
         # lossy mp4: compare with a tolerance; people would differ by far more
         diff = np.abs(frames[i] - bg)[mask]
         assert np.percentile(diff, 99.9) < 40
+
+
+def test_appearance_can_be_turned_off(recording, tmp_path):
+    cfg = tmp_path / "config.json"
+    cfg.write_text(json.dumps({"appearance": {"link": False, "check": False}}))
+    run = tmp_path / "run"
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(run), "--no-video",
+                 "--config", str(cfg), "--quiet"]) == 0
+    summary = json.loads((run / "run.json").read_text())
+    assert summary["counts"]["fragment_links"] is None
+    assert not {"appearance", "linking", "appearance_check"} & set(summary["timings_s"])
+    assert "fragment_id" not in Tracklets.from_csv(run / "tracklets.csv").extra
