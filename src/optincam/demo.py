@@ -110,7 +110,8 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
                      f"{_fmt(ev['ground_positions']['median_m'])} m |")
     counts = s["counts"]
     lines += ["", "Why rows were masked (`run.json`'s `masked_rows_by_reason`; "
-              "`identities.csv`'s `mask_reason`, defined in `optincam.matching.matcher`):",
+              "`identities.csv`'s `mask_reason`, defined in `optincam.matching.matcher` and, "
+              "for `appearance_changed`, `optincam.vision.appearance`):",
               "", "| reason | rows |", "| --- | --- |"]
     lines += [f"| {k} | {v} |" for k, v in counts["masked_rows_by_reason"].items()]
     lines += ["", "Share of each tag's states too uncertain to check anyone against "

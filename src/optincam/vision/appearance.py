@@ -101,11 +101,20 @@ class AppearanceConfig:
                              f"{self.hist_bins}")
 
 
-def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
-    """Bhattacharyya distance of two histograms that sum to 1 (0 same, 1 disjoint; NaN
-    if either is NaN)."""
-    bc = float(np.sum(np.sqrt(np.maximum(p, 0) * np.maximum(q, 0))))
-    return float(np.sqrt(max(0.0, 1.0 - bc))) if math.isfinite(bc) else math.nan
+def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float | np.ndarray:
+    """Bhattacharyya distance of histograms that sum to 1, along the last axis (0 same,
+    1 disjoint; NaN where either has a NaN).
+
+    Args:
+        p: (..., D) histograms.
+        q: (..., D) histograms (broadcast against ``p``).
+
+    Returns:
+        A float for two single histograms, else an array of the broadcast leading shape.
+    """
+    bc = np.sqrt(np.maximum(np.asarray(p, float), 0) * np.maximum(np.asarray(q, float), 0))
+    d = np.sqrt(np.maximum(0.0, 1.0 - bc.sum(-1)))  # NaN stays NaN through maximum
+    return float(d) if d.ndim == 0 else d
 
 
 def body_histograms(image: np.ndarray, xyxy: np.ndarray,
@@ -159,36 +168,25 @@ def body_histograms(image: np.ndarray, xyxy: np.ndarray,
 
 
 def row_histograms(tracklets: Tracklets, images: Iterable[tuple[int, np.ndarray]],
-                   config: AppearanceConfig = AppearanceConfig(),
-                   rows: np.ndarray | None = None) -> np.ndarray:
-    """Body histograms of tracklet rows.
+                   config: AppearanceConfig = AppearanceConfig()) -> np.ndarray:
+    """Body histograms of every tracklet row (:func:`body_histograms` per frame).
 
     Args:
         tracklets: Tracked people.
         images: ``(frame, BGR image)`` pairs, any order.
         config: Bins, least pixel count.
-        rows: (M,) the rows wanted (None: all); frames without one are skipped.
 
     Returns:
-        (N, D) histograms, NaN rows where none was wanted or usable (each box's
-        occluders are all the frame's boxes, wanted or not).
+        (N, D) histograms, NaN rows where no image came or none was usable.
     """
     order = np.argsort(tracklets.frame, kind="stable")
     f_sorted = tracklets.frame[order]
     hist = np.full((len(tracklets), int(np.prod(config.hist_bins))), np.nan, np.float32)
-    frames = None if rows is None else set(tracklets.frame[np.asarray(rows, int)].tolist())
     for f, img in images:
-        f = int(f)
-        if frames is not None and f not in frames:
-            continue
-        lo, hi = np.searchsorted(f_sorted, [f, f + 1])
+        lo, hi = np.searchsorted(f_sorted, [int(f), int(f) + 1])
         if hi > lo:
             sel = order[lo:hi]
             hist[sel] = body_histograms(img, tracklets.xyxy[sel], config)
-    if rows is not None:
-        keep = np.zeros(len(tracklets), bool)
-        keep[np.asarray(rows, int)] = True
-        hist[~keep] = np.nan
     return hist
 
 
@@ -261,11 +259,10 @@ def appearance_check(identities: Identities, tracklets: Tracklets, hist: np.ndar
         ref = h[ref_ok].mean(0)
         # the rows that look like the mean on their own make the reference (a minority
         # of another person's rows would draw the mean towards them)
-        own = np.sqrt(np.maximum(0.0, 1.0 - np.sqrt(np.maximum(h * ref, 0)).sum(1)))
-        if (ref_ok & (own <= thr)).any():
-            ref = h[ref_ok & (own <= thr)].mean(0)
-        dist = np.sqrt(np.maximum(0.0, 1.0 - np.sqrt(np.maximum(look * ref, 0)).sum(1)))
-        masked[rows[r_rev & seen & (dist > thr)]] = True
+        like = ref_ok & (bhattacharyya(h, ref) <= thr)
+        if like.any():
+            ref = h[like].mean(0)
+        masked[rows[r_rev & seen & (bhattacharyya(look, ref) > thr)]] = True
     if not masked.any():
         return identities
     tag = identities.tag_id.copy()
