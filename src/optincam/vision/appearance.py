@@ -56,8 +56,8 @@ class AppearanceConfig:
             tracker's ``gate_chi2``, 99% for 3 degrees of freedom).
         appearance_weight: Linking: weight of the Bhattacharyya distance in the link cost
             (the motion term is a chi-square: 20 makes the typical gap between one
-            person's and two people's clothes, about 0.25 against 0.6 on the real PETS
-            video, worth some 7 units).
+            person's and two people's clothes at a cut, medians about 0.23 against 0.57
+            on the real PETS video, ``benchmarks/linking.py``, worth some 7 units).
         margin: Linking: least amount every other candidate of either fragment must cost
             more (the tracker's ``contest_margin``).
         whole_every: Linking: every this many rows of a fragment (with its end rows) make

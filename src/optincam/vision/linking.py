@@ -5,8 +5,8 @@ people's heads overlap, :class:`~optincam.vision.kalman_tracker.KalmanTrackerPar
 ``contest_margin``) rather than risk handing it to the other person, so in crowds a
 person's track is cut every few seconds, and every cut costs the matcher evidence: a
 fragment must gather it again before it can be shown. From the boxes alone the cut is
-ambiguous (that is why it was cut; on the simulator the mutually nearest continuation by
-motion alone was the same person in only about 63% of the cuts), but the video shows the
+ambiguous (that is why it was cut: ``benchmarks/linking.py`` measures how many cuts the
+motion alone re-links safely, and how many the clothes do), but the video shows the
 clothes (:mod:`~optincam.vision.appearance`).
 
 A link from fragment ``a`` (ending) to fragment ``b`` (starting after it, within
