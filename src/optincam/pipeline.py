@@ -138,9 +138,19 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
     ground_config = config.ground
     if online:
         ground_config = replace(ground_config, smooth_lag_s=config.online.delay_s)
+    looks = (recording.video_path is not None and config.appearance.track
+             and tracker_config.method == "kalman"
+             and tracker_config.kalman.appearance_weight is not None)
     if detector_path is None and recording.detections is not None:
-        tracklets = track_people(recording.detections, recording.frames,
-                                 config=tracker_config)
+        t0 = time.perf_counter()
+        if looks:
+            tracklets = track_detections(recording.detections, recording.frames,
+                                         tracker_config, video_images(recording, frame_store),
+                                         config.appearance)
+        else:
+            tracklets = track_people(recording.detections, recording.frames,
+                                     config=tracker_config)
+        details["track_s"] = time.perf_counter() - t0
     else:
         if recording.video_path is None:
             raise InputFileError(recording.folder, "a detector needs the recording's video")
@@ -149,7 +159,9 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
             dets = detect_video_frames(detector, recording.video_path, recording.frames,
                                        frame_store, progress, details)
             t0 = time.perf_counter()
-            tracklets = track_detections(dets, recording.frames, tracker_config)
+            tracklets = track_detections(
+                dets, recording.frames, tracker_config,
+                video_images(recording, frame_store) if looks else None, config.appearance)
             details["track_s"] = time.perf_counter() - t0
         else:
             tracklets = track_people(detector, recording.frames,
@@ -183,27 +195,30 @@ def video_row_histograms(recording: Recording, tracklets: Tracklets, config: Run
     otherwise the video is decoded for this alone.
     """
     from optincam.vision.appearance import row_histograms
-    from optincam.vision.tracking import read_video_frames
 
     if recording.video_path is None:
         raise InputFileError(recording.folder, "the appearance check needs the video")
+    return row_histograms(tracklets, video_images(recording, store), config.appearance)
+
+
+def video_images(recording: Recording, store: FrameStore | None = None
+                 ) -> Iterator[tuple[int, np.ndarray]]:
+    """``(frame index, image)`` of the recording's video, in the order of its frames: from
+    ``store`` where it holds them all; else decoded in a reader thread, filling ``store``
+    where it is still empty (so masking reuses the frames)."""
+    from optincam.vision.tracking import read_video_frames
+
+    assert recording.video_path is not None
     frame_index = recording.frames.frame
     if store is not None and store.complete:
         assert store.frames is not None
-        images: Iterator[tuple[int, np.ndarray]] = (
-            (int(frame_index[i]), img) for i, img in enumerate(store.frames))
-    else:
-        fill = store if store is not None and store.rows_seen == 0 else None
-
-        def decoded() -> Iterator[tuple[int, np.ndarray]]:
-            for row, f, img in _prefetched(read_video_frames(recording.video_path,
-                                                             recording.frames)):
-                if fill is not None:
-                    fill.add(row, img)
-                yield int(f), img
-
-        images = decoded()
-    return row_histograms(tracklets, images, config.appearance)
+        yield from ((int(frame_index[i]), img) for i, img in enumerate(store.frames))
+        return
+    fill = store if store is not None and store.rows_seen == 0 else None
+    for row, f, img in _prefetched(read_video_frames(recording.video_path, recording.frames)):
+        if fill is not None:
+            fill.add(row, img)
+        yield int(f), img
 
 
 def link_tracklets(tracklets: Tracklets, hist: np.ndarray, config: RunConfig,

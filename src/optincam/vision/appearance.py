@@ -33,9 +33,14 @@ APPEARANCE_REASON = "appearance_changed"
 
 @dataclass(frozen=True)
 class AppearanceConfig:
-    """Appearance from the video: fragment linking and the appearance check.
+    """Appearance from the video: in the person tracker, fragment linking and the
+    appearance check.
 
     Attributes:
+        track: Runs of recordings with a video give the (Kalman) person tracker each
+            detection's body histogram, which joins its association cost
+            (``KalmanTrackerParams.appearance_weight``), offline and online (causal: the
+            frame's own image).
         link: Offline runs of recordings with a video re-link the tracker's fragments
             (:func:`~optincam.vision.linking.link_fragments`).
         link_online: Online runs do the causal form
@@ -66,6 +71,7 @@ class AppearanceConfig:
         min_pixels: Fewest unoccluded body pixels for a row's histogram.
     """
 
+    track: bool = True
     link: bool = True
     link_online: bool = False
     check: bool = True

@@ -27,8 +27,9 @@ in person heights (``accel_rel`` times the head size times ``exp(body_head_log_r
 Association per frame, each by a minimum-cost one-to-one assignment (Hungarian) on the
 negative log-likelihood ``d^2 + log det S`` (``d`` the Mahalanobis distance of the
 innovation, ``S`` its covariance), pairs with ``d^2 > gate_chi2`` excluded; the log-det
-term prefers a track that was seen recently over one that has coasted (ByteTrack-style
-stages):
+term prefers a track that was seen recently over one that has coasted; where the frame's
+image is given, plus ``appearance_weight`` times the Bhattacharyya distance between the
+track's look and the detection's body colour histogram (ByteTrack-style stages):
 
 1. confirmed tracks (seen or coasting) x detections with ``score >= score_threshold``;
 2. the confirmed tracks left x detections with ``low_score_threshold <= score`` left;
@@ -110,6 +111,16 @@ class KalmanTrackerParams:
             wrong person than the 2% goal allows, online recall rose with few; on the
             real PETS video online it helped nothing and revealed more wrong boxes
             (docs/RESULTS.md).
+        appearance_weight: Weight of the Bhattacharyya distance between a track's look
+            (a running mean of its detections' body colour histograms) and a detection's
+            in the association cost (added to ``d^2 + log det S`` inside the gate, so it
+            also enters the contest's regret); used where the step is given histograms
+            (``looks``), 0 where either look is unknown. Default 20, as the fragment
+            linking's (:class:`~optincam.vision.appearance.AppearanceConfig`): the gap
+            between one person's and two people's clothes, about 0.3, is then worth some 6
+            units, more than ``contest_margin``. None: motion alone.
+        appearance_rate: Weight of each associated detection's histogram in its track's
+            running look (default 0.1: about the last ten rows).
     """
 
     low_score_threshold: float = 0.35
@@ -128,6 +139,8 @@ class KalmanTrackerParams:
     max_coast_velocity_s: float = 0.5
     contest_margin: float | None = 4.0
     rescue_gate_chi2: float | None = None
+    appearance_weight: float | None = 20.0
+    appearance_rate: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("gate_chi2", "head_pos_sigma_px", "head_pos_sigma_rel",
@@ -138,6 +151,11 @@ class KalmanTrackerParams:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.contest_margin is not None and not self.contest_margin >= 0:
             raise ValueError("contest_margin must be >= 0 or None")
+        if self.appearance_weight is not None and not (
+                math.isfinite(self.appearance_weight) and self.appearance_weight >= 0):
+            raise ValueError("appearance_weight must be finite and >= 0, or None")
+        if not 0.0 < self.appearance_rate <= 1.0:
+            raise ValueError("appearance_rate must be in (0, 1]")
         if self.rescue_gate_chi2 is not None and not (
                 float(self.rescue_gate_chi2) >= float(self.gate_chi2)):
             # a narrower one would let a rival take a detection freed by the contest
@@ -217,6 +235,7 @@ class KalmanPersonTracker:
         self._hits = np.zeros(0, np.int64)
         self._t_upd = np.zeros(0)
         self._ratio = np.zeros(0)
+        self._look: np.ndarray | None = None
         self._t = -math.inf
         self._next_key = 0
         self._next_id = 0
@@ -253,13 +272,22 @@ class KalmanPersonTracker:
         C2 = C + (qa * d2)[:, :, None] * eye
         P[:, :3, :3], P[:, :3, 3:], P[:, 3:, :3], P[:, 3:, 3:] = A2, B2, np.swapaxes(B2, 1, 2), C2
 
-    def _costs(self, tracks: np.ndarray, z: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """(T, N) negative log-likelihood costs, ``_INF`` outside the gate."""
+    def _costs(self, tracks: np.ndarray, z: np.ndarray, r: np.ndarray,
+               looks: np.ndarray | None = None) -> np.ndarray:
+        """(T, N) negative log-likelihood costs, ``_INF`` outside the gate; plus
+        ``appearance_weight`` times the Bhattacharyya distance of the track's look and the
+        detection's (``looks``: (N, D), NaN rows unknown; 0 where either is unknown)."""
         if len(tracks) == 0 or len(z) == 0:
             return np.full((len(tracks), len(z)), _INF)
         d2, S = self._innovations(tracks, z, r)
         logdet = np.log(np.maximum(np.linalg.det(S), 1e-300))
         cost = d2 + logdet
+        w = self.params.appearance_weight
+        if w is not None and looks is not None and self._look is not None:
+            from optincam.vision.appearance import bhattacharyya
+
+            b = bhattacharyya(self._look[tracks][:, None, :], looks[None, :, :])
+            cost = cost + w * np.nan_to_num(np.asarray(b, float), nan=0.0)
         return np.where(d2 <= self.params.gate_chi2, cost, _INF)
 
     def _update(self, tracks: np.ndarray, z: np.ndarray, r: np.ndarray, t: float) -> None:
@@ -274,8 +302,8 @@ class KalmanPersonTracker:
         self._t_upd[tracks] = t
         self._hits[tracks] += 1
 
-    def _spawn(self, z: np.ndarray, r: np.ndarray, t: float, ratio: np.ndarray
-               ) -> np.ndarray:
+    def _spawn(self, z: np.ndarray, r: np.ndarray, t: float, ratio: np.ndarray,
+               looks: np.ndarray | None = None) -> np.ndarray:
         p = self.params
         n = len(z)
         x = np.zeros((n, 6))
@@ -294,12 +322,16 @@ class KalmanPersonTracker:
         self._hits = np.concatenate([self._hits, np.ones(n, np.int64)])
         self._t_upd = np.concatenate([self._t_upd, np.full(n, t)])
         self._ratio = np.concatenate([self._ratio, ratio])
+        if self._look is not None:
+            new = np.full((n, self._look.shape[1]), np.nan) if looks is None else looks
+            self._look = np.concatenate([self._look, new])
         return keys
 
     # ---------------------------------------------------------------- step
     def step(self, t_s: float, xyxy: np.ndarray, scores: np.ndarray,
              heads_xyxy: np.ndarray | None = None,
-             synthetic: np.ndarray | None = None) -> StepOutput:
+             synthetic: np.ndarray | None = None,
+             looks: np.ndarray | None = None) -> StepOutput:
         """Track one frame.
 
         Args:
@@ -309,6 +341,8 @@ class KalmanPersonTracker:
             heads_xyxy: (N, 4) their head boxes, NaN rows for none (None: no heads).
             synthetic: (N,) bool, boxes synthesised from a head (person boxes of synthetic
                 rows are not used to learn the body-to-head ratio).
+            looks: (N, D) appearance histograms of the detections (NaN rows: unknown),
+                used with ``appearance_weight``; None: motion alone.
 
         Returns:
             Per detection the tracklet key and the track's id (-1 where none).
@@ -320,6 +354,12 @@ class KalmanPersonTracker:
             raise ValueError(f"frame times must increase: {t_s} after {self._t}")
         n = len(xyxy)
         syn = np.zeros(n, bool) if synthetic is None else np.asarray(synthetic, bool)
+        if p.appearance_weight is None or looks is None:
+            looks = None
+        else:
+            looks = np.asarray(looks, float).reshape(n, -1)
+            if self._look is None:
+                self._look = np.full((len(self._key), looks.shape[1]), np.nan)
         z, r = measurements(xyxy, heads_xyxy, p)
         ok = np.isfinite(z).all(1) & np.isfinite(scores)
         b = np.asarray(xyxy, float).reshape(-1, 4)
@@ -343,7 +383,7 @@ class KalmanPersonTracker:
             di = np.flatnonzero(det_sel & free)
             if len(ti) == 0 or len(di) == 0:
                 return
-            cost = self._costs(ti, z[di], r[di])
+            cost = self._costs(ti, z[di], r[di], None if looks is None else looks[di])
             if not (cost < _INF).any():
                 return
             a, b = linear_sum_assignment(cost)
@@ -362,7 +402,7 @@ class KalmanPersonTracker:
             ti = np.arange(len(self._key))
             di = np.flatnonzero(ok)
             C = np.full((len(ti), n), _INF)
-            C[:, di] = self._costs(ti, z[di], r[di])
+            C[:, di] = self._costs(ti, z[di], r[di], None if looks is None else looks[di])
             c = C[mt, md]
             # regret of each association: the cheapest change of the joint hypothesis
             # that undoes it -- swapping partners with another associated pair, or taking
@@ -401,6 +441,14 @@ class KalmanPersonTracker:
                 ti = mt[learn]
                 self._ratio[ti] += lr * (log_h[md][learn] - z[md][learn, 2] - self._ratio[ti])
             det_key[md] = self._key[mt]
+            if looks is not None and self._look is not None:
+                lk = looks[md]
+                have = np.isfinite(lk).all(1)
+                old = self._look[mt]
+                known = np.isfinite(old).all(1)
+                a = p.appearance_rate
+                new = np.where(known[:, None], (1 - a) * old + a * lk, lk)
+                self._look[mt[have]] = new[have]
         # tentative tracks that missed this frame die; confirmed ones after lost_track_s
         alive = ~(~confirmed & track_free) & (float(t_s) - self._t_upd <= self.lost_track_s + 1e-9)
         # confirm
@@ -414,7 +462,8 @@ class KalmanPersonTracker:
         if len(spawn):
             ratio = np.where(has_head[spawn] & ~syn[spawn], log_h[spawn] - z[spawn, 2],
                              p.body_head_log_ratio)
-            det_key[spawn] = self._spawn(z[spawn], r[spawn], float(t_s), ratio)
+            det_key[spawn] = self._spawn(z[spawn], r[spawn], float(t_s), ratio,
+                                         None if looks is None else looks[spawn])
             if self.min_hits <= 1:
                 for k in det_key[spawn]:
                     i = int(np.flatnonzero(self._key == k)[0])
@@ -461,3 +510,5 @@ class KalmanPersonTracker:
         self._x, self._P, self._key = self._x[m], self._P[m], self._key[m]
         self._id, self._hits, self._t_upd = self._id[m], self._hits[m], self._t_upd[m]
         self._ratio = self._ratio[m]
+        if self._look is not None:
+            self._look = self._look[m]

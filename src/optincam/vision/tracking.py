@@ -30,14 +30,17 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from optincam.io.tables import Detections, Frames, Tracklets
+
+if TYPE_CHECKING:
+    from optincam.vision.appearance import AppearanceConfig
 from optincam.vision.detectors import Detector, SavedDetections
 from optincam.vision.kalman_tracker import KalmanPersonTracker, KalmanTrackerParams
 from optincam.vision.pairing import BodyProportions, PairedPersons, PairingConfig, pair_heads
@@ -165,8 +168,8 @@ class PersonTracker:
 
     # ------------------------------------------------------------------ core step
     def _step(self, t_s: float, xyxy: np.ndarray, scores: np.ndarray,
-              synthetic: np.ndarray | None = None, heads: np.ndarray | None = None
-              ) -> _StepResult:
+              synthetic: np.ndarray | None = None, heads: np.ndarray | None = None,
+              looks: np.ndarray | None = None) -> _StepResult:
         n = len(xyxy)
         if not math.isfinite(t_s):
             raise ValueError(f"frame time must be finite, got {t_s}")
@@ -176,7 +179,8 @@ class PersonTracker:
         if self._kalman is not None:
             out = self._kalman.step(float(t_s), np.asarray(xyxy, float).reshape(-1, 4),
                                     np.asarray(scores, float).reshape(-1), heads,
-                                    None if synthetic is None else np.asarray(synthetic) > 0)
+                                    None if synthetic is None else np.asarray(synthetic) > 0,
+                                    looks)
             return _StepResult(key=out.key, track_id=out.track_id)
         import supervision as sv
 
@@ -357,17 +361,29 @@ def detect_video(detector: Detector, frames: Frames, video_path: str | Path | No
 
 
 def track_detections(detections: Detections, frames: Frames,
-                     config: PersonTrackerConfig = PersonTrackerConfig()) -> Tracklets:
+                     config: PersonTrackerConfig = PersonTrackerConfig(),
+                     images: Iterable[tuple[int, np.ndarray]] | None = None,
+                     appearance: AppearanceConfig | None = None) -> Tracklets:
     """Offline tracking of a whole recording's detections.
 
     Heads are paired with persons per frame; with ``config.backfill`` a track's rows
     from before OC-SORT confirmed it carry its id; rows of tracks never confirmed are
     dropped.
 
+    With ``images`` (and the Kalman tracker with ``appearance_weight`` set) each
+    detection's body colour histogram
+    (:func:`~optincam.vision.appearance.body_histograms`, over the frame's paired person
+    boxes) joins the association cost: the tracker then tells apart people whose motion
+    alone would contest each other (fewer cut tracks, fewer switches). Causal: frame
+    ``f``'s association sees only frame ``f``'s image and the tracks' looks so far.
+
     Args:
         detections: All frames' detections (frames not in ``frames`` are ignored).
         frames: The recording's frames (times).
         config: Parameters.
+        images: ``(frame index, BGR image)`` for the rows of ``frames``, in order (None:
+            motion alone). Where it ends early, the remaining frames use motion alone.
+        appearance: Histogram settings (bins, least pixels; defaults when None).
 
     Returns:
         Tracklets sorted by frame then track id (ground positions not yet made).
@@ -383,13 +399,31 @@ def track_detections(detections: Detections, frames: Frames,
         for pp in paired:
             props.add(pp)
     confirmed_at: dict[int, float] = {}
+    image_iter = None
+    if images is not None and config.method == "kalman" \
+            and config.kalman.appearance_weight is not None:
+        from optincam.vision.appearance import AppearanceConfig as _Appearance
+        from optincam.vision.appearance import body_histograms
+
+        appearance = appearance if appearance is not None else _Appearance()
+        image_iter = iter(images)
     for f, t, pp in zip(frames.frame.tolist(), frames.t_s.tolist(), paired, strict=True):
         if learn:
             if not config.backfill:  # causal: the frames so far
                 props.add(pp)
             pp = props.resynthesise(pp)
         xyxy, sc, heads, syn = pp.xyxy, pp.score, pp.head_xyxy, pp.synthetic.astype(float)
-        res = tracker._step(t, xyxy, sc, syn, heads)
+        looks = None
+        if image_iter is not None:
+            nxt = next(image_iter, None)
+            if nxt is None:  # the video ended early (read_video_frames warned): motion
+                image_iter = None
+            else:
+                if int(nxt[0]) != int(f):
+                    raise ValueError(f"images out of step with the frames: image of frame "
+                                     f"{nxt[0]} given for frame {f}")
+                looks = body_histograms(nxt[1], xyxy, appearance)
+        res = tracker._step(t, xyxy, sc, syn, heads, looks)
         if len(tracker.key_to_id) > len(confirmed_at):
             for k in list(tracker.key_to_id)[len(confirmed_at):]:
                 confirmed_at[int(k)] = float(t)
