@@ -9,8 +9,10 @@ Steps:
    points (z = 0). K has square pixels and the principal point at the image centre; the
    focal length and k1 are found by a small Nelder-Mead search minimising the RMS
    reprojection error of ``estimate_pose_points`` (solvePnP) at each candidate.
-2. YOLOX-Nano (416x416) on every frame, OC-SORT person tracking
-   (``track_detections``), foot-point ground positions (``ground_positions``).
+2. YOLOX-Nano (416x416) on every frame, person tracking (``track_detections``; the
+   default Kalman tracker with each frame's colour histograms as the pipeline does where a
+   recording has a video, ``--no-looks`` for motion alone; ``--method ocsort``), foot-point
+   ground positions (``ground_positions``).
    Frame times are ``frame / 7`` s: PETS was recorded at about 7 fps although the
    container says 10 (field notes).
 3. Metrics against ``gt.txt`` (boxes flag 1; flag-0 boxes are ignore regions): detection
@@ -50,7 +52,12 @@ from optincam.sim.pets import calibrate_from_points, calibration_points, read_gt
 from optincam.vision.detectors import YoloxDetector
 from optincam.vision.ground import GroundConfig, ground_positions
 from optincam.vision.kalman_tracker import KalmanTrackerParams
-from optincam.vision.tracking import PersonTrackerConfig, detect_video, track_detections
+from optincam.vision.tracking import (
+    PersonTrackerConfig,
+    detect_video,
+    read_video_frames,
+    track_detections,
+)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DEFAULT_DATA = SHARED / "data" / "pets2009_s2l1"
@@ -72,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--contest-margin", type=float,
                     default=KalmanTrackerParams.contest_margin,
                     help="the Kalman tracker's contest margin (see vision/kalman_tracker.py)")
+    ap.add_argument("--no-looks", action="store_true",
+                    help="the Kalman tracker without the frames' colour histograms (motion "
+                         "alone, as where a recording has no video)")
     ap.add_argument("--calib-frames", type=int, nargs="+",
                     default=[0, 100, 200, 300, 400, 500, 600, 700])
     args = ap.parse_args(argv)
@@ -111,12 +121,15 @@ def main(argv: list[str] | None = None) -> int:
                               lost_track_s=args.lost_track_s, frame_rate_hz=FPS,
                               method=args.method,
                               kalman=KalmanTrackerParams(contest_margin=args.contest_margin))
+    images = None if args.no_looks else (
+        (f, img) for _, f, img in read_video_frames(video, frames))
     t0 = time.perf_counter()
-    tracks = track_detections(dets, frames, cfg)
+    tracks = track_detections(dets, frames, cfg, images=images)
     t_trk = time.perf_counter() - t0
     tracks = ground_positions(tracks, cam, config=GroundConfig())
     print(f"{n_frames} frames: detector {1000 * t_det / n_frames:.1f} ms/frame "
-          f"({len(dets)} boxes >= {args.det_threshold}), tracker "
+          f"({len(dets)} boxes >= {args.det_threshold}), tracker"
+          f"{'' if args.no_looks else ' (decoding and histograms included)'} "
           f"{1000 * t_trk / n_frames:.2f} ms/frame, {len(np.unique(tracks.track_id))} tracks, "
           f"{len(tracks)} rows")
 

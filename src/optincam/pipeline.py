@@ -115,6 +115,15 @@ def person_tracker_config(config: RunConfig, online: bool) -> PersonTrackerConfi
                                   rescue_gate_chi2=config.online.rescue_gate_chi2))
 
 
+def tracker_uses_looks(recording: Recording, config: RunConfig, online: bool) -> bool:
+    """Whether the person tracker adds the detections' body histograms to its association
+    (``config.appearance.track``, a video, the Kalman tracker with an
+    ``appearance_weight``)."""
+    tc = person_tracker_config(config, online)
+    return (recording.video_path is not None and config.appearance.track
+            and tc.method == "kalman" and tc.kalman.appearance_weight is not None)
+
+
 def make_tracklets(recording: Recording, calibration: Calibration, config: RunConfig,
                    detector_path: str | Path | None = None,
                    progress: Progress | None = None, online: bool = False, *,
@@ -127,7 +136,9 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
     An image detector runs over the video with decoding in a reader thread
     (:func:`detect_video_frames`); ``frame_store`` keeps the decoded frames for masking.
     ``details`` gets the sub-stage times (``detect_s``, ``decode_wait_s``, ``track_s``,
-    ``ground_s``) where they apply."""
+    ``ground_s``) where they apply. Where :func:`tracker_uses_looks`, the tracker gets
+    each frame's image (from ``frame_store`` where it holds them all, else decoded, filling
+    an empty ``frame_store``); ``track_s`` then includes the decoding and histograms."""
     from optincam.vision.detectors import load_detector
     from optincam.vision.ground import ground_positions
     from optincam.vision.tracking import track_detections, track_people
@@ -138,9 +149,7 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
     ground_config = config.ground
     if online:
         ground_config = replace(ground_config, smooth_lag_s=config.online.delay_s)
-    looks = (recording.video_path is not None and config.appearance.track
-             and tracker_config.method == "kalman"
-             and tracker_config.kalman.appearance_weight is not None)
+    looks = tracker_uses_looks(recording, config, online)
     if detector_path is None and recording.detections is not None:
         t0 = time.perf_counter()
         if looks:
@@ -362,6 +371,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
             "tags": len(tag_tracks.tag_ids),
             "nlos_decisions": int(tag_tracks.nlos.sum()),
             "tracklets": int(len(tracklets.track_ids)),
+            "tracker_looks": tracker_uses_looks(recording, config, online),
             "fragment_links": n_links,
             "tracklet_rows": len(tracklets),
             "identity_rows": len(identities),

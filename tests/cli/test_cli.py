@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from optincam.cli.main import main
+from optincam.io.recording import load_recording
 from optincam.io.tables import Identities, TagTracks, Tracklets
+from optincam.vision.tracking import track_people
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +59,7 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     # offline with a video: the tracker's fragments were re-linked by appearance; every
     # fragment lies under one track, and a track's fragments follow one another
     assert isinstance(summary["counts"]["fragment_links"], int)
+    assert summary["counts"]["tracker_looks"] is True
     assert {"appearance", "linking", "appearance_check"} <= set(summary["timings_s"])
     frag = np.asarray(tracklets.extra["fragment_id"], float).astype(int)
     assert summary["counts"]["fragment_links"] == len(np.unique(frag)) - len(
@@ -181,7 +184,8 @@ def test_masked_video_hides_unrevealed_people(recording, tmp_path):
 
 def test_appearance_can_be_turned_off(recording, tmp_path):
     cfg = tmp_path / "config.json"
-    cfg.write_text(json.dumps({"appearance": {"link": False, "check": False}}))
+    cfg.write_text(json.dumps({"appearance": {"track": False, "link": False,
+                                              "check": False}}))
     run = tmp_path / "run"
     assert main(["run", str(recording), "--calibration",
                  str(recording / "calibration_true.json"), "--out", str(run), "--no-video",
@@ -189,4 +193,12 @@ def test_appearance_can_be_turned_off(recording, tmp_path):
     summary = json.loads((run / "run.json").read_text())
     assert summary["counts"]["fragment_links"] is None
     assert not {"appearance", "linking", "appearance_check"} & set(summary["timings_s"])
-    assert "fragment_id" not in Tracklets.from_csv(run / "tracklets.csv").extra
+    tracklets = Tracklets.from_csv(run / "tracklets.csv")
+    assert "fragment_id" not in tracklets.extra
+    # the tracker used motion alone: the tracks of the detections without any video
+    assert summary["counts"]["tracker_looks"] is False
+    rec = load_recording(recording)
+    motion = track_people(rec.detections, rec.frames)
+    order = np.lexsort((motion.track_id, motion.frame))
+    np.testing.assert_array_equal(tracklets.track_id, motion.track_id[order])
+    np.testing.assert_array_equal(tracklets.frame, motion.frame[order])

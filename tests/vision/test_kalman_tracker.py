@@ -321,3 +321,80 @@ def test_rescue_gate_is_validated():
         KalmanTrackerParams(rescue_gate_chi2=0.0)
     with pytest.raises(ValueError, match="gate_chi2"):
         KalmanTrackerParams(rescue_gate_chi2=10.0)  # narrower than the gate (11.3)
+
+
+# ---------------------------------------------------------------- appearance
+def _look(bin_: int, d: int = 128) -> np.ndarray:
+    h = np.zeros(d)
+    h[bin_] = 1.0
+    return h
+
+
+def run_looks(tracker: KalmanPersonTracker,
+              frames: list[list[tuple[np.ndarray, np.ndarray]]],
+              looks: list[np.ndarray] | None) -> list[np.ndarray]:
+    """As :func:`run`, each frame's detections with the histograms ``looks[k]``."""
+    out = []
+    for k, dets in enumerate(frames):
+        b = np.array([d[0] for d in dets]).reshape(-1, 4)
+        h = np.array([d[1] for d in dets]).reshape(-1, 4)
+        out.append(tracker.step(k / FPS, b, np.full(len(b), 0.9), h,
+                                looks=None if looks is None else looks[k]).key)
+    return out
+
+
+def _meeting(k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Two people of one size walk into each other's place (as in the contest test)."""
+    return [person(200 + 8.0 * k, 100, 24.0), person(520 - 8.0 * k, 100, 24.0)]
+
+
+def test_distinct_clothes_carry_both_tracks_through_a_contested_meeting():
+    """Where motion alone contests the association (and cuts both tracks), differently
+    dressed people keep one track each, the right one, through the meeting."""
+    frames = [_meeting(k) for k in range(40)]
+    looks = [np.stack([_look(0), _look(37)]) for _ in frames]
+    keys = run_looks(KalmanPersonTracker(), frames, looks)
+    assert len({int(k[0]) for k in keys}) == 1 and len({int(k[1]) for k in keys}) == 1
+    assert int(keys[0][0]) != int(keys[0][1])
+    cut = run_looks(KalmanPersonTracker(), frames, None)
+    assert len({int(k[0]) for k in cut}) > 1  # motion alone cuts
+
+
+def test_same_or_unknown_looks_leave_the_motion_decisions_unchanged():
+    """Identical histograms (distance 0) and unknown ones (NaN) add nothing: the keys are
+    those of motion alone; so is a tracker with appearance_weight None given looks."""
+    frames = [_meeting(k) for k in range(40)]
+    ref = run_looks(KalmanPersonTracker(), frames, None)
+    same = [np.stack([_look(3), _look(3)]) for _ in frames]
+    unknown = [np.full((2, 128), np.nan) for _ in frames]
+    for looks, params in ((same, KalmanTrackerParams()), (unknown, KalmanTrackerParams()),
+                          ([np.stack([_look(0), _look(37)]) for _ in frames],
+                           KalmanTrackerParams(appearance_weight=None))):
+        keys = run_looks(KalmanPersonTracker(params), frames, looks)
+        assert all(np.array_equal(a, b) for a, b in zip(keys, ref, strict=True))
+
+
+def test_looks_never_associate_beyond_the_motion_gate():
+    """A person vanishes and someone dressed the same appears far away: a new track."""
+    frames = [[person(200 + 5.0 * k, 100, 24.0)] for k in range(10)]
+    frames += [[person(700 + 5.0 * k, 100, 24.0)] for k in range(10)]
+    looks = [_look(0)[None] for _ in frames]
+    keys = run_looks(KalmanPersonTracker(), frames, looks)
+    assert int(keys[5][0]) != int(keys[15][0])
+
+
+def test_a_track_keeps_a_running_look_of_its_detections():
+    """The track's look is the running mean of its detections' histograms, each new one
+    weighted ``appearance_rate``."""
+    tr = KalmanPersonTracker(KalmanTrackerParams(appearance_rate=0.5))
+    frames = [[person(200 + 5.0 * k, 100, 24.0)] for k in range(3)]
+    run_looks(tr, frames, [_look(0)[None], _look(1)[None], _look(1)[None]])
+    assert tr._look is not None
+    np.testing.assert_allclose(tr._look[0, :2], [0.25, 0.75])
+
+
+def test_appearance_parameters_are_validated():
+    with pytest.raises(ValueError, match="appearance_weight"):
+        KalmanTrackerParams(appearance_weight=-1.0)
+    with pytest.raises(ValueError, match="appearance_rate"):
+        KalmanTrackerParams(appearance_rate=0.0)

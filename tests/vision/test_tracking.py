@@ -171,3 +171,53 @@ def test_track_people_reads_the_video(tmp_path: Path) -> None:
         track_people(_FakeDetector(), frames)
     with pytest.raises(FileNotFoundError):
         track_people(_FakeDetector(), frames, tmp_path / "missing.avi")
+
+
+def _dressed_meeting(n_frames: int = 40) -> tuple[Detections, Frames, list[np.ndarray]]:
+    """Two people of one size walk into each other's place (motion alone contests the
+    association where they meet), the one further away dressed red, the nearer one (a
+    little lower in the image, drawn over the other) blue; the frames' images."""
+    f = np.arange(n_frames)[:, None]
+    cx = np.stack([200 + 8.0 * f[:, 0], 520 - 8.0 * f[:, 0]], 1)
+    top = np.stack([np.full(n_frames, 100.0), np.full(n_frames, 102.0)], 1)
+    hw = 24.0
+    heads = np.stack([cx - hw / 2, top, cx + hw / 2, top + 1.2 * hw], -1)
+    boxes = np.stack([cx - 1.4 * hw, top, cx + 1.4 * hw, top + 8 * 1.2 * hw], -1)
+    images = []
+    for k in range(n_frames):
+        img = np.full((400, 760, 3), 90, np.uint8)
+        for i, colour in enumerate(((30, 30, 220), (220, 60, 30))):  # BGR: red, blue
+            x0, y0, x1, y1 = boxes[k, i].astype(int)
+            img[y0:y1, x0:x1] = colour
+        images.append(img)
+    frames = Frames(frame=np.arange(n_frames), t_s=np.arange(n_frames) / FPS)
+    return _detections(boxes, heads), frames, images
+
+
+def test_the_frames_images_let_the_tracker_tell_two_people_apart() -> None:
+    """Motion alone cuts both tracks where the two meet; with the images each person
+    keeps one track through the meeting, on its own rows."""
+    dets, frames, images = _dressed_meeting()
+    motion = track_detections(dets, frames)
+    looks = track_detections(dets, frames, images=zip(frames.frame.tolist(), images, strict=True))
+    assert len(np.unique(motion.track_id)) > 2
+    assert len(np.unique(looks.track_id)) == 2
+    for tid in np.unique(looks.track_id):
+        cx = 0.5 * (looks.xyxy[looks.track_id == tid, 0] + looks.xyxy[looks.track_id == tid, 2])
+        assert (np.all(np.diff(cx) > 0) or np.all(np.diff(cx) < 0))  # one walker each
+    # OC-SORT has no use for them: same tracks as without
+    oc = PersonTrackerConfig(method="ocsort")
+    np.testing.assert_array_equal(
+        track_detections(dets, frames, oc,
+                         images=zip(frames.frame.tolist(), images, strict=True)).track_id,
+        track_detections(dets, frames, oc).track_id)
+
+
+def test_images_out_of_step_are_refused_and_a_short_video_falls_back_to_motion() -> None:
+    dets, frames, images = _dressed_meeting()
+    with pytest.raises(ValueError, match="out of step"):
+        track_detections(dets, frames, images=zip([1] * len(images), images, strict=True))
+    # images for the first 10 frames only (the meeting is later): motion alone from there
+    short = track_detections(dets, frames, images=zip(range(10), images[:10], strict=True))
+    motion = track_detections(dets, frames)
+    np.testing.assert_array_equal(short.track_id, motion.track_id)
