@@ -116,10 +116,9 @@ def test_online_run_is_causal_and_writes_outputs(recording, tmp_path):
                  "--no-video", "--quiet"]) == 0
     summary = json.loads((run / "run.json").read_text())
     assert summary["mode"] == "online" and not (run / "masked.mp4").exists()
-    assert summary["counts"]["fragment_links"] is None  # online linking is off by default
-    # the video is there (not written): the causal appearance check still runs
-    assert "appearance_check" in summary["timings_s"]
-    assert "linking" not in summary["timings_s"]
+    # the video is there (not written): the causal linking and appearance check run
+    assert isinstance(summary["counts"]["fragment_links"], int)
+    assert {"linking", "appearance_check"} <= set(summary["timings_s"])
 
 
 def test_bad_inputs_give_a_message_and_exit_2(recording, tmp_path, capsys):

@@ -44,10 +44,11 @@ class AppearanceConfig:
         link: Offline runs of recordings with a video re-link the tracker's fragments
             (:func:`~optincam.vision.linking.link_fragments`).
         link_online: Online runs do the causal form
-            (:func:`~optincam.vision.linking.link_fragments_online`). Off: on the
-            simulator's development scenes it added little online recall (the filtered tag
-            states, not the cuts, hold the online carrier back) and more scenes above 2%
-            misidentified (docs/RESULTS.md).
+            (:func:`~optincam.vision.linking.link_fragments_online`). On since session 10:
+            with the tracker's own looks (``track``) its links added online recall on the
+            simulator's development scenes without more misidentification (without
+            ``track`` it had added little recall and more scenes above 2% misidentified,
+            session 9; docs/RESULTS.md).
         check: Mask revealed rows whose look departs from their track's
             (:func:`appearance_check`), offline and online, where there is a video.
         check_threshold: Largest Bhattacharyya distance between a row's (windowed) look
@@ -73,7 +74,7 @@ class AppearanceConfig:
 
     track: bool = True
     link: bool = True
-    link_online: bool = False
+    link_online: bool = True
     check: bool = True
     check_threshold: float = 0.6
     check_window_rows: int = 5
