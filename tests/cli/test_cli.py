@@ -201,3 +201,52 @@ def test_appearance_can_be_turned_off(recording, tmp_path):
     order = np.lexsort((motion.track_id, motion.frame))
     np.testing.assert_array_equal(tracklets.track_id, motion.track_id[order])
     np.testing.assert_array_equal(tracklets.frame, motion.frame[order])
+
+
+def _cut_recording(src, dst, n_frames: int):
+    """A copy of the recording that ends before frame ``n_frames`` (frames, detections
+    and UWB readings cut there; the video file kept whole: only the listed frames are
+    read)."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    t_end = float(np.loadtxt(src / "frames.csv", delimiter=",", skiprows=1)[n_frames, 1])
+    for name, keep in (("frames.csv", lambda r: int(r[0]) < n_frames),
+                       ("detections.csv", lambda r: int(r[0]) < n_frames),
+                       ("uwb.csv", lambda r: float(r[0]) < t_end)):
+        lines = (src / name).read_text().splitlines()
+        rows = [ln for ln in lines[1:] if keep(ln.split(","))]
+        (dst / name).write_text("\n".join([lines[0], *rows]) + "\n")
+    return dst
+
+
+def test_the_whole_online_run_is_causal(tmp_path):
+    """Online at delay 0, with the video (the tracker's looks, online linking and the
+    appearance check all run): every frame of the recording cut at frame 200 is decided
+    exactly as in the whole recording, its revealed rows and reasons included."""
+    rec = tmp_path / "rec"
+    assert main(["simulate", "--out", str(rec), "--people", "3", "--tags", "1",
+                 "--seconds", "30", "--seed", "1"]) == 0
+    # the simulator's own noise is too confident for its heavy-tailed NLoS errors (the
+    # calibration's CMA-ES inflates it likewise): wider R, so that someone is revealed
+    cal = json.loads((rec / "calibration_true.json").read_text())
+    for key in ("R_los", "R_nlos"):
+        cal["ukf"][key] = [16.0 * v for v in cal["ukf"][key]]
+    (tmp_path / "calibration.json").write_text(json.dumps(cal))
+    cut = _cut_recording(rec, tmp_path / "cut", 200)
+    runs = {}
+    for name, folder in (("whole", rec), ("cut", cut)):
+        out = tmp_path / f"run_{name}"
+        assert main(["run", str(folder), "--calibration", str(tmp_path / "calibration.json"),
+                     "--out", str(out), "--online", "--no-video", "--quiet"]) == 0
+        summary = json.loads((out / "run.json").read_text())
+        assert summary["counts"]["tracker_looks"] is True
+        assert {"linking", "appearance_check"} <= set(summary["timings_s"])
+        runs[name] = Identities.from_csv(out / "identities.csv")
+    whole, part = runs["whole"], runs["cut"]
+    early = whole.frame < 200
+    assert part.frame.max() == 199 and early.sum() == len(part)
+    for col in ("frame", "track_id", "tag_id"):
+        np.testing.assert_array_equal(getattr(whole, col)[early], getattr(part, col))
+    np.testing.assert_array_equal(whole.extra["mask_reason"][early], part.extra["mask_reason"])
+    assert (part.tag_id != "").sum() > 50  # people are shown: the comparison means something
