@@ -385,16 +385,24 @@ def test_looks_never_associate_beyond_the_motion_gate():
 
 def test_a_track_keeps_a_running_look_of_its_detections():
     """The track's look is the running mean of its detections' histograms, each new one
-    weighted ``appearance_rate``."""
-    tr = KalmanPersonTracker(KalmanTrackerParams(appearance_rate=0.5))
-    frames = [[person(200 + 5.0 * k, 100, 24.0)] for k in range(3)]
-    run_looks(tr, frames, [_look(0)[None], _look(1)[None], _look(1)[None]])
-    assert tr._look is not None
-    np.testing.assert_allclose(tr._look[0, :2], [0.25, 0.75])
+    weighted ``1 - exp(-dt / appearance_memory_s)``: the same memory in time at 10 and at
+    30 frames per second."""
+    looks = {}
+    for fps in (10.0, 30.0):
+        tr = KalmanPersonTracker(KalmanTrackerParams(appearance_memory_s=1.0))
+        n = int(fps) + 1  # one second of frames after the first
+        for k in range(n):
+            box, head = person(200 + 50.0 * k / fps, 100, 24.0)
+            tr.step(k / fps, box[None], np.full(1, 0.9), head[None],
+                    looks=_look(0 if k == 0 else 1)[None])
+        assert tr._look is not None
+        looks[fps] = tr._look[0, :2]
+    np.testing.assert_allclose(looks[10.0], [np.exp(-1.0), 1 - np.exp(-1.0)], atol=1e-9)
+    np.testing.assert_allclose(looks[30.0], looks[10.0], atol=1e-9)
 
 
 def test_appearance_parameters_are_validated():
     with pytest.raises(ValueError, match="appearance_weight"):
         KalmanTrackerParams(appearance_weight=-1.0)
-    with pytest.raises(ValueError, match="appearance_rate"):
-        KalmanTrackerParams(appearance_rate=0.0)
+    with pytest.raises(ValueError, match="appearance_memory_s"):
+        KalmanTrackerParams(appearance_memory_s=0.0)

@@ -119,8 +119,10 @@ class KalmanTrackerParams:
             linking's (:class:`~optincam.vision.appearance.AppearanceConfig`): the gap
             between one person's and two people's clothes, about 0.3, is then worth some 6
             units, more than ``contest_margin``. None: motion alone.
-        appearance_rate: Weight of each associated detection's histogram in its track's
-            running look (default 0.1: about the last ten rows).
+        appearance_memory_s: Time constant of a track's running look: each associated
+            detection's histogram is weighted ``1 - exp(-dt / appearance_memory_s)``,
+            ``dt`` the time since the previous frame (default 1 s: 0.095 per row at 10
+            fps, 0.033 at 30 fps, the same memory in time at any frame rate).
     """
 
     low_score_threshold: float = 0.35
@@ -140,7 +142,7 @@ class KalmanTrackerParams:
     contest_margin: float | None = 4.0
     rescue_gate_chi2: float | None = None
     appearance_weight: float | None = 20.0
-    appearance_rate: float = 0.1
+    appearance_memory_s: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("gate_chi2", "head_pos_sigma_px", "head_pos_sigma_rel",
@@ -154,8 +156,8 @@ class KalmanTrackerParams:
         if self.appearance_weight is not None and not (
                 math.isfinite(self.appearance_weight) and self.appearance_weight >= 0):
             raise ValueError("appearance_weight must be finite and >= 0, or None")
-        if not 0.0 < self.appearance_rate <= 1.0:
-            raise ValueError("appearance_rate must be in (0, 1]")
+        if not (math.isfinite(self.appearance_memory_s) and self.appearance_memory_s > 0):
+            raise ValueError("appearance_memory_s must be finite and > 0")
         if self.rescue_gate_chi2 is not None and not (
                 float(self.rescue_gate_chi2) >= float(self.gate_chi2)):
             # a narrower one would let a rival take a detection freed by the contest
@@ -368,6 +370,7 @@ class KalmanPersonTracker:
         if heads_xyxy is not None:
             hb = np.asarray(heads_xyxy, float).reshape(-1, 4)
             has_head = np.isfinite(hb).all(1) & (hb[:, 2] > hb[:, 0]) & (hb[:, 3] > hb[:, 1])
+        frame_dt = float(t_s) - self._t if math.isfinite(self._t) else 0.0
         self._predict(float(t_s))
         det_key = np.full(n, -1, np.int64)
         confirmed = self._id >= 0
@@ -446,7 +449,7 @@ class KalmanPersonTracker:
                 have = np.isfinite(lk).all(1)
                 old = self._look[mt]
                 known = np.isfinite(old).all(1)
-                a = p.appearance_rate
+                a = 1.0 - math.exp(-frame_dt / p.appearance_memory_s)
                 new = np.where(known[:, None], (1 - a) * old + a * lk, lk)
                 self._look[mt[have]] = new[have]
         # tentative tracks that missed this frame die; confirmed ones after lost_track_s
