@@ -117,10 +117,11 @@ def person_tracker_config(config: RunConfig, online: bool) -> PersonTrackerConfi
 
 def tracker_uses_looks(recording: Recording, config: RunConfig, online: bool) -> bool:
     """Whether the person tracker adds the detections' body histograms to its association
-    (``config.appearance.track``, a video, the Kalman tracker with an
-    ``appearance_weight``)."""
+    (``config.appearance.track`` offline, ``track_online`` online; a video; the Kalman
+    tracker with an ``appearance_weight``)."""
     tc = person_tracker_config(config, online)
-    return (recording.video_path is not None and config.appearance.track
+    want = config.appearance.track_online if online else config.appearance.track
+    return (recording.video_path is not None and want
             and tc.method == "kalman" and tc.kalman.appearance_weight is not None)
 
 

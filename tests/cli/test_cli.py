@@ -59,7 +59,7 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     # offline with a video: the tracker's fragments were re-linked by appearance; every
     # fragment lies under one track, and a track's fragments follow one another
     assert isinstance(summary["counts"]["fragment_links"], int)
-    assert summary["counts"]["tracker_looks"] is True
+    assert summary["counts"]["tracker_looks"] is False  # offline: off by default
     assert {"appearance", "linking", "appearance_check"} <= set(summary["timings_s"])
     frag = np.asarray(tracklets.extra["fragment_id"], float).astype(int)
     assert summary["counts"]["fragment_links"] == len(np.unique(frag)) - len(
@@ -183,8 +183,8 @@ def test_masked_video_hides_unrevealed_people(recording, tmp_path):
 
 def test_appearance_can_be_turned_off(recording, tmp_path):
     cfg = tmp_path / "config.json"
-    cfg.write_text(json.dumps({"appearance": {"track": False, "link": False,
-                                              "check": False}}))
+    cfg.write_text(json.dumps({"appearance": {"track": False, "track_online": False,
+                                              "link": False, "check": False}}))
     run = tmp_path / "run"
     assert main(["run", str(recording), "--calibration",
                  str(recording / "calibration_true.json"), "--out", str(run), "--no-video",

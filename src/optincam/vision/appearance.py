@@ -37,10 +37,15 @@ class AppearanceConfig:
     appearance check.
 
     Attributes:
-        track: Runs of recordings with a video give the (Kalman) person tracker each
-            detection's body histogram, which joins its association cost
-            (``KalmanTrackerParams.appearance_weight``), offline and online (causal: the
-            frame's own image).
+        track: Offline runs of recordings with a video give the (Kalman) person tracker
+            each detection's body histogram, which joins its association cost
+            (``KalmanTrackerParams.appearance_weight``). Off: on the held-out simulator
+            scenes it added almost no offline recall (0.6725 -> 0.6762), at 30 fps one
+            23-person scene then revealed a bystander (4.5% of that case's boxes), and on
+            the real PETS video one layout lost recall (docs/RESULTS.md, session 10).
+        track_online: The same for online runs (causal: frame ``f``'s association sees
+            only frame ``f``'s image). On: online recall rose on the held-out scenes, at
+            30 fps and on PETS, with misidentification within 2% pooled in every case.
         link: Offline runs of recordings with a video re-link the tracker's fragments
             (:func:`~optincam.vision.linking.link_fragments`).
         link_online: Online runs do the causal form
@@ -72,7 +77,8 @@ class AppearanceConfig:
         min_pixels: Fewest unoccluded body pixels for a row's histogram.
     """
 
-    track: bool = True
+    track: bool = False
+    track_online: bool = True
     link: bool = True
     link_online: bool = True
     check: bool = True
