@@ -374,6 +374,16 @@ def test_same_or_unknown_looks_leave_the_motion_decisions_unchanged():
         assert all(np.array_equal(a, b) for a, b in zip(keys, ref, strict=True))
 
 
+def test_an_empty_frame_with_looks_is_tracked():
+    """A frame without detections (an empty image, its (0, D) histograms) keeps the
+    tracks, which go on with their detections after it."""
+    frames = [[person(200 + 5.0 * k, 100, 24.0)] if k != 5 else [] for k in range(10)]
+    looks = [_look(0)[None] if k != 5 else np.zeros((0, 128)) for k in range(10)]
+    keys = run_looks(KalmanPersonTracker(), frames, looks)
+    assert len(keys[5]) == 0
+    assert int(keys[4][0]) == int(keys[6][0]) == int(keys[0][0])
+
+
 def test_looks_never_associate_beyond_the_motion_gate():
     """A person vanishes and someone dressed the same appears far away: a new track."""
     frames = [[person(200 + 5.0 * k, 100, 24.0)] for k in range(10)]

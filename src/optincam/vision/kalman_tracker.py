@@ -356,7 +356,7 @@ class KalmanPersonTracker:
             raise ValueError(f"frame times must increase: {t_s} after {self._t}")
         n = len(xyxy)
         syn = np.zeros(n, bool) if synthetic is None else np.asarray(synthetic, bool)
-        if p.appearance_weight is None or looks is None:
+        if p.appearance_weight is None or looks is None or n == 0:
             looks = None
         else:
             looks = np.asarray(looks, float).reshape(n, -1)

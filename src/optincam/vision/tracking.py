@@ -38,12 +38,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from optincam.io.tables import Detections, Frames, Tracklets
-
-if TYPE_CHECKING:
-    from optincam.vision.appearance import AppearanceConfig
 from optincam.vision.detectors import Detector, SavedDetections
 from optincam.vision.kalman_tracker import KalmanPersonTracker, KalmanTrackerParams
 from optincam.vision.pairing import BodyProportions, PairedPersons, PairingConfig, pair_heads
+
+if TYPE_CHECKING:
+    from optincam.vision.appearance import AppearanceConfig
 
 
 @dataclass(frozen=True)
@@ -374,7 +374,7 @@ def track_detections(detections: Detections, frames: Frames,
     detection's body colour histogram
     (:func:`~optincam.vision.appearance.body_histograms`, over the frame's paired person
     boxes) joins the association cost: the tracker then tells apart people whose motion
-    alone would contest each other (fewer cut tracks, fewer switches). Causal: frame
+    alone would contest each other (fewer cut tracks). Causal: frame
     ``f``'s association sees only frame ``f``'s image and the tracks' looks so far.
 
     Args:
