@@ -153,13 +153,9 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
     looks = tracker_uses_looks(recording, config, online)
     if detector_path is None and recording.detections is not None:
         t0 = time.perf_counter()
-        if looks:
-            tracklets = track_detections(recording.detections, recording.frames,
-                                         tracker_config, video_images(recording, frame_store),
-                                         config.appearance)
-        else:
-            tracklets = track_people(recording.detections, recording.frames,
-                                     config=tracker_config)
+        tracklets = track_detections(
+            recording.detections, recording.frames, tracker_config,
+            video_images(recording, frame_store) if looks else None, config.appearance)
         details["track_s"] = time.perf_counter() - t0
     else:
         if recording.video_path is None:
@@ -207,7 +203,7 @@ def video_row_histograms(recording: Recording, tracklets: Tracklets, config: Run
     from optincam.vision.appearance import row_histograms
 
     if recording.video_path is None:
-        raise InputFileError(recording.folder, "the appearance check needs the video")
+        raise InputFileError(recording.folder, "the appearance stages need the video")
     return row_histograms(tracklets, video_images(recording, store), config.appearance)
 
 
@@ -311,19 +307,25 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         tag_tracks = make_tag_tracks(recording, calib, config, nlos, online)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
     want_video = write_video and recording.video_path is not None
+    ap = config.appearance
+    link = ap.link_online if online else ap.link
+    want_hist = recording.video_path is not None and (link or ap.check)
+    # keep the decoded frames where more than one stage reads them (masking, or the
+    # tracker's looks and the row histograms): one decode of the video
     store = FrameStore(len(recording.frames), config.masking.background_frames) \
-        if want_video else None
+        if want_video or (want_hist and tracker_uses_looks(recording, config, online)) \
+        else None
     details: dict[str, float] = {}
     with timer.stage("person_tracking"):
         tracklets = make_tracklets(recording, calib, config, detector_path, progress, online,
                                    frame_store=store, details=details)
-    ap = config.appearance
-    link = ap.link_online if online else ap.link
     hist = None
     n_links = None
-    if recording.video_path is not None and (link or ap.check):
+    if want_hist:
         with timer.stage("appearance"):
             hist = video_row_histograms(recording, tracklets, config, store)
+        if not want_video:
+            store = None  # no stage reads the frames again
         if link:
             with timer.stage("linking"):
                 linked = link_tracklets(tracklets, hist, config, online)

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
 from optincam.cli.main import main
+from optincam.config import RunConfig
 from optincam.io.recording import load_recording
 from optincam.io.tables import Identities, TagTracks, Tracklets
-from optincam.vision.tracking import track_people
+from optincam.pipeline import person_tracker_config, tracker_uses_looks
+from optincam.vision.tracking import track_detections
 
 
 @pytest.fixture(scope="module")
@@ -181,14 +184,16 @@ def test_masked_video_hides_unrevealed_people(recording, tmp_path):
         assert np.percentile(diff, 99.9) < 40
 
 
-def test_appearance_can_be_turned_off(recording, tmp_path):
-    cfg = tmp_path / "config.json"
-    cfg.write_text(json.dumps({"appearance": {"track": False, "track_online": False,
-                                              "link": False, "check": False}}))
+@pytest.mark.parametrize("online", [False, True])
+def test_appearance_can_be_turned_off(recording, tmp_path, online):
+    """``appearance_off.json`` turns every use of the video's colours off, online too
+    (where the tracker's looks and linking are on by default): the tracks are those of
+    motion alone, nothing re-linked, no appearance stage."""
+    off = Path(__file__).resolve().parents[2] / "benchmarks" / "configs" / "appearance_off.json"
     run = tmp_path / "run"
     assert main(["run", str(recording), "--calibration",
                  str(recording / "calibration_true.json"), "--out", str(run), "--no-video",
-                 "--config", str(cfg), "--quiet"]) == 0
+                 "--config", str(off), "--quiet"] + (["--online"] if online else [])) == 0
     summary = json.loads((run / "run.json").read_text())
     assert summary["counts"]["fragment_links"] is None
     assert not {"appearance", "linking", "appearance_check"} & set(summary["timings_s"])
@@ -197,10 +202,20 @@ def test_appearance_can_be_turned_off(recording, tmp_path):
     # the tracker used motion alone: the tracks of the detections without any video
     assert summary["counts"]["tracker_looks"] is False
     rec = load_recording(recording)
-    motion = track_people(rec.detections, rec.frames)
+    motion = track_detections(rec.detections, rec.frames,
+                              person_tracker_config(RunConfig(), online))
     order = np.lexsort((motion.track_id, motion.frame))
     np.testing.assert_array_equal(tracklets.track_id, motion.track_id[order])
     np.testing.assert_array_equal(tracklets.frame, motion.frame[order])
+
+
+def test_the_tracker_uses_the_looks_online_and_offline_only_when_asked(recording):
+    rec = load_recording(recording)
+    assert tracker_uses_looks(rec, RunConfig(), online=True)
+    assert not tracker_uses_looks(rec, RunConfig(), online=False)
+    on = RunConfig.from_json(Path(__file__).resolve().parents[2] / "benchmarks" / "configs"
+                             / "tracker_looks_offline.json")
+    assert tracker_uses_looks(rec, on, online=False)
 
 
 def _cut_recording(src, dst, n_frames: int):

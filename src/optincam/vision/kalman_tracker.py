@@ -53,6 +53,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from optincam.vision.appearance import bhattacharyya
+
 _INF = 1e12
 
 
@@ -286,8 +288,6 @@ class KalmanPersonTracker:
         cost = d2 + logdet
         w = self.params.appearance_weight
         if w is not None and looks is not None and self._look is not None:
-            from optincam.vision.appearance import bhattacharyya
-
             b = bhattacharyya(self._look[tracks][:, None, :], looks[None, :, :])
             cost = cost + w * np.nan_to_num(np.asarray(b, float), nan=0.0)
         return np.where(d2 <= self.params.gate_chi2, cost, _INF)

@@ -33,17 +33,15 @@ import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from optincam.io.tables import Detections, Frames, Tracklets
+from optincam.vision.appearance import AppearanceConfig, body_histograms
 from optincam.vision.detectors import Detector, SavedDetections
 from optincam.vision.kalman_tracker import KalmanPersonTracker, KalmanTrackerParams
 from optincam.vision.pairing import BodyProportions, PairedPersons, PairingConfig, pair_heads
-
-if TYPE_CHECKING:
-    from optincam.vision.appearance import AppearanceConfig
 
 
 @dataclass(frozen=True)
@@ -402,10 +400,7 @@ def track_detections(detections: Detections, frames: Frames,
     image_iter = None
     if images is not None and config.method == "kalman" \
             and config.kalman.appearance_weight is not None:
-        from optincam.vision.appearance import AppearanceConfig as _Appearance
-        from optincam.vision.appearance import body_histograms
-
-        appearance = appearance if appearance is not None else _Appearance()
+        appearance = appearance if appearance is not None else AppearanceConfig()
         image_iter = iter(images)
     for f, t, pp in zip(frames.frame.tolist(), frames.t_s.tolist(), paired, strict=True):
         if learn:
