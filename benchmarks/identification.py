@@ -48,9 +48,9 @@ box, see its module docstring).
 
 With ``--video`` each scene also gets its rendered ``video.mp4`` (the simulator's people
 as flat-coloured figures), and the runs use it as ``optincam run`` does on any recording
-with a video (``RunConfig.appearance``): offline the person tracker's fragments are
-re-linked by clothes colour and motion, and offline and online revealed rows whose look
-departs from their track's are masked.
+with a video (``RunConfig.appearance``): the person tracker's fragments are re-linked by
+clothes colour and motion (causally online), revealed rows whose look departs from their
+track's are masked, and online the tracker adds the colour to its association.
 
 Ends with ``name: value`` lines.
 """
@@ -250,8 +250,8 @@ def main(argv: list[str] | None = None) -> int:
                         "is at most half a frame)")
     p.add_argument("--video", action="store_true",
                    help="also render each scene's video: the runs then use clothes colour "
-                        "(RunConfig.appearance: fragment linking offline, the appearance "
-                        "check)")
+                        "(RunConfig.appearance: fragment linking, the appearance check, "
+                        "online the tracker's looks)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}

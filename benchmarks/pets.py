@@ -10,8 +10,9 @@ Steps:
    focal length and k1 are found by a small Nelder-Mead search minimising the RMS
    reprojection error of ``estimate_pose_points`` (solvePnP) at each candidate.
 2. YOLOX-Nano (416x416) on every frame, person tracking (``track_detections``; the
-   default Kalman tracker with each frame's colour histograms as the pipeline does where a
-   recording has a video, ``--no-looks`` for motion alone; ``--method ocsort``), foot-point
+   default Kalman tracker with each frame's colour histograms as online runs use them
+   where a recording has a video, ``--no-looks`` for motion alone as offline runs track;
+   ``--method ocsort``), foot-point
    ground positions (``ground_positions``).
    Frame times are ``frame / 7`` s: PETS was recorded at about 7 fps although the
    container says 10 (field notes).
@@ -81,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the Kalman tracker's contest margin (see vision/kalman_tracker.py)")
     ap.add_argument("--no-looks", action="store_true",
                     help="the Kalman tracker without the frames' colour histograms (motion "
-                         "alone, as where a recording has no video)")
+                         "alone, as offline runs and recordings without a video)")
     ap.add_argument("--calib-frames", type=int, nargs="+",
                     default=[0, 100, 200, 300, 400, 500, 600, 700])
     args = ap.parse_args(argv)
