@@ -80,6 +80,11 @@ The rules:
     ago after going unseen for more than ``reacquire_gap_s`` (it may have been picked up
     on someone else). Offline (``away_factor_offline``): its moments around the row are
     far from the tag on average.
+``tag_shared`` (``overlap_tolerance_s``)
+    Another tracklet assigned to the same tag spans this row's time too (within
+    ``rival_span_s`` offline): tracklets of one tag may overlap by up to
+    ``overlap_tolerance_s``, and in the overlap one of the two boxes may be on someone
+    else.
 ``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
@@ -127,9 +132,9 @@ from optincam.matching.costs import (
 )
 
 REASONS = ("", "no_calibration", "unassigned", "tag_stale", "tag_rival", "tracklet_rival",
-           "moment_ambiguous", "tag_away")
+           "moment_ambiguous", "tag_away", "tag_shared")
 (_R_OK, _R_NOCAL, _R_UNASSIGNED, _R_STALE, _R_TAGRIVAL, _R_TRACKRIVAL, _R_MOMENT,
- _R_AWAY) = range(8)
+ _R_AWAY, _R_SHARED) = range(9)
 
 
 @dataclass(frozen=True)
@@ -333,6 +338,17 @@ class MatchingConfig:
             moment; at 30 fps without the grid they were reached in a third of the time
             with the same few tag readings, and more wrong people were shown). Default
             0.1 s; None: every frame.
+        overlap_tolerance_s: Two tracklets may share a tag where they overlap in time by
+            at most this long (the paper's Eq. 4 forbids any overlap: 0). The tracker
+            sometimes starts a person's new track a few frames before it ends the old
+            one (the old one drifting off, or a second box on the same person), and
+            then the program must drop one of the carrier's two fragments. Where two
+            tracklets of one tag overlap, their rows in the overlap (padded by
+            ``rival_span_s`` offline) are masked as ``tag_shared``: one of the two boxes
+            may be on someone else. Chains link such fragments too (a link's gap may
+            be down to ``-overlap_tolerance_s``). Default 1.5 s (on the development
+            scenes it raised offline recall, misidentification unchanged; see
+            docs/RESULTS.md); 0: the paper's rule.
     """
 
     min_common_moments: int = 20
@@ -382,6 +398,7 @@ class MatchingConfig:
     contact_head_sizes: float = 1.0
     reacquire_gap_s: float | None = 0.5
     moment_period_s: float | None = 0.1
+    overlap_tolerance_s: float = 1.5
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -411,7 +428,8 @@ class MatchingConfig:
             raise ValueError(f"unknown solver {self.solver!r}")
         if self.objective not in ("inverse_cost", "evidence"):
             raise ValueError(f"unknown objective {self.objective!r}")
-        for name in ("min_evidence", "chain_gap_s", "max_moment_distance"):
+        for name in ("min_evidence", "chain_gap_s", "max_moment_distance",
+                     "overlap_tolerance_s"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("moment_period_s", "rival_span_s", "rival_hold_s"):
@@ -472,21 +490,23 @@ def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
 
 def chain_link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
                      first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                     jump_m: float = math.inf, speed_mps: float = 0.0
+                     jump_m: float = math.inf, speed_mps: float = 0.0, overlap_s: float = 0.0
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The chain links ``(p, j)`` (index arrays): tracklet ``j`` may continue ``p`` in a
-    chain: it starts at most ``gap_s`` after ``p`` ended and, with ``first_xy`` /
-    ``last_xy`` (each tracklet's first and last ground position) and a finite
-    ``jump_m``, within ``jump_m + speed_mps * gap`` of where ``p`` stopped (a tracklet
-    without positions links nothing). Found by sorting start times: work and memory grow
-    with the links, not with the square of the tracklets."""
+    chain: it starts at most ``gap_s`` after ``p`` ended (or, with ``overlap_s``, less
+    than that before: then it must also start and end later than ``p``) and, with
+    ``first_xy`` / ``last_xy`` (each tracklet's first and last ground position) and a
+    finite ``jump_m``, within ``jump_m + speed_mps * max(gap, 0)`` of where ``p``
+    stopped (a tracklet without positions links nothing). Found by sorting start times:
+    work and memory grow with the links, not with the square of the tracklets."""
     start = np.asarray(start, float)
     end = np.asarray(end, float)
     if gap_s <= 0 or len(start) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    overlap_s = max(float(overlap_s), 0.0)
     order = np.argsort(start, kind="stable")
     s = start[order]
-    lo = np.searchsorted(s, end, side="right")           # start > end
+    lo = np.searchsorted(s, end - overlap_s, side="right")  # start > end - overlap
     # a little beyond end + gap (rounding), then the exact test of the definition
     slack = 1e-9 * (1.0 + np.abs(end) + gap_s)
     hi = np.searchsorted(s, end + gap_s + slack, side="right")
@@ -495,27 +515,30 @@ def chain_link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
     offs = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
     j = order[np.repeat(lo, count) + offs]
     gap = start[j] - end[p]
-    keep = (p != j) & (gap > 0) & (gap <= gap_s)
+    keep = (p != j) & (gap > -overlap_s) & (gap <= gap_s)
+    if overlap_s > 0:
+        keep &= (gap > 0) | ((start[j] > start[p]) & (end[j] > end[p]))
     p, j, gap = p[keep], j[keep], gap[keep]
     if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
         d = np.linalg.norm(np.asarray(last_xy, float)[p] - np.asarray(first_xy, float)[j],
                            axis=1)
         with np.errstate(invalid="ignore"):
-            near = d <= jump_m + speed_mps * gap
+            near = d <= jump_m + speed_mps * np.maximum(gap, 0.0)
         p, j = p[near], j[near]
     return p, j
 
 
 def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: float,
                     first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                    jump_m: float = math.inf, speed_mps: float = 0.0, unique: bool = False
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    jump_m: float = math.inf, speed_mps: float = 0.0, unique: bool = False,
+                    overlap_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The chain links between plausible fragments of each tag.
 
     Args:
         start, end: (J,) first and last time of each tracklet.
         ok: (K, J) bool, the pairs that may be part of a chain.
-        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_link_pairs`).
+        gap_s, first_xy, last_xy, jump_m, speed_mps, overlap_s: The link gate
+            (:func:`chain_link_pairs`).
         unique: Keep a link for a tag only where the fragment has no other plausible
             predecessor and its predecessor no other plausible successor.
 
@@ -524,7 +547,8 @@ def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: f
         some tag, and (K, P) bool, for which tags.
     """
     K, J = ok.shape
-    p, j = chain_link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
+    p, j = chain_link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps,
+                            overlap_s)
     valid = ok[:, p] & ok[:, j]  # (K, P): a link between two plausible fragments of a tag
     if unique and len(p):
         n_out = np.zeros((K, J), np.int64)
@@ -541,7 +565,8 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
                    gap_s: float, first_xy: np.ndarray | None = None,
                    last_xy: np.ndarray | None = None, jump_m: float = math.inf,
                    speed_mps: float = 0.0, unique: bool = False,
-                   both_ways: bool = False, anchor: float | None = None) -> np.ndarray:
+                   both_ways: bool = False, anchor: float | None = None,
+                   overlap_s: float = 0.0) -> np.ndarray:
     """Per pair, the largest evidence of a chain of the tag's plausible fragments (``ok``)
     through it.
 
@@ -556,7 +581,8 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
         ev: (K, J) evidence of each pair.
         ok: (K, J) bool, the pairs that may be part of a chain.
         start, end: (J,) first and last time of each tracklet.
-        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_link_pairs`).
+        gap_s, first_xy, last_xy, jump_m, speed_mps, overlap_s: The link gate
+            (:func:`chain_link_pairs`).
         unique: Only links without an alternative count: for the tag, the fragment has
             no other plausible predecessor and its predecessor no other plausible
             successor (where two fragments could continue one, or one could continue two,
@@ -580,7 +606,7 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     if gap_s <= 0 or J == 0 or K == 0:
         return out
     p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
-                                  speed_mps, unique)
+                                  speed_mps, unique, overlap_s)
     if len(p) == 0:
         return out
 
@@ -623,7 +649,8 @@ def chain_fragments(cost: np.ndarray, n: np.ndarray, c_th: float, min_moments: i
 
 def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: float,
                  first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                 jump_m: float = math.inf, speed_mps: float = 0.0) -> np.ndarray:
+                 jump_m: float = math.inf, speed_mps: float = 0.0, overlap_s: float = 0.0
+                 ) -> np.ndarray:
     """Per tag, the chain of each plausible fragment.
 
     A chain is the connected set of the tag's plausible fragments (``ok``) joined by
@@ -633,8 +660,8 @@ def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: floa
 
     Args:
         ok: (K, J) bool, the pairs that may be part of a chain.
-        start, end, gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate
-            (:func:`chain_link_pairs`).
+        start, end, gap_s, first_xy, last_xy, jump_m, speed_mps, overlap_s: The link
+            gate (:func:`chain_link_pairs`).
 
     Returns:
         (K, J) int: a chain label per pair (fragments of one tag with the same label are
@@ -647,7 +674,7 @@ def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: floa
     if K == 0 or J == 0 or gap_s <= 0:
         return labels
     p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
-                                  speed_mps, unique=True)
+                                  speed_mps, unique=True, overlap_s=overlap_s)
     for i in range(K):
         v = valid[i]
         if v.any():
@@ -710,7 +737,8 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
                                              config.chain_jump_m, config.chain_speed_mps,
                                              unique=config.chain_unique,
                                              both_ways=both_ways,
-                                             anchor=config.min_evidence),
+                                             anchor=config.min_evidence,
+                                             overlap_s=config.overlap_tolerance_s),
                           ev)
     if config.objective == "inverse_cost":
         if config.min_evidence <= 0:
@@ -723,6 +751,62 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     if admitted is not None:
         keep = keep | admitted
     return np.where(keep, w, 0.0)
+
+
+def overlap_intervals(start: np.ndarray, end: np.ndarray, tolerance_s: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The tracklets' intervals for the overlap constraint (Eq. 4) with a tolerance.
+
+    Each interval loses ``tolerance_s / 2`` at both ends (one shorter than
+    ``tolerance_s`` becomes its midpoint), so two intervals longer than the tolerance
+    share a point exactly when the originals overlap by at least ``tolerance_s``.
+
+    Args:
+        start, end: (J,) first and last time of each tracklet.
+        tolerance_s: The overlap two tracklets of one tag may have; 0: the originals.
+
+    Returns:
+        ``(start, end)``: (J,) each.
+    """
+    start = np.asarray(start, float)
+    end = np.asarray(end, float)
+    if tolerance_s <= 0:
+        return start, end
+    mid = 0.5 * (start + end)
+    half = 0.5 * float(tolerance_s)
+    return np.minimum(start + half, mid), np.maximum(end - half, mid)
+
+
+def shared_rows(t: np.ndarray, row_track: np.ndarray, row_tag: np.ndarray,
+                start: np.ndarray, end: np.ndarray, pad_s: float) -> np.ndarray:
+    """Rows of tracklets that share their tag with another tracklet at the same time.
+
+    Args:
+        t: (R,) row times.
+        row_track: (R,) tracklet column of each row.
+        row_tag: (R,) assigned tag of each row's tracklet, -1 for none.
+        start, end: (J,) first and last time of each tracklet.
+        pad_s: The overlap is widened by this on both sides.
+
+    Returns:
+        (R,) bool: the row's tracklet and another one assigned to the same tag both span
+        it (within ``pad_s``).
+    """
+    out = np.zeros(len(t), bool)
+    for i in np.unique(row_tag[row_tag >= 0]).tolist():
+        a = np.unique(row_track[row_tag == i])
+        if len(a) < 2:
+            continue
+        s, e = start[a], end[a]
+        lo = np.maximum(s[:, None], s[None, :]) - pad_s
+        hi = np.minimum(e[:, None], e[None, :]) + pad_s
+        ov = np.maximum(s[:, None], s[None, :]) <= np.minimum(e[:, None], e[None, :])
+        np.fill_diagonal(ov, False)
+        for p, q in zip(*np.nonzero(np.triu(ov)), strict=True):
+            for c in (a[p], a[q]):
+                r = np.flatnonzero(row_track == c)
+                out[r[(t[r] >= lo[p, q]) & (t[r] <= hi[p, q])]] = True
+    return out
 
 
 def _judge_tracklets(cost: np.ndarray, n: np.ndarray, tag_of: np.ndarray, c_th: float,
@@ -1059,7 +1143,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         moments.append((frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid])
                        if valid.any() else None)
     admitted = lead_admitted(moments, gated, J, np.arange(J), cfg)
-    asg = solve_assignment(gated, pc.start_s, pc.end_s, params.c_th,
+    asg = solve_assignment(gated, *overlap_intervals(pc.start_s, pc.end_s,
+                                                     cfg.overlap_tolerance_s), params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                            method=cfg.solver,  # type: ignore[arg-type]
                            weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
@@ -1082,6 +1167,10 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             stale[r] = ~ok
     reason = np.where((reason == _R_OK) & stale, _R_STALE, reason)
     reason = np.where((reason == _R_OK) & tag_rival_t[pc.row_track], _R_TAGRIVAL, reason)
+    if cfg.overlap_tolerance_s > 0:
+        shared = shared_rows(t_rows, pc.row_track, row_tag, pc.start_s, pc.end_s,
+                             float(cfg.rival_span_s or 0.0))
+        reason = np.where((reason == _R_OK) & shared, _R_SHARED, reason)
     # Another tracklet in the same frame about as close to the tag.
     if cfg.check_tracklet_rivals and assigned_rows.any():
         F = int(frame_idx.max()) + 1
@@ -1096,7 +1185,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             chains = chain_labels(chain_fragments(pc.cost, pc.n_common, params.c_th,
                                                   cfg.chain_min_moments),
                                   pc.start_s, pc.end_s, cfg.chain_gap_s, *ends,
-                                  cfg.chain_jump_m, cfg.chain_speed_mps)
+                                  cfg.chain_jump_m, cfg.chain_speed_mps,
+                                  cfg.overlap_tolerance_s)
         for i in range(K):
             a = np.nonzero(asg.tag_of == i)[0]
             if len(a) == 0 or moments[i] is None:
@@ -1672,7 +1762,9 @@ class OnlineMatcher:
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
         window = [self._window_moments(st) for st in self._tags]
         admitted = lead_admitted(window, gated, n, cand, cfg)
-        asg = solve_assignment(gated, self._first[cand], self._last[cand], params.c_th,
+        asg = solve_assignment(gated, *overlap_intervals(self._first[cand], self._last[cand],
+                                                         cfg.overlap_tolerance_s),
+                               params.c_th,
                                eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
                                method=cfg.solver,  # type: ignore[arg-type]
                                weights=pair_weights(cost[:, cand], N[:, cand], params.c_th,
@@ -1852,6 +1944,15 @@ class OnlineMatcher:
                         reason[r] = _R_STALE
         ok = reason == _R_OK
         reason[ok & self._tag_rival[np.maximum(slots, 0)]] = _R_TAGRIVAL
+        if cfg.overlap_tolerance_s > 0:
+            n = self._n_slots
+            pad = float(cfg.rival_span_s or 0.0)
+            alive = (self._first[:n] - pad <= t_f) & (self._last[:n] + pad >= t_f)
+            for r in np.nonzero(reason == _R_OK)[0]:
+                other = alive & (self._tag_of[:n] == row_tag[r])
+                other[slots[r]] = False
+                if other.any():
+                    reason[r] = _R_SHARED
         if cfg.check_tracklet_rivals:
             present = slots[known]
             for r in np.nonzero(reason == _R_OK)[0]:
