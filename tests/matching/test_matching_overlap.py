@@ -7,7 +7,6 @@ import pytest
 
 from optincam.matching.matcher import (
     MatchingConfig,
-    chain_link_pairs,
     match,
     match_online,
     overlap_intervals,
@@ -50,26 +49,22 @@ def test_a_short_tracklet_inside_a_long_one_still_conflicts():
     assert max(s) <= min(e)
 
 
-def test_chain_links_with_an_overlap_match_their_definition():
-    rng = np.random.default_rng(5)
-    J, ov = 80, 1.0
-    start = rng.uniform(0, 30, J)
-    end = start + rng.uniform(0.1, 5, J)
-    first, last = rng.uniform(0, 4, (J, 2)), rng.uniform(0, 4, (J, 2))
-    links = np.zeros((J, J), bool)
-    p, j = chain_link_pairs(start, end, 1.0, first, last, 1.0, 1.5, ov)
-    links[p, j] = True
-    gap = start[None, :] - end[:, None]
-    later = (start[None, :] > start[:, None]) & (end[None, :] > end[:, None])
-    d = np.linalg.norm(last[:, None] - first[None], axis=2)
-    want = ((gap > -ov) & (gap <= 1.0) & ((gap > 0) | later)
-            & (d <= 1.0 + 1.5 * np.maximum(gap, 0.0)))
-    np.fill_diagonal(want, False)
-    np.testing.assert_array_equal(links, want)
-    assert (links & (gap <= 0)).any()  # overlapping links exist
-    # without the tolerance no link overlaps
-    p0, j0 = chain_link_pairs(start, end, 1.0, first, last, 1.0, 1.5)
-    assert (start[j0] > end[p0]).all()
+def test_a_weak_track_handing_over_to_the_carriers_is_not_shown_through_it():
+    """A bystander's short track near the tag ends where the carrier's long track starts
+    (the tracker handed the tag's surroundings over from one to the other, touching or
+    overlapping a little): the overlap tolerance lets both be assigned, but the weak one
+    must not borrow the strong one's evidence as its chain (it is masked), and the
+    carrier's is shown outside the overlap."""
+    rng = np.random.default_rng(11)
+    tu = uwb_times(0, 30)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.3), 0.05))})
+    for t_end in (3.5, 3.8):  # touching the carrier's start, overlapping it by 0.3 s
+        ta, tb = frame_times(0.0, t_end), frame_times(3.5, 25.0)
+        xa = noisy(rng, walk(ta, vx=0.3), 0.05) + np.array([0.0, 0.3])
+        tr = track_table({1: (ta, xa), 2: (tb, noisy(rng, walk(tb, vx=0.3), 0.1))})
+        ids = match(tags, tr, PARAMS, MatchingConfig(overlap_tolerance_s=1.5))
+        assert (ids.tag_id[tr.track_id == 1] == "").all()
+        assert (ids.tag_id[(tr.track_id == 2) & (tr.t_s > 5.0)] == "A").all()
 
 
 def _carrier_in_two_fragments(rng, cut_end: float):

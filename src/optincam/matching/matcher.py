@@ -345,8 +345,8 @@ class MatchingConfig:
             then the program must drop one of the carrier's two fragments. Where two
             tracklets of one tag overlap, their rows in the overlap (padded by
             ``rival_span_s`` offline) are masked as ``tag_shared``: one of the two boxes
-            may be on someone else. Chains link such fragments too (a link's gap may
-            be down to ``-overlap_tolerance_s``). Default 1.5 s (on the development
+            may be on someone else. Chains still link only fragments that start after
+            the previous one ended. Default 1.5 s (on the development
             scenes it raised offline recall, misidentification unchanged; see
             docs/RESULTS.md); 0: the paper's rule.
     """
@@ -490,23 +490,21 @@ def evidence(cost: np.ndarray, n: np.ndarray, c_th: float) -> np.ndarray:
 
 def chain_link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
                      first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                     jump_m: float = math.inf, speed_mps: float = 0.0, overlap_s: float = 0.0
+                     jump_m: float = math.inf, speed_mps: float = 0.0
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The chain links ``(p, j)`` (index arrays): tracklet ``j`` may continue ``p`` in a
-    chain: it starts at most ``gap_s`` after ``p`` ended (or, with ``overlap_s``, less
-    than that before: then it must also start and end later than ``p``) and, with
-    ``first_xy`` / ``last_xy`` (each tracklet's first and last ground position) and a
-    finite ``jump_m``, within ``jump_m + speed_mps * max(gap, 0)`` of where ``p``
-    stopped (a tracklet without positions links nothing). Found by sorting start times:
-    work and memory grow with the links, not with the square of the tracklets."""
+    chain: it starts at most ``gap_s`` after ``p`` ended and, with ``first_xy`` /
+    ``last_xy`` (each tracklet's first and last ground position) and a finite
+    ``jump_m``, within ``jump_m + speed_mps * gap`` of where ``p`` stopped (a tracklet
+    without positions links nothing). Found by sorting start times: work and memory grow
+    with the links, not with the square of the tracklets."""
     start = np.asarray(start, float)
     end = np.asarray(end, float)
     if gap_s <= 0 or len(start) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    overlap_s = max(float(overlap_s), 0.0)
     order = np.argsort(start, kind="stable")
     s = start[order]
-    lo = np.searchsorted(s, end - overlap_s, side="right")  # start > end - overlap
+    lo = np.searchsorted(s, end, side="right")           # start > end
     # a little beyond end + gap (rounding), then the exact test of the definition
     slack = 1e-9 * (1.0 + np.abs(end) + gap_s)
     hi = np.searchsorted(s, end + gap_s + slack, side="right")
@@ -515,30 +513,27 @@ def chain_link_pairs(start: np.ndarray, end: np.ndarray, gap_s: float,
     offs = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
     j = order[np.repeat(lo, count) + offs]
     gap = start[j] - end[p]
-    keep = (p != j) & (gap > -overlap_s) & (gap <= gap_s)
-    if overlap_s > 0:
-        keep &= (gap > 0) | ((start[j] > start[p]) & (end[j] > end[p]))
+    keep = (p != j) & (gap > 0) & (gap <= gap_s)
     p, j, gap = p[keep], j[keep], gap[keep]
     if first_xy is not None and last_xy is not None and math.isfinite(jump_m):
         d = np.linalg.norm(np.asarray(last_xy, float)[p] - np.asarray(first_xy, float)[j],
                            axis=1)
         with np.errstate(invalid="ignore"):
-            near = d <= jump_m + speed_mps * np.maximum(gap, 0.0)
+            near = d <= jump_m + speed_mps * gap
         p, j = p[near], j[near]
     return p, j
 
 
 def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: float,
                     first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                    jump_m: float = math.inf, speed_mps: float = 0.0, unique: bool = False,
-                    overlap_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    jump_m: float = math.inf, speed_mps: float = 0.0, unique: bool = False
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The chain links between plausible fragments of each tag.
 
     Args:
         start, end: (J,) first and last time of each tracklet.
         ok: (K, J) bool, the pairs that may be part of a chain.
-        gap_s, first_xy, last_xy, jump_m, speed_mps, overlap_s: The link gate
-            (:func:`chain_link_pairs`).
+        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_link_pairs`).
         unique: Keep a link for a tag only where the fragment has no other plausible
             predecessor and its predecessor no other plausible successor.
 
@@ -547,8 +542,7 @@ def plausible_links(start: np.ndarray, end: np.ndarray, ok: np.ndarray, gap_s: f
         some tag, and (K, P) bool, for which tags.
     """
     K, J = ok.shape
-    p, j = chain_link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps,
-                            overlap_s)
+    p, j = chain_link_pairs(start, end, gap_s, first_xy, last_xy, jump_m, speed_mps)
     valid = ok[:, p] & ok[:, j]  # (K, P): a link between two plausible fragments of a tag
     if unique and len(p):
         n_out = np.zeros((K, J), np.int64)
@@ -565,8 +559,7 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
                    gap_s: float, first_xy: np.ndarray | None = None,
                    last_xy: np.ndarray | None = None, jump_m: float = math.inf,
                    speed_mps: float = 0.0, unique: bool = False,
-                   both_ways: bool = False, anchor: float | None = None,
-                   overlap_s: float = 0.0) -> np.ndarray:
+                   both_ways: bool = False, anchor: float | None = None) -> np.ndarray:
     """Per pair, the largest evidence of a chain of the tag's plausible fragments (``ok``)
     through it.
 
@@ -581,8 +574,7 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
         ev: (K, J) evidence of each pair.
         ok: (K, J) bool, the pairs that may be part of a chain.
         start, end: (J,) first and last time of each tracklet.
-        gap_s, first_xy, last_xy, jump_m, speed_mps, overlap_s: The link gate
-            (:func:`chain_link_pairs`).
+        gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate (:func:`chain_link_pairs`).
         unique: Only links without an alternative count: for the tag, the fragment has
             no other plausible predecessor and its predecessor no other plausible
             successor (where two fragments could continue one, or one could continue two,
@@ -606,7 +598,7 @@ def chain_evidence(ev: np.ndarray, ok: np.ndarray, start: np.ndarray, end: np.nd
     if gap_s <= 0 or J == 0 or K == 0:
         return out
     p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
-                                  speed_mps, unique, overlap_s)
+                                  speed_mps, unique)
     if len(p) == 0:
         return out
 
@@ -649,8 +641,7 @@ def chain_fragments(cost: np.ndarray, n: np.ndarray, c_th: float, min_moments: i
 
 def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: float,
                  first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                 jump_m: float = math.inf, speed_mps: float = 0.0, overlap_s: float = 0.0
-                 ) -> np.ndarray:
+                 jump_m: float = math.inf, speed_mps: float = 0.0) -> np.ndarray:
     """Per tag, the chain of each plausible fragment.
 
     A chain is the connected set of the tag's plausible fragments (``ok``) joined by
@@ -660,8 +651,8 @@ def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: floa
 
     Args:
         ok: (K, J) bool, the pairs that may be part of a chain.
-        start, end, gap_s, first_xy, last_xy, jump_m, speed_mps, overlap_s: The link
-            gate (:func:`chain_link_pairs`).
+        start, end, gap_s, first_xy, last_xy, jump_m, speed_mps: The link gate
+            (:func:`chain_link_pairs`).
 
     Returns:
         (K, J) int: a chain label per pair (fragments of one tag with the same label are
@@ -674,7 +665,7 @@ def chain_labels(ok: np.ndarray, start: np.ndarray, end: np.ndarray, gap_s: floa
     if K == 0 or J == 0 or gap_s <= 0:
         return labels
     p, j, valid = plausible_links(start, end, ok, gap_s, first_xy, last_xy, jump_m,
-                                  speed_mps, unique=True, overlap_s=overlap_s)
+                                  speed_mps, unique=True)
     for i in range(K):
         v = valid[i]
         if v.any():
@@ -737,8 +728,7 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
                                              config.chain_jump_m, config.chain_speed_mps,
                                              unique=config.chain_unique,
                                              both_ways=both_ways,
-                                             anchor=config.min_evidence,
-                                             overlap_s=config.overlap_tolerance_s),
+                                             anchor=config.min_evidence),
                           ev)
     if config.objective == "inverse_cost":
         if config.min_evidence <= 0:
@@ -1185,8 +1175,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             chains = chain_labels(chain_fragments(pc.cost, pc.n_common, params.c_th,
                                                   cfg.chain_min_moments),
                                   pc.start_s, pc.end_s, cfg.chain_gap_s, *ends,
-                                  cfg.chain_jump_m, cfg.chain_speed_mps,
-                                  cfg.overlap_tolerance_s)
+                                  cfg.chain_jump_m, cfg.chain_speed_mps)
         for i in range(K):
             a = np.nonzero(asg.tag_of == i)[0]
             if len(a) == 0 or moments[i] is None:
