@@ -81,10 +81,10 @@ The rules:
     on someone else). Offline (``away_factor_offline``): its moments around the row are
     far from the tag on average.
 ``tag_shared`` (``overlap_tolerance_s``)
-    Another tracklet assigned to the same tag spans this row's time too (within
-    ``rival_span_s`` offline): tracklets of one tag may overlap by up to
-    ``overlap_tolerance_s``, and in the overlap one of the two boxes may be on someone
-    else.
+    Another tracklet assigned to the same tag spans this row's time too, within
+    ``rival_span_s`` (online: its rows so far): tracklets of one tag may overlap by up
+    to ``overlap_tolerance_s`` (beyond the paper's Eq. 4), and in the overlap one of the
+    two boxes may be on someone else.
 ``moment_ambiguous`` (off by default: ``check_moment_ambiguity``)
     At this frame the tracklet's ground position is near-equally close to another tag:
     that tag's Mahalanobis distance is below ``ambiguity_ratio * max(d, ambiguity_floor)``,
@@ -344,11 +344,13 @@ class MatchingConfig:
             one (the old one drifting off, or a second box on the same person), and
             then the program must drop one of the carrier's two fragments. Where two
             tracklets of one tag overlap, their rows in the overlap (padded by
-            ``rival_span_s`` offline) are masked as ``tag_shared``: one of the two boxes
-            may be on someone else. Chains still link only fragments that start after
-            the previous one ended. Default 1.5 s (on the development
-            scenes it raised offline recall, misidentification unchanged; see
-            docs/RESULTS.md); 0: the paper's rule.
+            ``rival_span_s``) are masked as ``tag_shared``: one of the two boxes may be
+            on someone else. Each of the two must still pass ``min_evidence`` by
+            itself: chains link only fragments that start after the previous one ended
+            (through an overlapping link a bystander's weak track that ended where the
+            carrier's began borrowed its evidence and was shown). Default 1.5 s (offline
+            recall up on the development and held-out scenes, misidentification
+            unchanged; docs/RESULTS.md); 0: the paper's rule.
     """
 
     min_common_moments: int = 20
