@@ -44,7 +44,7 @@ Every scene is then run through ``optincam.pipeline.run_recording`` from its
 box, see its module docstring).
 
     .venv/bin/python benchmarks/identification.py [--seeds 5] [--seconds 60] [--workers 2]
-        [--config run_config.json] [--fps 10] [--video]
+        [--config run_config.json] [--fps 10] [--video] [--c-th 1.5]
 
 With ``--video`` each scene also gets its rendered ``video.mp4`` (the simulator's people
 as flat-coloured figures), and the runs use it as ``optincam run`` does on any recording
@@ -161,11 +161,12 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
 
 
 def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir: Path,
-                  budget: int = 240, fps: float = 10.0, video: bool = False
-                  ) -> tuple[np.random.Generator, dict]:
+                  budget: int = 240, fps: float = 10.0, video: bool = False,
+                  c_th: float | None = None) -> tuple[np.random.Generator, dict]:
     """Simulate a scene (``rec_dir``, with ``video.mp4`` only if ``video``) and its walk,
-    and write its ``calibration.json`` (:func:`true_geometry_calibration`). The video
-    takes no random draws: the scene is the same either way.
+    and write its ``calibration.json`` (:func:`true_geometry_calibration`; with ``c_th``,
+    that matching cost threshold instead of the default). The video takes no random
+    draws: the scene is the same either way.
 
     Returns:
         ``(rng, info)``: the scene's generator, after these draws, and the calibration
@@ -179,6 +180,8 @@ def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir
     scene.write(rec_dir, video=video)
     calib, info = true_geometry_calibration(walk, scene.calibration, rng,
                                             rec_dir / "nlos_model.json", budget)
+    if c_th is not None:
+        calib = calib.with_(matching=replace(calib.matching, c_th=float(c_th)))
     calib.to_json(rec_dir / "calibration.json")
     return rng, info
 
@@ -202,11 +205,11 @@ def _mean_fraction(fractions: dict[str, float | None]) -> float | None:
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
              delays: tuple[float, ...] = DELAYS, budget: int = 240,
              config_path: str | None = None, fps: float = 10.0,
-             video: bool = False) -> dict[str, dict]:
+             video: bool = False, c_th: float | None = None) -> dict[str, dict]:
     """Simulate one scene and its walk, calibrate, run offline and online at each delay
     (with ``video``, the runs use the clothes' colour: ``RunConfig.appearance``)."""
     rec = work / f"rec_{n_people}_{n_tags}_{seed}"
-    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps, video)
+    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps, video, c_th)
     gt = GroundTruth.from_csv(rec / "gt.csv")
     out: dict[str, dict] = {"calibration": info}
     base = RunConfig.from_json(config_path) if config_path else RunConfig()
@@ -229,10 +232,10 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
 
 
 def _job(args: tuple) -> tuple[tuple[int, int], dict]:
-    n, k, seed, seconds, tmp, budget, config_path, fps, video = args
+    n, k, seed, seconds, tmp, budget, config_path, fps, video, c_th = args
     with tempfile.TemporaryDirectory(dir=tmp) as work:
         return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget, config_path,
-                                fps, video)
+                                fps, video, c_th)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -252,13 +255,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="also render each scene's video: the runs then use clothes colour "
                         "(RunConfig.appearance: fragment linking, the appearance check, "
                         "online the tracker's looks)")
+    p.add_argument("--c-th", type=float, default=None,
+                   help="matching cost threshold written into every scene's calibration "
+                        "(default: MatchingParams' 1.5, the paper's)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = str(Path(args.config).resolve()) if args.config else None
         jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg,
-                 args.fps, args.video) for n, k in CASES for s in range(args.seeds)]
+                 args.fps, args.video, args.c_th) for n, k in CASES
+                for s in range(args.seeds)]
         results = run_jobs(_job, jobs, args.workers)
     for (n, k), r in results:
         for mode, v in r.items():

@@ -38,12 +38,14 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from optincam.config import RunConfig
 from optincam.evaluation.metrics import evaluate_identities
+from optincam.io.calibration import Calibration
 from optincam.io.recording import load_recording
 from optincam.io.tables import GroundTruth
 from optincam.pipeline import detect_video_frames, run_recording
@@ -61,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layouts", type=int, default=4, help="layouts per tag count (default 4)")
     p.add_argument("--config", type=Path, default=None,
                    help="a run configuration file (as for optincam run --config)")
+    p.add_argument("--c-th", type=float, default=None,
+                   help="matching cost threshold written into every layout's calibration "
+                        "(default: MatchingParams' 1.5, the paper's)")
     args = p.parse_args(argv)
     if not ((args.data / "View_001.avi").is_file() and (args.data / "gt.txt").is_file()):
         print(f"SKIPPED: PETS 2009 S2.L1 data not found at {args.data}")
@@ -79,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
             for seed in range(args.layouts):
                 rec = make_pets_recording(args.data, work / f"rec_{n_tags}_{seed}", n_tags,
                                           np.random.default_rng(seed))
+                if args.c_th is not None:
+                    cp = rec / "calibration_true.json"
+                    cal = Calibration.from_json(cp)
+                    cal.with_(matching=replace(cal.matching, c_th=args.c_th)).to_json(cp)
                 if detections is None:
                     r = load_recording(rec)
                     assert r.video_path is not None
