@@ -12,7 +12,6 @@ from optincam.matching.matcher import (
     overlap_intervals,
     shared_rows,
 )
-from optincam.matching.synthetic import synthetic_matching
 
 from .test_matching_offline import (
     PARAMS,
@@ -116,18 +115,26 @@ def test_online_the_second_of_two_overlapping_fragments_is_shown_once_judged():
 
 @pytest.mark.parametrize("online", [False, True])
 def test_never_two_boxes_of_one_tag_shown_in_one_frame(online):
-    for seed in range(3):
-        sc = synthetic_matching(np.random.default_rng(seed), n_people=12, n_tags=3,
-                                duration_s=40, n_tracklets=60)
-        tr = sc.tracklets
-        cfg = MatchingConfig(overlap_tolerance_s=3.0, min_evidence=0.0)
-        ids = (match_online if online else match)(sc.tag_tracks, tr, PARAMS, cfg)
-        rev = ids.tag_id != ""
-        pairs = set()
-        for f, tag in zip(ids.frame[rev].tolist(), ids.tag_id[rev].tolist(), strict=True):
-            assert (f, tag) not in pairs
-            pairs.add((f, tag))
-        assert rev.any()
+    """Two fragments of the carrier overlapping by 1 s, both judged quickly enough
+    (3 moments, no evidence minimum) to be assigned while both are alive: in the frames
+    they share, no more than one box of the tag is shown, and the masked ones say
+    ``tag_shared``."""
+    rng = np.random.default_rng(8)
+    tu = uwb_times(0, 30)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.3), 0.05))})
+    t1, t2 = frame_times(0.0, 11.0), frame_times(10.0, 25.0)
+    tr = track_table({1: (t1, noisy(rng, walk(t1, vx=0.3), 0.1)),
+                      2: (t2, noisy(rng, walk(t2, vx=0.3), 0.1))})
+    cfg = MatchingConfig(overlap_tolerance_s=1.5, min_common_moments=3, min_evidence=0.0,
+                         lead_admit=None)
+    ids = (match_online if online else match)(tags, tr, PARAMS, cfg)
+    rev = ids.tag_id != ""
+    frames, counts = np.unique(ids.frame[rev], return_counts=True)
+    assert (counts == 1).all()
+    both = np.isin(ids.frame, ids.frame[tr.track_id == 1]) & np.isin(
+        ids.frame, ids.frame[tr.track_id == 2])
+    assert both.any() and (ids.extra["mask_reason"][both] == "tag_shared").any()
+    assert (ids.tag_id[(tr.track_id == 2) & (tr.t_s > 13.0)] == "A").all()
 
 
 def test_shared_rows_match_their_definition():
