@@ -35,6 +35,14 @@ made ideal, everything else unchanged:
 ``online`` / ``online_person_ids``
     The online run (``--online``, delay 0: causal tracklets and filtered tag states), and
     the same on the online tracklets with person ids.
+``ideal``
+    Offline, both ideal at once: the ``true_tags`` tag tracks (a fresh noise draw) and
+    the ``person_ids`` tracklets. What the matcher's own rules leave.
+``online_true_tags`` / ``online_ideal``
+    Online (delay 0) with those tag tracks, on the online tracklets and on the online
+    tracklets with person ids: with both ideal, the recall the online rules themselves
+    allow (each track's first ``min_common_moments`` and ``min_evidence``, the rival
+    and staleness rules).
 
 Each prints ``recall_<variant>`` and ``mis_<variant>`` (means over all scenes) and
 ``max_mis_<variant>`` (largest per-case mean).
@@ -78,7 +86,8 @@ from optincam.pipeline import (  # noqa: E402
 from optincam.sim.scene import TagTruth  # noqa: E402
 
 VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle", "person_ids",
-            "tag_chains", "online", "online_person_ids")
+            "tag_chains", "online", "online_person_ids", "ideal", "online_true_tags",
+            "online_ideal")
 
 
 class _TrueNlos:
@@ -235,6 +244,16 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     on_person = person_id_tracklets(on_tracklets, gt)
     out["online_person_ids"] = score_on(make_identities(on_tags, on_person, calib, on, True),
                                         on_person)
+    # Ideal inputs (drawn last, so the variants above keep their draws): near-true tag
+    # positions and tracks relabelled by person, offline; online the near-true tags on
+    # the online tracklets, then also relabelled (what the matcher's own rules leave).
+    ideal_tags = true_tag_tracks(truth, rng)
+    out["ideal"] = score_on(make_identities(ideal_tags, by_person, calib, run, False),
+                            by_person)
+    out["online_true_tags"] = score_on(make_identities(ideal_tags, on_tracklets, calib, on,
+                                                       True), on_tracklets)
+    out["online_ideal"] = score_on(make_identities(ideal_tags, on_person, calib, on, True),
+                                   on_person)
     return (n_people, n_tags), out
 
 
