@@ -107,10 +107,12 @@ class OnlineConfig:
             this fixed lag, and the matcher replaces each moment's distance by the
             refined one once that is known (``OnlineMatcher``): a frame is still decided
             from data up to t + delay_s, but the tracklet's older moments count with
-            better tag states. None (default), or not above ``delay_s``: off. Measured
-            on the simulator at delay 0 with 2 s: more recall, but a worse worst case
-            of misidentification (``benchmarks/configs/online_refine_2s.json``;
-            docs/RESULTS.md), so off: privacy first.
+            better tag states. Default 2.0 s (session 12); None, or not above
+            ``delay_s``: off (``benchmarks/configs/online_refine_off.json``). Held out on
+            the simulator with the video at delay 0: recall 0.206 -> 0.263 with fewer of
+            the revealed boxes wrong (pooled 0.49% -> 0.36%, worst case pooled 1.23% ->
+            0.90%; docs/RESULTS.md). Measured off in session 3, when it raised the
+            worst case (before ``away_window_s`` and the later rules).
         contest_margin: The Kalman person tracker's ``contest_margin`` online (offline
             runs use ``person_tracking.kalman.contest_margin``; both 4.0 by default, see
             ``KalmanTrackerParams``).
@@ -125,7 +127,7 @@ class OnlineConfig:
 
     delay_s: float = 0.0
     window_s: float = 20.0
-    refine_lag_s: float | None = None
+    refine_lag_s: float | None = 2.0
     contest_margin: float | None = 4.0
     rescue_gate_chi2: float | None = None
 

@@ -256,6 +256,8 @@ def test_the_whole_online_run_is_causal(tmp_path):
                      "--out", str(out), "--online", "--no-video", "--quiet"]) == 0
         summary = json.loads((out / "run.json").read_text())
         assert summary["counts"]["tracker_looks"] is True
+        # the refined tag stream (fixed-lag smoothed, fed 2 s late) is on by default
+        assert summary["config"]["online"]["refine_lag_s"] == 2.0
         assert {"linking", "appearance_check"} <= set(summary["timings_s"])
         runs[name] = Identities.from_csv(out / "identities.csv")
     whole, part = runs["whole"], runs["cut"]

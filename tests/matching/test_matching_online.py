@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -535,3 +537,52 @@ def test_a_young_track_is_masked_for_the_same_time_at_any_frame_rate():
     every = first_shown(30.0, MatchingConfig(moment_period_s=None))
     assert every < t10 - 1.0
     assert first_shown(10.0, MatchingConfig(moment_period_s=None)) == t10
+
+
+def _untracked_carrier_handover(rng: np.random.Generator) -> tuple[TagTracks, Tracklets]:
+    """The carrier's track (1) follows the tag for 10 s and ends: the carrier is not
+    tracked again. A bystander's track (2) starts 0.3 s later where it ended and walks
+    0.6 m beside the tag's path (close enough for a cost below ``c_th``, too far for
+    evidence of its own); a passer-by (3), tracked only for the 0.6 s it takes to cross
+    the tag's path at 11 s, is closer to the tag than the bystander then."""
+    tu = np.round(np.arange(0.0, 20.0 + 1e-9, 0.1), 6)
+    n = len(tu)
+    tags = TagTracks(t_s=tu, tag_id=np.full(n, "A", object),
+                     xyz_world_m=np.column_stack([0.5 * tu + rng.normal(0, 0.03, n),
+                                                  rng.normal(0, 0.03, n), np.ones(n)]),
+                     cov_xy_m2=np.broadcast_to(np.eye(2) * 0.4 ** 2, (n, 2, 2)).copy(),
+                     nlos=np.zeros(n, np.int64))
+
+    def seg(t0: float, t1: float) -> np.ndarray:
+        return np.round(np.arange(t0, t1 + 1e-9, 0.1), 6)
+
+    t1, t2, t3 = seg(0.0, 10.0), seg(10.3, 18.0), seg(10.7, 11.3)
+    xy = [np.column_stack([0.5 * t1, np.zeros(len(t1))]),
+          np.column_stack([0.5 * t2, np.full(len(t2), 0.6)]),
+          np.column_stack([np.full(len(t3), 5.5), 2.0 * (t3 - 11.0)])]
+    t = np.concatenate([t1, t2, t3])
+    m = len(t)
+    rows = Tracklets(frame=np.round(t * 10).astype(int), t_s=t,
+                     track_id=np.concatenate([np.full(len(t1), 1), np.full(len(t2), 2),
+                                              np.full(len(t3), 3)]),
+                     xyxy=np.tile([10.0, 10.0, 50.0, 120.0], (m, 1)), score=np.ones(m),
+                     xy_world_m=np.vstack(xy) + rng.normal(0, 0.02, (m, 2)),
+                     ground_cov_m2=np.broadcast_to(np.eye(2) * 0.04, (m, 2, 2)).copy())
+    return tags, rows
+
+
+def test_a_chain_does_not_reveal_a_fragment_someone_else_was_closer_to_the_tag_than():
+    """``chain_min_lead``: the bystander's track continues the carrier's in a unique chain
+    link and reaches ``min_evidence`` only through it. Without the rule it is revealed
+    once it has its ``min_common_moments``; with it (the default), it is not: the
+    passer-by was closer to the tag than it for a while. The carrier's own track is shown
+    either way."""
+    tags, rows = _untracked_carrier_handover(np.random.default_rng(31))
+    cfg = MatchingConfig(velocity_sd_mps=None)
+    bystander, carrier = rows.track_id == 2, rows.track_id == 1
+    loose = match_online(tags, rows, PARAMS, replace(cfg, chain_min_lead=None))
+    assert (loose.tag_id[bystander] == "A").sum() >= 10
+    ids = match_online(tags, rows, PARAMS, cfg)
+    assert (ids.tag_id[bystander] == "").all()
+    assert (ids.tag_id[carrier] == "A").sum() >= 50
+    assert (loose.tag_id[carrier] == "A").sum() == (ids.tag_id[carrier] == "A").sum()

@@ -351,6 +351,19 @@ class MatchingConfig:
             carrier's began borrowed its evidence and was shown). Default 1.5 s (offline
             recall up on the development and held-out scenes, misidentification
             unchanged; docs/RESULTS.md); 0: the paper's rule.
+        chain_min_lead: A pair below ``min_evidence`` on its own that reaches it only
+            through its chain (``chain_gap_s``) is a variable only where the fragment's
+            own lead over everyone else present (:func:`alternative_lead`, as for
+            ``alternative_margin``: alternatives capped at ``alternative_cap``) is at
+            least this. The chain says the fragment continues the carrier's track; a
+            fragment that someone else present was closer to the tag than is more likely
+            to have begun on the person beside the carrier (the carrier untracked for a
+            moment after a cut, the new track picked up on whoever was there). Online
+            (the chain ending in the fragment). Default 0 (session 12); None: off.
+        chain_min_lead_offline: The same offline (the chain through the fragment, whose
+            successors count only where one holds ``min_evidence`` of its own). Default
+            None: off (on the development scenes 0 cost offline recall, and offline the
+            misidentification goal is met without it; docs/RESULTS.md).
     """
 
     min_common_moments: int = 20
@@ -401,6 +414,8 @@ class MatchingConfig:
     reacquire_gap_s: float | None = 0.5
     moment_period_s: float | None = 0.1
     overlap_tolerance_s: float = 1.5
+    chain_min_lead: float | None = 0.0
+    chain_min_lead_offline: float | None = None
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -476,6 +491,10 @@ class MatchingConfig:
                              f"{self.rival_cost_factor}")
         if self.rival_margin is not None and not float(self.rival_margin) >= 0:
             raise ValueError(f"rival_margin must be >= 0 or None, got {self.rival_margin}")
+        for name in ("chain_min_lead", "chain_min_lead_offline"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(float(v)):
+                raise ValueError(f"{name} must be finite or None, got {v}")
         if self.smoothed_tags not in (True, False, "filtered_cov", "mean_cov"):
             raise ValueError(f"unknown smoothed_tags {self.smoothed_tags!r}")
 
@@ -709,7 +728,8 @@ def end_positions(tracklets: Tracklets, row_track: np.ndarray, n_tracks: int
 def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingConfig,
                  start: np.ndarray | None = None, end: np.ndarray | None = None,
                  first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
-                 both_ways: bool = False, admitted: np.ndarray | None = None
+                 both_ways: bool = False, admitted: np.ndarray | None = None,
+                 lead: np.ndarray | None = None, min_lead: float | None = None
                  ) -> np.ndarray | None:
     """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
     :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
@@ -720,7 +740,10 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     (offline) the best chain through the fragment, its successors counting where they
     hold a fragment with ``config.min_evidence`` of its own; else the best chain ending
     in it. ``admitted`` (K, J) bool: pairs that are variables whatever their evidence
-    (``config.lead_admit``)."""
+    (``config.lead_admit``). ``lead`` (K, J): each pair's :func:`alternative_lead`; with
+    ``min_lead``, a pair that reaches ``min_evidence`` only through its chain must also
+    have at least that lead (``config.chain_min_lead`` online,
+    ``config.chain_min_lead_offline`` offline)."""
     ev = evidence(cost, n, c_th)
     ev_min = ev
     if config.chain_gap_s > 0 and start is not None and end is not None:
@@ -740,6 +763,8 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     else:
         w = ev
     keep = ev_min >= config.min_evidence
+    if lead is not None and min_lead is not None:
+        keep &= (ev >= config.min_evidence) | (lead >= min_lead)
     if admitted is not None:
         keep = keep | admitted
     return np.where(keep, w, 0.0)
@@ -996,6 +1021,23 @@ def lead_admitted(moments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None
     return out
 
 
+def pair_leads(moments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None],
+               n_cols: int, cols: np.ndarray, config: MatchingConfig,
+               min_lead: float | None) -> np.ndarray | None:
+    """(K, C) the :func:`alternative_lead` of every tag with the columns ``cols``
+    (alternatives capped at ``config.alternative_cap``; 0 where a tag has no valid
+    moment), for ``min_lead`` (``config.chain_min_lead`` or its offline counterpart);
+    None where that is None."""
+    if min_lead is None:
+        return None
+    out = np.zeros((len(moments), len(cols)))
+    for i, m in enumerate(moments):
+        if m is not None:
+            out[i] = alternative_lead(*m, n_cols, config.alternative_cap,
+                                      config.ambiguity_ratio, config.ambiguity_floor)[cols]
+    return out
+
+
 def away_rows(t: np.ndarray, row_track: np.ndarray, row_tag: np.ndarray,
               row_dist: np.ndarray, half_s: float, limit: float) -> np.ndarray:
     """Rows whose tracklet's valid moments with the row's tag within ``half_s`` of the
@@ -1135,6 +1177,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         moments.append((frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid])
                        if valid.any() else None)
     admitted = lead_admitted(moments, gated, J, np.arange(J), cfg)
+    leads = pair_leads(moments, J, np.arange(J), cfg, cfg.chain_min_lead_offline)
     asg = solve_assignment(gated, *overlap_intervals(pc.start_s, pc.end_s,
                                                      cfg.overlap_tolerance_s), params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
@@ -1142,7 +1185,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                            weights=pair_weights(pc.cost, pc.n_common, params.c_th, cfg,
                                                 pc.start_s, pc.end_s, *ends,
                                                 both_ways=cfg.chain_both_ways,
-                                                admitted=admitted))
+                                                admitted=admitted, lead=leads,
+                                                min_lead=cfg.chain_min_lead_offline))
     conf_t, tag_rival_t = _judge_tracklets(pc.cost, pc.n_common, asg.tag_of, params.c_th, cfg)
     row_tag = asg.tag_of[pc.row_track]
     reason = np.where(row_tag >= 0, _R_OK, _R_UNASSIGNED)
@@ -1753,6 +1797,7 @@ class OnlineMatcher:
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
         window = [self._window_moments(st) for st in self._tags]
         admitted = lead_admitted(window, gated, n, cand, cfg)
+        leads = pair_leads(window, n, cand, cfg, cfg.chain_min_lead)
         asg = solve_assignment(gated, *overlap_intervals(self._first[cand], self._last[cand],
                                                          cfg.overlap_tolerance_s),
                                params.c_th,
@@ -1761,7 +1806,8 @@ class OnlineMatcher:
                                weights=pair_weights(cost[:, cand], N[:, cand], params.c_th,
                                                     cfg, self._first[cand],
                                                     self._last[cand], self._first_xy[cand],
-                                                    self._last_xy[cand], admitted=admitted))
+                                                    self._last_xy[cand], admitted=admitted,
+                                                    lead=leads, min_lead=cfg.chain_min_lead))
         self._tag_of[cand] = asg.tag_of
         conf, rival = _judge_tracklets(cost[:, cand], N[:, cand], asg.tag_of, params.c_th, cfg)
         self._conf[cand] = conf
