@@ -105,8 +105,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -729,8 +730,8 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
                  start: np.ndarray | None = None, end: np.ndarray | None = None,
                  first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
                  both_ways: bool = False, admitted: np.ndarray | None = None,
-                 lead: np.ndarray | None = None, min_lead: float | None = None
-                 ) -> np.ndarray | None:
+                 lead: np.ndarray | Callable[[], np.ndarray | None] | None = None,
+                 min_lead: float | None = None) -> np.ndarray | None:
     """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
     :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
     ``config.chain_gap_s`` the evidence of a pair's best chain of fragments counts
@@ -740,7 +741,8 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     (offline) the best chain through the fragment, its successors counting where they
     hold a fragment with ``config.min_evidence`` of its own; else the best chain ending
     in it. ``admitted`` (K, J) bool: pairs that are variables whatever their evidence
-    (``config.lead_admit``). ``lead`` (K, J): each pair's :func:`alternative_lead`; with
+    (``config.lead_admit``). ``lead`` (K, J): each pair's :func:`alternative_lead`, or a
+    function that computes it (called only where some pair needs it); with
     ``min_lead``, a pair that reaches ``min_evidence`` only through its chain must also
     have at least that lead (``config.chain_min_lead`` online,
     ``config.chain_min_lead_offline`` offline)."""
@@ -764,7 +766,11 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
         w = ev
     keep = ev_min >= config.min_evidence
     if lead is not None and min_lead is not None:
-        keep &= (ev >= config.min_evidence) | (lead >= min_lead)
+        by_chain = keep & (ev < config.min_evidence)
+        if by_chain.any():
+            lead_v = lead() if callable(lead) else lead
+            if lead_v is not None:
+                keep &= ~by_chain | (lead_v >= min_lead)
     if admitted is not None:
         keep = keep | admitted
     return np.where(keep, w, 0.0)
@@ -1177,7 +1183,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         moments.append((frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid])
                        if valid.any() else None)
     admitted = lead_admitted(moments, gated, J, np.arange(J), cfg)
-    leads = pair_leads(moments, J, np.arange(J), cfg, cfg.chain_min_lead_offline)
+    leads = partial(pair_leads, moments, J, np.arange(J), cfg, cfg.chain_min_lead_offline)
     asg = solve_assignment(gated, *overlap_intervals(pc.start_s, pc.end_s,
                                                      cfg.overlap_tolerance_s), params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
@@ -1797,7 +1803,7 @@ class OnlineMatcher:
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
         window = [self._window_moments(st) for st in self._tags]
         admitted = lead_admitted(window, gated, n, cand, cfg)
-        leads = pair_leads(window, n, cand, cfg, cfg.chain_min_lead)
+        leads = partial(pair_leads, window, n, cand, cfg, cfg.chain_min_lead)
         asg = solve_assignment(gated, *overlap_intervals(self._first[cand], self._last[cand],
                                                          cfg.overlap_tolerance_s),
                                params.c_th,
