@@ -109,10 +109,11 @@ class OnlineConfig:
             from data up to t + delay_s, but the tracklet's older moments count with
             better tag states. Default 2.0 s (session 12); None, or not above
             ``delay_s``: off (``benchmarks/configs/online_refine_off.json``). Held out on
-            the simulator with the video at delay 0: recall 0.206 -> 0.263 with fewer of
-            the revealed boxes wrong (pooled 0.49% -> 0.36%, worst case pooled 1.23% ->
-            0.90%; docs/RESULTS.md). Measured off in session 3, when it raised the
-            worst case (before ``away_window_s`` and the later rules).
+            the simulator at delay 0, with ``MatchingConfig.chain_min_lead``: with the
+            video recall 0.206 -> 0.262 with fewer of the revealed boxes wrong (pooled
+            0.49% -> 0.34%, worst case pooled 1.23% -> 0.84%), without it 0.161 ->
+            0.203 (0.37% -> 0.33%; docs/RESULTS.md). Left off in session 3, when it
+            raised the worst case (before ``away_window_s`` and the later rules).
         contest_margin: The Kalman person tracker's ``contest_margin`` online (offline
             runs use ``person_tracking.kalman.contest_margin``; both 4.0 by default, see
             ``KalmanTrackerParams``).

@@ -32,9 +32,12 @@ ended, near where it stopped (:func:`chain_evidence`). Only unambiguous links co
 (``chain_unique``): where two plausible fragments could continue one, or one could
 continue two, neither link does. Offline the chain runs through the fragment both ways
 (what came before it, and what follows where that holds a fragment with ``min_evidence``
-of its own); online it ends in it (nothing later is known).
-Its own cost still has to pass ``c_th`` and the rival rules below still compare it with
-every other tracklet present.
+of its own); online it ends in it (nothing later is known), and a fragment that reaches
+``min_evidence`` only through its chain must not have fallen behind anyone present
+(``chain_min_lead``: its :func:`alternative_lead` at least 0; the carrier untracked for a
+moment after a cut, a bystander's new track starting where the carrier's ended, would
+otherwise take the carrier's evidence). Its own cost still has to pass ``c_th`` and the
+rival rules below still compare it with every other tracklet present.
 
 The rules:
 
