@@ -574,9 +574,9 @@ def _untracked_carrier_handover(rng: np.random.Generator) -> tuple[TagTracks, Tr
 def test_a_chain_does_not_reveal_a_fragment_someone_else_was_closer_to_the_tag_than():
     """``chain_min_lead``: the bystander's track continues the carrier's in a unique chain
     link and reaches ``min_evidence`` only through it. Without the rule it is revealed
-    once it has its ``min_common_moments``; with it (the default), it is not: the
+    online once it has its ``min_common_moments``; with it (the default), it is not: the
     passer-by was closer to the tag than it for a while. The carrier's own track is shown
-    either way."""
+    either way. Offline likewise with ``chain_min_lead_offline``."""
     tags, rows = _untracked_carrier_handover(np.random.default_rng(31))
     cfg = MatchingConfig(velocity_sd_mps=None)
     bystander, carrier = rows.track_id == 2, rows.track_id == 1
@@ -586,3 +586,11 @@ def test_a_chain_does_not_reveal_a_fragment_someone_else_was_closer_to_the_tag_t
     assert (ids.tag_id[bystander] == "").all()
     assert (ids.tag_id[carrier] == "A").sum() >= 50
     assert (loose.tag_id[carrier] == "A").sum() == (ids.tag_id[carrier] == "A").sum()
+    # offline the same with chain_min_lead_offline (the chain through the fragment)
+    off = {v: match(tags, rows, PARAMS, replace(cfg, chain_min_lead_offline=v))
+           for v in (None, 0.0)}
+    assert (off[None].tag_id[bystander] == "A").sum() >= 10
+    assert (off[0.0].tag_id[bystander] == "").all()
+    assert (off[0.0].tag_id[carrier] == "A").sum() == (off[None].tag_id[carrier] == "A").sum()
+    with pytest.raises(ValueError, match="chain_min_lead"):
+        MatchingConfig(chain_min_lead=float("nan"))

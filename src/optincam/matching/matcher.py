@@ -362,12 +362,15 @@ class MatchingConfig:
             least this. The chain says the fragment continues the carrier's track; a
             fragment that someone else present was closer to the tag than is more likely
             to have begun on the person beside the carrier (the carrier untracked for a
-            moment after a cut, the new track picked up on whoever was there). Online
+            moment after a cut, the new track picked up on whoever was there). A pair
+            that ``lead_admit`` admits stays a variable (by its own lead test). Online
             (the chain ending in the fragment). Default 0 (session 12); None: off.
         chain_min_lead_offline: The same offline (the chain through the fragment, whose
             successors count only where one holds ``min_evidence`` of its own). Default
-            None: off (on the development scenes 0 cost offline recall, and offline the
-            misidentification goal is met without it; docs/RESULTS.md).
+            None: off. With 0, held out without the video, offline recall 0.617 ->
+            0.595 for 133 -> 120 wrong boxes of about 39,000 revealed (worst case 1.03%
+            -> 0.68%; the hazard is real, ``tests/matching/test_matching_online.py``),
+            where the misidentification goal is met without it (docs/RESULTS.md).
     """
 
     min_common_moments: int = 20
