@@ -736,7 +736,7 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
                  start: np.ndarray | None = None, end: np.ndarray | None = None,
                  first_xy: np.ndarray | None = None, last_xy: np.ndarray | None = None,
                  both_ways: bool = False, admitted: np.ndarray | None = None,
-                 lead: np.ndarray | Callable[[], np.ndarray | None] | None = None,
+                 lead: Callable[[], np.ndarray] | None = None,
                  min_lead: float | None = None) -> np.ndarray | None:
     """Objective weights of the pairs: None for the paper's ``1 / c``; ``"evidence"``:
     :func:`evidence`. Pairs below ``config.min_evidence`` get weight 0 (no variable); with
@@ -747,9 +747,9 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     (offline) the best chain through the fragment, its successors counting where they
     hold a fragment with ``config.min_evidence`` of its own; else the best chain ending
     in it. ``admitted`` (K, J) bool: pairs that are variables whatever their evidence
-    (``config.lead_admit``). ``lead`` (K, J): each pair's :func:`alternative_lead`, or a
-    function that computes it (called only where some pair needs it); with
-    ``min_lead``, a pair that reaches ``min_evidence`` only through its chain must also
+    (``config.lead_admit``). ``lead``: a function giving each pair's (K, J)
+    :func:`alternative_lead` (:func:`pair_leads`; called only where some pair needs it);
+    with ``min_lead``, a pair that reaches ``min_evidence`` only through its chain must also
     have at least that lead (``config.chain_min_lead`` online,
     ``config.chain_min_lead_offline`` offline)."""
     ev = evidence(cost, n, c_th)
@@ -774,9 +774,7 @@ def pair_weights(cost: np.ndarray, n: np.ndarray, c_th: float, config: MatchingC
     if lead is not None and min_lead is not None:
         by_chain = keep & (ev < config.min_evidence)
         if by_chain.any():
-            lead_v = lead() if callable(lead) else lead
-            if lead_v is not None:
-                keep &= ~by_chain | (lead_v >= min_lead)
+            keep &= ~by_chain | (lead() >= min_lead)
     if admitted is not None:
         keep = keep | admitted
     return np.where(keep, w, 0.0)
@@ -1023,30 +1021,31 @@ def lead_admitted(moments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None
     """
     if config.lead_admit is None:
         return None
-    out = np.zeros(gated.shape, bool)
-    for i, m in enumerate(moments):
-        if m is None:
-            continue
-        lead = alternative_lead(*m, n_cols, config.lead_admit_cap, config.ambiguity_ratio,
-                                config.ambiguity_floor, count_alone=False)
-        out[i] = np.isfinite(gated[i]) & (lead[cols] >= config.lead_admit)
-    return out
+    lead = pair_leads(moments, n_cols, cols, config, config.lead_admit_cap, count_alone=False)
+    return np.isfinite(gated) & (lead >= config.lead_admit)
 
 
 def pair_leads(moments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None],
                n_cols: int, cols: np.ndarray, config: MatchingConfig,
-               min_lead: float | None) -> np.ndarray | None:
-    """(K, C) the :func:`alternative_lead` of every tag with the columns ``cols``
-    (alternatives capped at ``config.alternative_cap``; 0 where a tag has no valid
-    moment), for ``min_lead`` (``config.chain_min_lead`` or its offline counterpart);
-    None where that is None."""
-    if min_lead is None:
-        return None
+               cap: float | None = None, count_alone: bool = True) -> np.ndarray:
+    """(K, C) the :func:`alternative_lead` of every tag with the columns ``cols`` (0 where
+    a tag has no valid moment).
+
+    Args:
+        moments: Per tag its valid moments ``(frame index, column, distance)`` (None:
+            none).
+        n_cols: Number of columns the moments refer to.
+        cols: (C,) the columns wanted.
+        config: The ambiguity settings.
+        cap: The alternatives' cap (default ``config.alternative_cap``).
+        count_alone: As for :func:`alternative_lead`.
+    """
+    cap = config.alternative_cap if cap is None else cap
     out = np.zeros((len(moments), len(cols)))
     for i, m in enumerate(moments):
         if m is not None:
-            out[i] = alternative_lead(*m, n_cols, config.alternative_cap,
-                                      config.ambiguity_ratio, config.ambiguity_floor)[cols]
+            out[i] = alternative_lead(*m, n_cols, cap, config.ambiguity_ratio,
+                                      config.ambiguity_floor, count_alone)[cols]
     return out
 
 
@@ -1189,7 +1188,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         moments.append((frame_idx[valid], pc.row_track[valid], pc.row_dist[i][valid])
                        if valid.any() else None)
     admitted = lead_admitted(moments, gated, J, np.arange(J), cfg)
-    leads = partial(pair_leads, moments, J, np.arange(J), cfg, cfg.chain_min_lead_offline)
+    leads = partial(pair_leads, moments, J, np.arange(J), cfg)
     asg = solve_assignment(gated, *overlap_intervals(pc.start_s, pc.end_s,
                                                      cfg.overlap_tolerance_s), params.c_th,
                            eps=cfg.objective_eps, formulation=cfg.formulation,  # type: ignore[arg-type]
@@ -1809,7 +1808,7 @@ class OnlineMatcher:
         gated = np.where(admissible[:, cand], cost[:, cand], np.inf)
         window = [self._window_moments(st) for st in self._tags]
         admitted = lead_admitted(window, gated, n, cand, cfg)
-        leads = partial(pair_leads, window, n, cand, cfg, cfg.chain_min_lead)
+        leads = partial(pair_leads, window, n, cand, cfg)
         asg = solve_assignment(gated, *overlap_intervals(self._first[cand], self._last[cand],
                                                          cfg.overlap_tolerance_s),
                                params.c_th,
