@@ -151,14 +151,15 @@ def test_a_fragment_continuing_an_assigned_one_counts_its_chain_evidence():
     xy = {k: noisy(rng, walk(t, vx=0.3), 0.1) + np.array([0.0, 0.1])
           for k, t in ((1, t1), (2, t2))}
     tr = track_table({1: (t1, xy[1]), 2: (t2, xy[2])})
-    alone = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.0))
-    chained = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0))
+    # the rules alone (the carrier model would follow the carrier across any gap)
+    alone = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.0, carrier_hmm=None))
+    chained = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0, carrier_hmm=None))
     assert (alone.tag_id[tr.track_id == 1] == "A").all()
     assert (alone.tag_id[tr.track_id == 2] == "").all()
     assert (chained.tag_id == "A").all()
     late = track_table({1: (t1, xy[1]), 2: (t2 + 2.0, noisy(rng, walk(t2 + 2.0, vx=0.3), 0.1)
                                             + np.array([0.0, 0.1]))})
-    ids = match(tags, late, PARAMS, MatchingConfig(chain_gap_s=1.0))
+    ids = match(tags, late, PARAMS, MatchingConfig(chain_gap_s=1.0, carrier_hmm=None))
     assert (ids.tag_id[late.track_id == 2] == "").all()
 
 
@@ -305,7 +306,7 @@ def test_a_bystander_beside_the_carrier_for_a_while_is_no_rival_of_a_clear_lead(
     ids = run(tags, tr, PARAMS, MatchingConfig())
     assert (ids.tag_id[beside] == "A").all()
     assert (ids.tag_id[tr.track_id == 2] == "").all()
-    off = run(tags, tr, PARAMS, MatchingConfig(alternative_margin=None))
+    off = run(tags, tr, PARAMS, MatchingConfig(alternative_margin=None, carrier_hmm=None))
     assert (off.tag_id[beside] == "").all()
     assert set(off.extra["mask_reason"][beside]) == {"tracklet_rival"}
 
@@ -490,13 +491,13 @@ def test_a_bystander_beside_a_fragment_of_a_clear_carrier_is_no_rival_of_its_cha
                       2: (t2, noisy(rng, walk(t2), 0.05)),
                       3: (tb, noisy(rng, walk(tb, y0=0.1), 0.05))})
     beside = (tr.track_id == 2) & (tr.t_s >= 15.0) & (tr.t_s <= 18.0)
-    off = match(tags, tr, PARAMS, MatchingConfig(chain_lead=False))
+    off = match(tags, tr, PARAMS, MatchingConfig(chain_lead=False, carrier_hmm=None))
     assert set(off.extra["mask_reason"][beside]) == {"tracklet_rival"}
     ids = match(tags, tr, PARAMS)
     assert (ids.tag_id[(tr.track_id == 1) | (tr.track_id == 2)] == "A").all()
     assert (ids.tag_id[tr.track_id == 3] == "").all()
     # no chain without the link (a gap beyond chain_gap_s): the fragment is judged alone
-    far = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.05))
+    far = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=0.05, carrier_hmm=None))
     assert set(far.extra["mask_reason"][beside]) == {"tracklet_rival"}
 
 
@@ -570,7 +571,7 @@ def test_a_short_track_far_closer_than_everyone_else_present_is_admitted_by_its_
     track stays masked too."""
     tags, tr, tf, near = beside_and_far(np.random.default_rng(23))
     on = match(tags, tr, PARAMS)
-    off = match(tags, tr, PARAMS, MatchingConfig(lead_admit=None))
+    off = match(tags, tr, PARAMS, MatchingConfig(lead_admit=None, carrier_hmm=None))
     assert (on.tag_id[tr.track_id == 1] == "A").all()
     assert (on.tag_id[tr.track_id == 2] == "").all()
     assert (off.tag_id == "").all()

@@ -79,7 +79,7 @@ def _carrier_in_two_fragments(rng, cut_end: float):
 def test_offline_two_overlapping_fragments_of_the_carrier_both_shown_outside_the_overlap():
     rng = np.random.default_rng(3)
     tags, tr = _carrier_in_two_fragments(rng, cut_end=10.5)  # 0.5 s overlap
-    paper = match(tags, tr, PARAMS, MatchingConfig(overlap_tolerance_s=0.0))
+    paper = match(tags, tr, PARAMS, MatchingConfig(overlap_tolerance_s=0.0, carrier_hmm=None))
     shown = [(paper.tag_id[tr.track_id == k] == "A").any() for k in (1, 2)]
     assert sum(shown) == 1  # Eq. 4: one of the two fragments is dropped
     cfg = MatchingConfig(overlap_tolerance_s=1.5, rival_span_s=0.5)

@@ -109,7 +109,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -118,7 +118,14 @@ import scipy.sparse as sp
 from optincam.io.calibration import MatchingParams
 from optincam.io.tables import Identities, TagTracks, Tracklets
 from optincam.matching.assignment import solve_assignment
+from optincam.matching.carrier_hmm import (
+    CarrierHmmConfig,
+    carrier_posteriors,
+    fill_off_moments,
+    log_ratios,
+)
 from optincam.matching.costs import (
+    PairCosts,
     compute_costs,
     distances_packed,
     finite_difference_velocity,
@@ -371,6 +378,12 @@ class MatchingConfig:
             0.595 for 133 -> 120 wrong boxes of about 39,000 revealed (worst case 1.03%
             -> 0.68%; the hazard is real, ``tests/matching/test_matching_online.py``),
             where the misidentification goal is met without it (docs/RESULTS.md).
+        carrier_hmm: Offline, the carrier model of :mod:`~optincam.matching.carrier_hmm`
+            over the rules' decisions: a row they mask is revealed where exactly one
+            tag's posterior reaches ``reveal_posterior`` (its readings recent, no other
+            row of the frame showing that tag), a row they reveal is masked
+            (``tag_rival``) where another tag's does. None: the rules alone (session 12).
+            Not used online.
     """
 
     min_common_moments: int = 20
@@ -423,6 +436,7 @@ class MatchingConfig:
     overlap_tolerance_s: float = 1.5
     chain_min_lead: float | None = 0.0
     chain_min_lead_offline: float | None = None
+    carrier_hmm: CarrierHmmConfig | None = CarrierHmmConfig()
 
     def __post_init__(self) -> None:
         if int(self.min_common_moments) < 1:
@@ -1275,8 +1289,125 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             amb = _moment_ambiguous(dist, row_tag[r], cfg.ambiguity_ratio,
                                     cfg.ambiguity_floor)
             reason[r[amb]] = _R_MOMENT
+    conf = conf_t[pc.row_track]
+    if cfg.carrier_hmm is not None:
+        row_tag, reason, conf = _apply_carrier_hmm(tracklets, pc, tag_data, asg.tag_of,
+                                                   row_tag, reason, conf, bound, params.c_th,
+                                                   cfg)
     names = np.asarray(pc.tag_ids + [""], dtype=object)[row_tag]
-    return _identities(tracklets, names, conf_t[pc.row_track], reason)
+    return _identities(tracklets, names, conf, reason)
+
+
+def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarray,
+                   row_dist: np.ndarray, config: MatchingConfig) -> np.ndarray:
+    """The carrier model's posterior of every tag for every row (offline, both ways).
+
+    Args:
+        t_rows: (R,) row times.
+        row_track: (R,) the row's tracklet (column).
+        start_s: (J,) each tracklet's first time.
+        row_dist: (K, R) moment distances (NaN: not a valid moment).
+        config: ``config.carrier_hmm`` the model, ``config.moment_period_s`` its moments.
+
+    Returns:
+        (K, R) posteriors (rows between moments: :func:`fill_off_moments`).
+    """
+    hmm = config.carrier_hmm or CarrierHmmConfig()
+    K, R = row_dist.shape
+    out = np.zeros((K, R))
+    on = np.flatnonzero(moment_frames(t_rows, config.moment_period_s)[0])
+    if len(on) == 0:
+        return out
+    t_step, step = np.unique(t_rows[on], return_inverse=True)
+    key = step.astype(np.int64) * (int(row_track.max()) + 1) + row_track[on]
+    _, first = np.unique(key, return_index=True)
+    if len(first) < len(on):  # one row per tracklet and moment (a duplicate stays 0)
+        on = on[np.sort(first)]
+        step = step[np.sort(first)]
+    models = [hmm]
+    if hmm.doubt_entry_young_per_s is not None:
+        models.append(replace(hmm, entry_young_per_s=float(hmm.doubt_entry_young_per_s)))
+    for i in range(K):
+        lr = log_ratios(row_dist[i, on], hmm)
+        post = np.full(R, np.nan)
+        post[on] = np.min([carrier_posteriors(step, t_step, row_track[on], start_s, lr, m)
+                           for m in models], axis=0)
+        out[i] = fill_off_moments(t_rows, row_track, post)
+    return out
+
+
+def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_of: np.ndarray,
+                       row_tag: np.ndarray, reason: np.ndarray, conf: np.ndarray, bound: float,
+                       c_th: float, cfg: MatchingConfig
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The carrier model over the rules' decisions (``MatchingConfig.carrier_hmm``)."""
+    hmm = cfg.carrier_hmm
+    assert hmm is not None
+    t_rows = tracklets.t_s
+    post = tag_posteriors(t_rows, pc.row_track, pc.start_s, pc.row_dist, cfg)  # (K, R)
+    sure = post >= float(hmm.reveal_posterior)
+    n_sure = sure.sum(axis=0)
+    best = np.argmax(post, axis=0)
+    row_tag, reason, conf = row_tag.copy(), reason.copy(), conf.copy()
+    shown = reason == _R_OK
+    # another tag is sure of a row the rules show for one
+    other = shown & ((n_sure - sure[np.maximum(row_tag, 0), np.arange(len(t_rows))]) > 0)
+    reason[other] = _R_TAGRIVAL
+    # Only rows the rules left unjudged or masked for a rival are candidates (a tag away
+    # from the track, stale, shared or near another tag stays masked), and only on a
+    # tracklet that was never behind anyone present by more than it was ahead (someone
+    # walking beside the carrier throughout, across the carrier's cuts, explains the tag
+    # about as well as the carrier's fragments: the lead says who was closer).
+    rescue = np.isin(reason, (_R_UNASSIGNED, _R_TRACKRIVAL)) & (n_sure == 1)
+    # Nor on a tracklet overlapping one the assignment gave that tag (Eq. 4 with the
+    # tolerance: the two cannot both be the carrier, and the program chose the other).
+    lo, hi = overlap_intervals(pc.start_s, pc.end_s, cfg.overlap_tolerance_s)
+    for i in range(len(pc.tag_ids)):
+        b = np.flatnonzero(tag_of == i)
+        r = np.flatnonzero(rescue & (best == i))
+        if len(b) == 0 or len(r) == 0:
+            continue
+        cand, inv = np.unique(pc.row_track[r], return_inverse=True)
+        clash = ((lo[cand, None] <= hi[None, b]) & (lo[None, b] <= hi[cand, None])
+                 & (cand[:, None] != b[None, :])).any(axis=1)
+        rescue[r[clash[inv]]] = False
+    if rescue.any() and hmm.min_lead is not None:
+        _, frame_idx = np.unique(t_rows, return_inverse=True)
+        J = len(pc.track_ids)
+        for i in range(len(pc.tag_ids)):
+            r = np.flatnonzero(rescue & (best == i))
+            if len(r) == 0:
+                continue
+            valid = np.flatnonzero(np.isfinite(pc.row_dist[i]))
+            lead = alternative_lead(frame_idx[valid], pc.row_track[valid],
+                                    pc.row_dist[i, valid], J, cfg.alternative_cap,
+                                    cfg.ambiguity_ratio, cfg.ambiguity_floor)
+            rescue[r[lead[pc.row_track[r]] < float(hmm.min_lead)]] = False
+    for i, (t, _, cov, measured) in enumerate(tag_data):
+        r = np.flatnonzero(rescue & (best == i))
+        if len(r):
+            fresh = _recent(_valid_reading_times(t, cov, measured, bound), t_rows[r],
+                            cfg.max_tag_gap_s)
+            rescue[r[~fresh]] = False
+    r = np.flatnonzero(rescue)
+    if cfg.away_window_s is not None and cfg.away_factor_offline is not None and len(r):
+        tag_r = np.full(len(t_rows), -1)
+        tag_r[r] = best[r]
+        away = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
+                         0.5 * float(cfg.away_window_s),
+                         float(cfg.away_factor_offline) * c_th)
+        r = r[~away[r]]
+    row_tag[r] = best[r]
+    reason[r] = _R_OK
+    conf[r] = post[best[r], r]
+    # never two boxes of one tag in a frame
+    shown = np.flatnonzero(reason == _R_OK)
+    if len(shown):
+        _, frame_idx = np.unique(t_rows, return_inverse=True)
+        key = frame_idx[shown].astype(np.int64) * len(pc.tag_ids) + row_tag[shown]
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        reason[shown[counts[inv] > 1]] = _R_SHARED
+    return row_tag, reason, conf
 
 
 # ---------------------------------------------------------------------------- online

@@ -1,0 +1,284 @@
+"""Carrier posteriors: a hidden Markov model over which tracklet carries a tag.
+
+Why: the assignment (:mod:`~optincam.matching.assignment`) and its rules judge every
+tracklet by its own accumulated evidence, with chains across the person tracker's cuts
+only where a link is unique. In crowds the tracker cuts a person's track every few seconds,
+and a fragment too short to gather ``min_evidence`` by itself stays masked even where the
+tag makes the carrier's path plain. This model follows the carrier through the cuts
+instead: for one tag, the hidden state at each matching moment is *which* tracklet present
+then carries the tag, or ``U`` (the carrier is in no tracklet: untracked, occluded, out of
+view). Its posterior, given all the moments of the recording (forward-backward), is the
+probability that a row's person carries the tag.
+
+Transitions between two consecutive moments ``dt`` apart (rates per second, so any frame
+rate and a variable ``dt`` mean the same; ``p = 1 - exp(-rate * dt)``):
+
+* a tracklet that continues keeps the carrier (``1 - p_leave - p_switch``), loses it to
+  ``U`` (``leave_per_s``: the track drifted off the carrier) or hands it to one of the other
+  tracklets present (``switch_per_s``, shared equally: an identity switch of the tracker);
+* a tracklet that ended hands its mass to ``U``;
+* from ``U`` the carrier enters a tracklet present: at ``entry_young_per_s`` one that began
+  less than ``young_s`` ago (a new track starts on the carrier after a cut or on entering
+  the view), at ``entry_old_per_s`` an older one; the entries of one step sum to at most
+  ``max_entry``.
+
+Emissions: each moment's distance ``d`` between the tag and a tracklet
+(:func:`~optincam.matching.costs.compute_costs`' ``row_dist``) gives the log likelihood
+ratio ``evidence_weight * log(p_carrier(d) / p_other(d))`` of that tracklet against ``U``
+(``U`` and every other tracklet share the rest of the likelihood, which cancels). The
+table (``lr_distance_knots``, ``lr_log_ratio``, interpolated linearly and held at its ends)
+is the measured log ratio of the densities of a carrier's moment distances and everyone
+else's on the development scenes of the simulator (seeds below 100: 30,000 carrier and
+270,000 other moments, smoothed tag states); ``evidence_weight`` (< 1) discounts it for
+the moments' correlation (the tag's error and a person's path change slowly), so the
+posterior is not over-confident. A moment without a valid distance (tag too uncertain, no
+ground position) says nothing.
+
+How it is used (:func:`~optincam.matching.matcher.match`, offline, ``MatchingConfig.
+carrier_hmm``): a row the assignment's rules mask is revealed where exactly one tag's
+posterior reaches ``reveal_posterior`` (and the tag's readings are recent, and no other
+row of that frame shows the tag); a row the rules reveal for one tag is masked where
+another tag's posterior reaches it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["CarrierHmmConfig", "carrier_posteriors", "fill_off_moments", "log_ratios"]
+
+#: Moment distance (knots) and the measured log density ratio carrier / anyone else there.
+_LR_D = (0.125, 0.375, 0.625, 0.875, 1.125, 1.375, 1.625, 1.875, 2.125, 2.375, 2.625, 2.875,
+         3.125, 3.5, 4.4, 6.0)
+_LR_L = (3.0, 3.3, 3.1, 2.5, 1.75, 0.97, 0.09, -0.66, -1.44, -1.95, -2.42, -2.75, -3.25,
+         -3.4, -3.8, -4.1)
+
+
+@dataclass(frozen=True)
+class CarrierHmmConfig:
+    """Settings of the carrier model (module docstring).
+
+    Attributes:
+        evidence_weight: Factor on every moment's log likelihood ratio (the moments are
+            correlated). Default 0.03.
+        reveal_posterior: Least posterior for a row to be revealed. Default 0.9.
+        entry_young_per_s: Rate at which the carrier, in no tracklet, enters one that began
+            less than ``young_s`` ago. Default 0.5 per s.
+        young_s: Age below which a tracklet is young. Default 1.0 s.
+        entry_old_per_s: Rate of entering an older tracklet. Default 0.01 per s.
+        leave_per_s: Rate at which a continuing tracklet loses the carrier. Default 0.002.
+        switch_per_s: Rate at which a continuing tracklet hands the carrier to another one
+            present. Default 0.001.
+        max_entry: Most probability of entering any tracklet in one step. Default 0.5.
+        min_lead: Least :func:`~optincam.matching.matcher.alternative_lead` of a tracklet
+            for the model to reveal its rows. Default None: no such test (on the
+            development scenes most carriers' tracklets the model rightly revealed had
+            a negative lead in crowds).
+        doubt_entry_young_per_s: The posterior used is the smaller of this model's and
+            the same model's with this ``entry_young_per_s`` (cuts cheap): a decision
+            that rests on the price of a cut is in doubt, and masked. Someone walking
+            beside the carrier throughout, while the tracker cuts the carrier's track
+            every few seconds, explains the tag nearly as well as the carrier's fragments
+            do and pays for no cut: with costly cuts alone the model would be sure of
+            them. Default 5 per s; None: the model alone.
+        lr_distance_knots: Moment distances of the log-ratio table (increasing).
+        lr_log_ratio: The log ratio at each knot.
+    """
+
+    evidence_weight: float = 0.03
+    reveal_posterior: float = 0.9
+    entry_young_per_s: float = 0.5
+    young_s: float = 1.0
+    entry_old_per_s: float = 0.01
+    leave_per_s: float = 0.002
+    switch_per_s: float = 0.001
+    max_entry: float = 0.5
+    min_lead: float | None = None
+    doubt_entry_young_per_s: float | None = 5.0
+    lr_distance_knots: tuple[float, ...] = _LR_D
+    lr_log_ratio: tuple[float, ...] = _LR_L
+
+    def __post_init__(self) -> None:
+        for name in ("evidence_weight", "entry_young_per_s", "entry_old_per_s",
+                     "leave_per_s", "switch_per_s", "young_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"carrier_hmm.{name} must be finite and >= 0, got {v}")
+        if not 0.5 < float(self.reveal_posterior) <= 1.0:
+            raise ValueError("carrier_hmm.reveal_posterior must be in (0.5, 1] (one tracklet "
+                             f"per tag at a time), got {self.reveal_posterior}")
+        if self.doubt_entry_young_per_s is not None and not (
+                math.isfinite(float(self.doubt_entry_young_per_s))
+                and float(self.doubt_entry_young_per_s) >= 0):
+            raise ValueError("carrier_hmm.doubt_entry_young_per_s must be finite and >= 0 or "
+                             f"None, got {self.doubt_entry_young_per_s}")
+        if self.min_lead is not None and not math.isfinite(float(self.min_lead)):
+            raise ValueError(f"carrier_hmm.min_lead must be finite, got {self.min_lead}")
+        if not 0.0 < float(self.max_entry) < 1.0:
+            raise ValueError(f"carrier_hmm.max_entry must be in (0, 1), got {self.max_entry}")
+        d = np.asarray(self.lr_distance_knots, float)
+        g = np.asarray(self.lr_log_ratio, float)
+        if d.ndim != 1 or len(d) < 2 or d.shape != g.shape or not np.all(np.isfinite(d)) \
+                or not np.all(np.isfinite(g)) or not np.all(np.diff(d) > 0):
+            raise ValueError("carrier_hmm.lr_distance_knots and lr_log_ratio must be finite, "
+                             "of one length >= 2, the knots increasing")
+
+
+def log_ratios(dist: np.ndarray, config: CarrierHmmConfig) -> np.ndarray:
+    """Weighted log likelihood ratios of moment distances.
+
+    Args:
+        dist: (...,) moment distances; NaN where the moment is not valid.
+        config: The model.
+
+    Returns:
+        (...,) ``evidence_weight * log ratio``; 0 where ``dist`` is NaN.
+    """
+    d = np.asarray(dist, float)
+    ok = np.isfinite(d)
+    out = np.zeros(d.shape)
+    out[ok] = float(config.evidence_weight) * np.interp(
+        d[ok], np.asarray(config.lr_distance_knots, float),
+        np.asarray(config.lr_log_ratio, float))
+    return out
+
+
+def _rate_p(rate: float | np.ndarray, dt: float) -> float | np.ndarray:
+    return -np.expm1(-np.asarray(rate, float) * dt)
+
+
+def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
+                       start_s: np.ndarray, log_ratio: np.ndarray, config: CarrierHmmConfig,
+                       causal: bool = False) -> np.ndarray:
+    """Posterior that each row's tracklet carries the tag (forward-backward).
+
+    Args:
+        step: (m,) the moment index of each row (rows of one moment: the tracklets present
+            then, each at most once), any order; moments in time order.
+        t_step: (S,) the time of each moment, increasing.
+        col: (m,) the row's tracklet (column index).
+        start_s: (J,) each tracklet's first time.
+        log_ratio: (m,) the row's weighted log likelihood ratio (:func:`log_ratios`).
+        config: The model.
+        causal: Only the moments up to each one (forward filter) instead of all.
+
+    Returns:
+        (m,) posterior in [0, 1].
+    """
+    m = len(step)
+    post = np.zeros(m)
+    if m == 0:
+        return post
+    order = np.lexsort((col, step))
+    bounds = np.searchsorted(step[order], np.arange(len(t_step) + 1))
+    cfg = config
+    young_rate, old_rate = float(cfg.entry_young_per_s), float(cfg.entry_old_per_s)
+    max_e = float(cfg.max_entry)
+    prev_cols = np.zeros(0, np.int64)
+    a_prev = np.ones(1)  # [U, prev_cols...]
+    t_prev = None
+    gaps = np.diff(np.asarray(t_step, float))
+    dt_first = float(np.median(gaps)) if len(gaps) else 0.1  # the first moment's entry
+    saved = []
+    for s in range(len(t_step)):
+        rows = order[bounds[s]:bounds[s + 1]]
+        if len(rows) == 0:
+            continue
+        cols = col[rows]
+        n = len(cols)
+        t = float(t_step[s])
+        dt = dt_first if t_prev is None else max(t - t_prev, 0.0)
+        t_prev = t
+        entry = _rate_p(np.where(t - start_s[cols] < cfg.young_s, young_rate, old_rate), dt)
+        e_sum = float(entry.sum())
+        if e_sum > max_e:
+            entry *= max_e / e_sum
+            e_sum = max_e
+        p_leave = float(_rate_p(cfg.leave_per_s, dt))
+        p_sw = float(_rate_p(cfg.switch_per_s, dt)) if n > 1 else 0.0
+        if len(prev_cols):
+            k = np.minimum(np.searchsorted(prev_cols, cols), len(prev_cols) - 1)
+            cont = prev_cols[k] == cols
+            a_cont = np.where(cont, a_prev[1 + k], 0.0)
+        else:
+            cont = np.zeros(n, bool)
+            a_cont = np.zeros(n)
+        s_cont = float(a_cont.sum())
+        free = float(a_prev.sum()) - (1.0 - p_leave) * s_cont
+        sw = p_sw / (n - 1) if n > 1 else 0.0
+        a = np.empty(n + 1)
+        a[0] = free * (1.0 - e_sum)
+        a[1:] = (1.0 - p_leave - p_sw) * a_cont + sw * (s_cont - a_cont) + free * entry
+        lr = log_ratio[rows]
+        top = max(float(lr.max()), 0.0)
+        ev = np.exp(np.r_[0.0, lr] - top)
+        a *= ev
+        total = float(a.sum())
+        a = a / total if total > 0 else np.r_[1.0, np.zeros(n)]
+        if causal:
+            post[rows] = a[1:]
+        else:
+            saved.append((rows, a, ev, cont, entry, e_sum, p_leave, p_sw, sw))
+        a_prev, prev_cols = a, cols
+    if causal:
+        return post
+    beta = np.ones(len(saved[-1][1])) if saved else np.ones(1)
+    for idx in range(len(saved) - 1, -1, -1):
+        rows, a, ev, cont, entry, e_sum, p_leave, p_sw, sw = saved[idx]
+        g = a * beta
+        g_sum = float(g.sum())
+        post[rows] = g[1:] / g_sum if g_sum > 0 else 0.0
+        eb = ev * beta
+        f = (1.0 - e_sum) * eb[0] + float((entry * eb[1:]).sum())
+        if idx == 0:
+            break
+        prev_n = len(saved[idx - 1][1]) - 1
+        b = np.full(prev_n + 1, f)
+        # the previous moment's tracklets that continue here
+        prev_cols = col[saved[idx - 1][0]]
+        cols = col[rows]
+        kk = np.searchsorted(prev_cols, cols[cont])
+        total_eb = float(eb[1:].sum())
+        ebk = eb[1:][cont]
+        b[1 + kk] = ((1.0 - p_leave - p_sw) * ebk + sw * (total_eb - ebk) + p_leave * f)
+        top = float(b.max())
+        beta = b / top if top > 0 else np.ones_like(b)
+    return np.clip(post, 0.0, 1.0)
+
+
+def fill_off_moments(t: np.ndarray, row_track: np.ndarray, post: np.ndarray) -> np.ndarray:
+    """Posteriors for the rows between moments: the smaller of the same tracklet's nearest
+    moment rows before and after (the one there is at an end; 0 with neither).
+
+    Args:
+        t: (R,) row times.
+        row_track: (R,) the row's tracklet.
+        post: (R,) posteriors, NaN off the moments.
+
+    Returns:
+        (R,) posteriors, finite.
+    """
+    R = len(t)
+    out = np.asarray(post, float).copy()
+    miss = ~np.isfinite(out)
+    if R == 0 or not miss.any():
+        return out
+    order = np.lexsort((t, row_track))
+    p = out[order]
+    trk = row_track[order]
+    ok = np.isfinite(p)
+    pos = np.arange(R)
+    prev_i = np.maximum.accumulate(np.where(ok, pos, -1))
+    next_i = np.minimum.accumulate(np.where(ok, pos, R)[::-1])[::-1]
+    has_prev = (prev_i >= 0) & (trk[np.maximum(prev_i, 0)] == trk)
+    has_next = (next_i < R) & (trk[np.minimum(next_i, R - 1)] == trk)
+    lo = np.where(has_prev, p[np.maximum(prev_i, 0)], np.inf)
+    hi = np.where(has_next, p[np.minimum(next_i, R - 1)], np.inf)
+    v = np.minimum(lo, hi)
+    v[~np.isfinite(v)] = 0.0
+    filled = np.where(ok, p, v)
+    out[order] = filled
+    return out
