@@ -394,7 +394,7 @@ def test_a_passer_by_far_from_the_tag_most_of_the_time_is_no_rival():
     assert (ids.tag_id[tr.track_id == 1] == "A").all()
     assert (ids.tag_id[tr.track_id == 2] == "").all()
     strict = match(tags, tr, PARAMS, MatchingConfig(velocity_sd_mps=None,
-                                                    rival_cost_factor=None))
+                                                    rival_cost_factor=None, carrier_hmm=None))
     assert (strict.tag_id == "").all()
     assert set(strict.extra["mask_reason"][tr.track_id == 1]) == {"tracklet_rival"}
     with pytest.raises(ValueError, match="rival_cost_factor"):

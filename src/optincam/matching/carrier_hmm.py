@@ -29,10 +29,11 @@ ratio ``evidence_weight * log(p_carrier(d) / p_other(d))`` of that tracklet agai
 table (``lr_distance_knots``, ``lr_log_ratio``, interpolated linearly and held at its ends)
 is the measured log ratio of the densities of a carrier's moment distances and everyone
 else's on the development scenes of the simulator (seeds below 100: 30,000 carrier and
-270,000 other moments, smoothed tag states); ``evidence_weight`` (< 1) discounts it for
-the moments' correlation (the tag's error and a person's path change slowly), so the
-posterior is not over-confident. A moment without a valid distance (tag too uncertain, no
-ground position) says nothing.
+270,000 other moments, smoothed tag states; made non-increasing: below 0.25 the measured
+3.0 is raised to the 3.3 of the next bin, a closer moment never weighs less);
+``evidence_weight`` (< 1) discounts it for the moments' correlation (the tag's error and a
+person's path change slowly), so the posterior is not over-confident. A moment without a
+valid distance (tag too uncertain, no ground position) says nothing.
 
 How it is used (:func:`~optincam.matching.matcher.match`, offline, ``MatchingConfig.
 carrier_hmm``): a row the assignment's rules mask is revealed where exactly one tag's
@@ -53,7 +54,7 @@ __all__ = ["CarrierHmmConfig", "carrier_posteriors", "fill_off_moments", "log_ra
 #: Moment distance (knots) and the measured log density ratio carrier / anyone else there.
 _LR_D = (0.125, 0.375, 0.625, 0.875, 1.125, 1.375, 1.625, 1.875, 2.125, 2.375, 2.625, 2.875,
          3.125, 3.5, 4.4, 6.0)
-_LR_L = (3.0, 3.3, 3.1, 2.5, 1.75, 0.97, 0.09, -0.66, -1.44, -1.95, -2.42, -2.75, -3.25,
+_LR_L = (3.3, 3.3, 3.1, 2.5, 1.75, 0.97, 0.09, -0.66, -1.44, -1.95, -2.42, -2.75, -3.25,
          -3.4, -3.8, -4.1)
 
 
@@ -154,6 +155,10 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
                        start_s: np.ndarray, log_ratio: np.ndarray, config: CarrierHmmConfig,
                        causal: bool = False) -> np.ndarray:
     """Posterior that each row's tracklet carries the tag (forward-backward).
+
+    A tracklet is present at a moment where it has a row there; give a row with ratio 0
+    where it coasts (no row within its span) to keep it present. A moment with no row at
+    all is skipped.
 
     Args:
         step: (m,) the moment index of each row (rows of one moment: the tracklets present

@@ -1299,13 +1299,15 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
 
 
 def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarray,
-                   row_dist: np.ndarray, config: MatchingConfig) -> np.ndarray:
+                   end_s: np.ndarray, row_dist: np.ndarray, config: MatchingConfig
+                   ) -> np.ndarray:
     """The carrier model's posterior of every tag for every row (offline, both ways).
 
     Args:
         t_rows: (R,) row times.
         row_track: (R,) the row's tracklet (column).
-        start_s: (J,) each tracklet's first time.
+        start_s, end_s: (J,) each tracklet's first and last time (a tracklet is present
+            at every moment of its span, a moment where it coasts saying nothing).
         row_dist: (K, R) moment distances (NaN: not a valid moment).
         config: ``config.carrier_hmm`` the model, ``config.moment_period_s`` its moments.
 
@@ -1319,18 +1321,28 @@ def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarra
     if len(on) == 0:
         return out
     t_step, step = np.unique(t_rows[on], return_inverse=True)
-    key = step.astype(np.int64) * (int(row_track.max()) + 1) + row_track[on]
-    _, first = np.unique(key, return_index=True)
-    if len(first) < len(on):  # one row per tracklet and moment (a duplicate stays 0)
-        on = on[np.sort(first)]
-        step = step[np.sort(first)]
+    n_cols = int(row_track.max()) + 1
+    key = step.astype(np.int64) * n_cols + row_track[on]
+    key, first = np.unique(key, return_index=True)  # one row per tracklet and moment
+    on, step = on[first], step[first]  # (a duplicate row stays at 0)
+    # A tracklet stays present at the moments within its span where it has no row (it
+    # coasts): those moments say nothing about it.
+    lo = np.searchsorted(t_step, start_s[:n_cols])
+    hi = np.searchsorted(t_step, end_s[:n_cols], side="right")
+    span = np.maximum(hi - lo, 0)
+    all_col = np.repeat(np.arange(n_cols), span)
+    all_step = np.arange(int(span.sum())) - np.repeat(np.cumsum(span) - span, span) \
+        + np.repeat(lo, span)
+    coast = ~np.isin(all_step.astype(np.int64) * n_cols + all_col, key)
+    c_step = np.r_[step, all_step[coast]]
+    c_col = np.r_[row_track[on], all_col[coast]]
     models = [hmm]
     if hmm.doubt_entry_young_per_s is not None:
         models.append(replace(hmm, entry_young_per_s=float(hmm.doubt_entry_young_per_s)))
     for i in range(K):
-        lr = log_ratios(row_dist[i, on], hmm)
+        lr = np.r_[log_ratios(row_dist[i, on], hmm), np.zeros(int(coast.sum()))]
         post = np.full(R, np.nan)
-        post[on] = np.min([carrier_posteriors(step, t_step, row_track[on], start_s, lr, m)
+        post[on] = np.min([carrier_posteriors(c_step, t_step, c_col, start_s, lr, m)[:len(on)]
                            for m in models], axis=0)
         out[i] = fill_off_moments(t_rows, row_track, post)
     return out
@@ -1344,7 +1356,8 @@ def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_
     hmm = cfg.carrier_hmm
     assert hmm is not None
     t_rows = tracklets.t_s
-    post = tag_posteriors(t_rows, pc.row_track, pc.start_s, pc.row_dist, cfg)  # (K, R)
+    post = tag_posteriors(t_rows, pc.row_track, pc.start_s, pc.end_s, pc.row_dist,
+                          cfg)  # (K, R)
     sure = post >= float(hmm.reveal_posterior)
     n_sure = sure.sum(axis=0)
     best = np.argmax(post, axis=0)

@@ -1,0 +1,229 @@
+"""The offline carrier model: its posteriors against brute force, and what it reveals."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from optincam.matching.carrier_hmm import (
+    CarrierHmmConfig,
+    carrier_posteriors,
+    fill_off_moments,
+    log_ratios,
+)
+from optincam.matching.matcher import MatchingConfig, match
+
+from .test_matching_offline import (
+    PARAMS,
+    _cut_carrier_with_bystander,
+    frame_times,
+    noisy,
+    tag_table,
+    track_table,
+    uwb_times,
+    walk,
+)
+
+
+def _p(rate: float, dt: float) -> float:
+    return 1.0 - math.exp(-rate * dt)
+
+
+def _transition(prev: int | None, cur: int | None, prev_cols: list[int], cols: list[int],
+                t: float, dt: float, start: np.ndarray, cfg: CarrierHmmConfig) -> float:
+    """P(cur | prev) as the module docstring defines it (None: in no tracklet)."""
+    entry = {c: _p(cfg.entry_young_per_s if t - start[c] < cfg.young_s
+                   else cfg.entry_old_per_s, dt) for c in cols}
+    total = sum(entry.values())
+    if total > cfg.max_entry:
+        entry = {c: e * cfg.max_entry / total for c, e in entry.items()}
+        total = cfg.max_entry
+
+    def from_free(c: int | None) -> float:  # the carrier in no tracklet enters one, or not
+        return 1.0 - total if c is None else entry[c]
+
+    if prev is None or prev not in cols:
+        return from_free(cur)
+    n = len(cols)
+    p_leave = _p(cfg.leave_per_s, dt)
+    p_sw = _p(cfg.switch_per_s, dt) if n > 1 else 0.0
+    out = p_leave * from_free(cur)
+    if cur == prev:
+        out += 1.0 - p_leave - p_sw
+    elif cur is not None:
+        out += p_sw / (n - 1)
+    return out
+
+
+def _brute(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
+           start: np.ndarray, cfg: CarrierHmmConfig, causal: bool) -> list[dict[int, float]]:
+    dt_first = float(np.median(np.diff(t)))
+    out = []
+    for k in range(len(steps)):
+        upto = k + 1 if causal else len(steps)
+        weight: dict[int | None, float] = {}
+        for path in itertools.product(*[[None, *s] for s in steps[:upto]]):
+            w, prev, prev_cols = 1.0, None, []
+            for s in range(upto):
+                dt = dt_first if s == 0 else t[s] - t[s - 1]
+                w *= _transition(prev, path[s], prev_cols, steps[s], t[s], dt, start, cfg)
+                if path[s] is not None:
+                    w *= math.exp(lr[s][path[s]])
+                prev, prev_cols = path[s], steps[s]
+            weight[path[k]] = weight.get(path[k], 0.0) + w
+        z = sum(weight.values())
+        out.append({c: weight.get(c, 0.0) / z for c in steps[k]})
+    return out
+
+
+@pytest.mark.parametrize("causal", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
+    rng = np.random.default_rng(seed)
+    steps = [[0, 1], [0, 1, 2], [1, 2], [2], [3], [2, 3], [0, 3]]
+    t = np.cumsum(rng.uniform(0.05, 0.6, len(steps)))
+    start = np.array([t[0] - 2.0, t[0], t[1], t[4]])  # track 0 old, the others young
+    # fast rates so that every branch of the model weighs
+    cfg = CarrierHmmConfig(entry_young_per_s=2.0, entry_old_per_s=0.3, leave_per_s=0.4,
+                           switch_per_s=0.5, max_entry=0.6, young_s=1.0)
+    lr = [{c: float(rng.normal(0, 1.5)) for c in s} for s in steps]
+    step = np.array([k for k, s in enumerate(steps) for _ in s])
+    col = np.array([c for s in steps for c in s])
+    llr = np.array([lr[k][c] for k, s in enumerate(steps) for c in s])
+    perm = rng.permutation(len(step))  # rows in any order
+    got = np.empty(len(step))
+    got[perm] = carrier_posteriors(step[perm], t, col[perm], start, llr[perm], cfg,
+                                   causal=causal)
+    want = _brute(steps, t, lr, start, cfg, causal)
+    exp = np.array([want[k][c] for k, s in enumerate(steps) for c in s])
+    np.testing.assert_allclose(got, exp, rtol=1e-9, atol=1e-12)
+
+
+def test_the_entries_of_one_step_are_capped():
+    # ten young tracklets born at once: the carrier enters one of them with probability
+    # max_entry at most (all ratios 0: no evidence)
+    cfg = CarrierHmmConfig(entry_young_per_s=100.0, max_entry=0.4)
+    step = np.zeros(10, np.int64)
+    post = carrier_posteriors(step, np.array([1.0]), np.arange(10), np.ones(10),
+                              np.zeros(10), cfg)
+    np.testing.assert_allclose(post.sum(), 0.4)
+    np.testing.assert_allclose(post, 0.04)
+
+
+def test_log_ratios_follow_the_table_and_say_nothing_without_a_distance():
+    cfg = CarrierHmmConfig(evidence_weight=0.5, lr_distance_knots=(1.0, 3.0),
+                           lr_log_ratio=(2.0, -2.0))
+    got = log_ratios(np.array([0.0, 1.0, 2.0, 3.0, 9.0, np.nan]), cfg)
+    np.testing.assert_allclose(got, [1.0, 1.0, 0.0, -1.0, -1.0, 0.0])
+    d = np.linspace(0, 8, 200)
+    assert np.all(np.diff(log_ratios(d, CarrierHmmConfig())) <= 1e-12)  # closer: stronger
+
+
+def test_off_moment_rows_take_the_smaller_neighbour_within_their_tracklet():
+    rng = np.random.default_rng(4)
+    R = 300
+    t = np.round(rng.uniform(0, 10, R), 1)
+    trk = rng.integers(0, 6, R)
+    post = np.where(rng.random(R) < 0.5, rng.random(R), np.nan)
+    got = fill_off_moments(t, trk, post)
+    for r in range(R):
+        if np.isfinite(post[r]):
+            assert got[r] == post[r]
+            continue
+        same = np.flatnonzero((trk == trk[r]) & np.isfinite(post))
+        before = same[(t[same] < t[r]) | ((t[same] == t[r]) & (same < r))]
+        after = same[(t[same] > t[r]) | ((t[same] == t[r]) & (same > r))]
+        # neighbours in (time, row) order
+        cand = []
+        if len(before):
+            cand.append(post[before[np.lexsort((before, t[before]))[-1]]])
+        if len(after):
+            cand.append(post[after[np.lexsort((after, t[after]))[0]]])
+        assert got[r] == (min(cand) if cand else 0.0)
+
+
+def test_config_is_validated():
+    for kw in ({"reveal_posterior": 0.5}, {"reveal_posterior": 1.2}, {"max_entry": 1.0},
+               {"evidence_weight": -1.0}, {"leave_per_s": math.inf},
+               {"doubt_entry_young_per_s": -1.0}, {"lr_distance_knots": (1.0, 1.0)},
+               {"lr_log_ratio": (1.0,)}, {"min_lead": math.nan}):
+        with pytest.raises(ValueError, match="carrier_hmm"):
+            CarrierHmmConfig(**kw)
+
+
+def _bursts(seed: int, carrier_tracked: bool = True, y_other: float = -2.5,
+            t_end: float = 30.0):
+    """Tag A on a walker, its readings 1 m off for 2 s in every 5 s (NLoS bursts): the
+    mean distance is above ``c_th``. Tracks: the walker (1, unless untracked) and someone
+    walking at ``y_other`` (2)."""
+    rng = np.random.default_rng(seed)
+    tu = uwb_times(0, t_end)
+    xy = noisy(rng, walk(tu, vx=0.5), 0.05)
+    xy[(tu % 5.0) < 2.0, 1] += 1.0
+    tags = tag_table({"A": (tu, xy)})
+    tf = frame_times(0, 30)
+    tracks = {2: (tf, noisy(rng, walk(tf, vx=0.5, y0=y_other), 0.05))}
+    if carrier_tracked:
+        tracks[1] = (tf, noisy(rng, walk(tf, vx=0.5), 0.05))
+    return tags, track_table(tracks)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_carrier_whose_tag_has_bursts_of_error_is_shown_between_them(seed):
+    """The assignment's cost is the mean over the whole track: the bursts push it above
+    ``c_th`` and the rules mask the carrier whole (``unassigned``). The carrier model sees
+    that between the bursts no one else explains the tag: it reveals the carrier there
+    (in the bursts ``tag_away`` keeps the rows masked), the other person never."""
+    tags, tr = _bursts(seed)
+    carrier = tr.track_id == 1
+    rules = match(tags, tr, PARAMS, MatchingConfig(carrier_hmm=None))
+    assert (rules.tag_id == "").all()
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id[carrier] == "A").mean() > 0.5
+    assert (ids.tag_id[~carrier] == "").all()
+    calm = carrier & (tr.t_s % 5.0 > 3.0)
+    assert (ids.tag_id[calm] == "A").mean() > 0.9
+
+
+@pytest.mark.parametrize("y_other", [0.5, 0.7, 1.0])
+def test_someone_near_a_bursty_tag_whose_carrier_is_untracked_is_never_shown(y_other):
+    """The same tag, its carrier never tracked, and someone walking ``y_other`` beside it
+    (at 1.0 m: where the bursts put the tag): never shown."""
+    for seed in (1, 2, 3):
+        tags, tr = _bursts(seed, carrier_tracked=False, y_other=y_other)
+        assert (match(tags, tr, PARAMS).tag_id == "").all()
+
+
+def test_the_model_reveals_nothing_once_the_tag_is_stale():
+    tags, tr = _bursts(1, t_end=15.0)  # the readings stop at 15 s
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id[tr.t_s > 15.0 + MatchingConfig().max_tag_gap_s] == "").all()
+    calm = (tr.track_id == 1) & (tr.t_s > 6.0) & (tr.t_s < 14.0) & (tr.t_s % 5.0 > 3.0)
+    assert (ids.tag_id[calm] == "A").mean() > 0.8
+
+
+def test_someone_beside_the_carrier_across_its_cuts_is_in_doubt_and_masked():
+    """Someone walks 0.3 m beside the carrier throughout while the carrier's track is cut
+    every 1.8 s: with costly cuts alone the model is sure of the one beside (who pays for
+    no cut), with the cheap-cut model beside it (``doubt_entry_young_per_s``) it is not,
+    and no one is shown."""
+    tags, tracks, tr = _cut_carrier_with_bystander(24.0, 23.0, 22.0, 0.3)
+    beside = tr.track_id == 1
+    sure = match(tags, tr, PARAMS, MatchingConfig(
+        carrier_hmm=CarrierHmmConfig(doubt_entry_young_per_s=None)))
+    assert (sure.tag_id[beside] == "A").any()
+    ids = match(tags, tr, PARAMS)
+    assert (ids.tag_id == "").all()
+
+
+def test_a_bystander_far_from_a_carrier_with_no_track_is_never_shown():
+    """The carrier is never tracked; a bystander passes 1.5 m from the tag: masked."""
+    rng = np.random.default_rng(2)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu), 0.05))})
+    tf = frame_times(0, 20)
+    tr = track_table({1: (tf, noisy(rng, walk(tf, y0=1.5), 0.05))})
+    assert (match(tags, tr, PARAMS).tag_id == "").all()
