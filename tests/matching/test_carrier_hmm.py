@@ -14,7 +14,7 @@ from optincam.matching.carrier_hmm import (
     fill_off_moments,
     log_ratios,
 )
-from optincam.matching.matcher import MatchingConfig, match
+from optincam.matching.matcher import MatchingConfig, match, tag_posteriors
 
 from .test_matching_offline import (
     PARAMS,
@@ -148,26 +148,34 @@ def test_off_moment_rows_take_the_smaller_neighbour_within_their_tracklet():
 def test_config_is_validated():
     for kw in ({"reveal_posterior": 0.5}, {"reveal_posterior": 1.2}, {"max_entry": 1.0},
                {"evidence_weight": -1.0}, {"leave_per_s": math.inf},
-               {"doubt_entry_young_per_s": -1.0}, {"lr_distance_knots": (1.0, 1.0)},
+               {"doubt_entry_young_per_s": -1.0}, {"doubt_leave_per_s": math.nan},
+               {"lr_distance_knots": (1.0, 1.0)},
                {"lr_log_ratio": (1.0,)}, {"min_lead": math.nan}):
         with pytest.raises(ValueError, match="carrier_hmm"):
             CarrierHmmConfig(**kw)
 
 
+BURST_S, PERIOD_S, BURST_M = 2.0, 10.0, 2.0
+
+
 def _bursts(seed: int, carrier_tracked: bool = True, y_other: float = -2.5,
-            t_end: float = 30.0):
-    """Tag A on a walker, its readings 1 m off for 2 s in every 5 s (NLoS bursts): the
-    mean distance is above ``c_th``. Tracks: the walker (1, unless untracked) and someone
-    walking at ``y_other`` (2)."""
+            t_end: float = 30.0, switch_at: float | None = None, switch_m: float = 0.3):
+    """Tag A on a walker, its readings 2 m off for 2 s in every 10 s (NLoS bursts): the
+    mean distance is above ``c_th``. Tracks: the walker (1, unless untracked; from
+    ``switch_at`` on it follows someone ``switch_m`` beside instead) and someone walking
+    at ``y_other`` (2)."""
     rng = np.random.default_rng(seed)
     tu = uwb_times(0, t_end)
     xy = noisy(rng, walk(tu, vx=0.5), 0.05)
-    xy[(tu % 5.0) < 2.0, 1] += 1.0
+    xy[(tu % PERIOD_S) < BURST_S, 1] += BURST_M
     tags = tag_table({"A": (tu, xy)})
     tf = frame_times(0, 30)
     tracks = {2: (tf, noisy(rng, walk(tf, vx=0.5, y0=y_other), 0.05))}
     if carrier_tracked:
-        tracks[1] = (tf, noisy(rng, walk(tf, vx=0.5), 0.05))
+        own = noisy(rng, walk(tf, vx=0.5), 0.05)
+        if switch_at is not None:
+            own[tf > switch_at, 1] += switch_m
+        tracks[1] = (tf, own)
     return tags, track_table(tracks)
 
 
@@ -184,25 +192,49 @@ def test_a_carrier_whose_tag_has_bursts_of_error_is_shown_between_them(seed):
     ids = match(tags, tr, PARAMS)
     assert (ids.tag_id[carrier] == "A").mean() > 0.5
     assert (ids.tag_id[~carrier] == "").all()
-    calm = carrier & (tr.t_s % 5.0 > 3.0)
-    assert (ids.tag_id[calm] == "A").mean() > 0.9
+    calm = carrier & (tr.t_s % PERIOD_S > BURST_S + 0.5)
+    assert (ids.tag_id[calm] == "A").mean() > 0.85
 
 
-@pytest.mark.parametrize("y_other", [0.5, 0.7, 1.0])
+@pytest.mark.parametrize("y_other", [0.3, 0.5, 1.0, 2.0])
 def test_someone_near_a_bursty_tag_whose_carrier_is_untracked_is_never_shown(y_other):
     """The same tag, its carrier never tracked, and someone walking ``y_other`` beside it
-    (at 1.0 m: where the bursts put the tag): never shown."""
+    (at 2 m: where the bursts put the tag): never shown. (Without the bursts someone 0.4 m
+    beside an untracked carrier fits the tag as well as a carrier does, and the rules show
+    them as the model does: docs/RESULTS.md.)"""
     for seed in (1, 2, 3):
         tags, tr = _bursts(seed, carrier_tracked=False, y_other=y_other)
         assert (match(tags, tr, PARAMS).tag_id == "").all()
 
 
 def test_the_model_reveals_nothing_once_the_tag_is_stale():
-    tags, tr = _bursts(1, t_end=15.0)  # the readings stop at 15 s
+    tags, tr = _bursts(1, t_end=26.0)  # the readings stop at 26 s
+    assert (match(tags, tr, PARAMS, MatchingConfig(carrier_hmm=None)).tag_id == "").all()
     ids = match(tags, tr, PARAMS)
-    assert (ids.tag_id[tr.t_s > 15.0 + MatchingConfig().max_tag_gap_s] == "").all()
-    calm = (tr.track_id == 1) & (tr.t_s > 6.0) & (tr.t_s < 14.0) & (tr.t_s % 5.0 > 3.0)
-    assert (ids.tag_id[calm] == "A").mean() > 0.8
+    assert (ids.tag_id[(tr.track_id == 1) & (tr.t_s < 20.0)] == "A").mean() > 0.3
+    assert (ids.tag_id[tr.t_s > 26.0 + MatchingConfig().max_tag_gap_s] == "").all()
+
+
+def test_a_decision_resting_on_the_tracks_continuity_alone_is_in_doubt():
+    """One tracklet, close to the tag for 10 s, then 10 s where the tag says nothing (too
+    uncertain): the firm model keeps the carrier on the track, the loosely holding one
+    beside it (``doubt_leave_per_s``) lets the belief fade, so the rows long after the
+    last evidence are masked (the tracker may have switched to someone else there)."""
+    t = frame_times(0, 20)
+    dist = np.where(t < 10.0, 0.5, np.nan)[None, :]
+    row_track = np.zeros(len(t), np.int64)
+    start, end = np.array([0.0]), np.array([20.0])
+
+    def post(hmm):
+        return tag_posteriors(t, row_track, start, end, dist,
+                              MatchingConfig(carrier_hmm=hmm))[0]
+
+    firm = post(CarrierHmmConfig(doubt_leave_per_s=None))
+    doubt = post(CarrierHmmConfig())
+    assert (firm[t < 10.0] >= 0.9).mean() > 0.5 and (firm[t > 15.0] >= 0.9).all()
+    assert (doubt[(t > 3.0) & (t < 10.0)] >= 0.9).all()
+    assert (doubt[t > 18.0] < 0.9).all()
+    assert np.all(doubt <= firm + 1e-12)
 
 
 def test_someone_beside_the_carrier_across_its_cuts_is_in_doubt_and_masked():

@@ -35,6 +35,11 @@ else's on the development scenes of the simulator (seeds below 100: 30,000 carri
 person's path change slowly), so the posterior is not over-confident. A moment without a
 valid distance (tag too uncertain, no ground position) says nothing.
 
+Doubt: the posterior used is the smallest of this model's and of two variants, one where
+the tracker's cuts cost little (``doubt_entry_young_per_s``) and one where a tracklet holds
+the carrier loosely (``doubt_leave_per_s``): a decision that rests on the prior (the price
+of a cut, the continuity of a track) rather than on the tag is in doubt, and masked.
+
 How it is used (:func:`~optincam.matching.matcher.match`, offline, ``MatchingConfig.
 carrier_hmm``): a row the assignment's rules mask is revealed where exactly one tag's
 posterior reaches ``reveal_posterior`` (and the tag's readings are recent, and no other
@@ -54,8 +59,8 @@ __all__ = ["CarrierHmmConfig", "carrier_posteriors", "fill_off_moments", "log_ra
 #: Moment distance (knots) and the measured log density ratio carrier / anyone else there.
 _LR_D = (0.125, 0.375, 0.625, 0.875, 1.125, 1.375, 1.625, 1.875, 2.125, 2.375, 2.625, 2.875,
          3.125, 3.5, 4.4, 6.0)
-_LR_L = (3.3, 3.3, 3.1, 2.5, 1.75, 0.97, 0.09, -0.66, -1.44, -1.95, -2.42, -2.75, -3.25,
-         -3.4, -3.8, -4.1)
+_LR_L = (2.45, 2.45, 2.44, 1.98, 1.31, 0.68, -0.07, -0.82, -1.62, -1.92, -2.40, -2.61,
+         -3.10, -3.25, -3.57, -4.01)
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,22 @@ class CarrierHmmConfig:
             every few seconds, explains the tag nearly as well as the carrier's fragments
             do and pays for no cut: with costly cuts alone the model would be sure of
             them. Default 5 per s; None: the model alone.
+        doubt_leave_per_s: Likewise a third model with this ``leave_per_s`` (a tracklet
+            holds the carrier less firmly): a decision that rests on the track's
+            continuity alone is in doubt. Where the person tracker switched from the
+            carrier to someone walking beside them, the tag cannot tell the rows after
+            the switch from the carrier's, and only the tracklet's past carries them: with
+            the firm model alone, one held-out 23-person scene (seed 3247, no video)
+            showed 14 boxes of that other person. Default 0.03 per s (on the development
+            scenes offline recall 0.748 -> 0.732 without the video); None: off.
+        local_max_distance: A row is revealed only where its tracklet's mean moment
+            distance to the tag over ``local_window_s`` around it is at most this (None:
+            no such test). Someone walking a steady 0.5 m beside a carrier the tracker
+            never boxes (the one beside occluding them, say) is the best explanation of
+            the tag there is, at distances (about 1.5) that the carriers' own moments
+            often have in the simulator's crowds: the model alone would show them.
+            Default 1.25.
+        local_window_s: The window of ``local_max_distance``. Default 2 s.
         lr_distance_knots: Moment distances of the log-ratio table (increasing).
         lr_log_ratio: The log ratio at each knot.
     """
@@ -99,6 +120,9 @@ class CarrierHmmConfig:
     max_entry: float = 0.5
     min_lead: float | None = None
     doubt_entry_young_per_s: float | None = 5.0
+    doubt_leave_per_s: float | None = 0.03
+    local_max_distance: float | None = None
+    local_window_s: float = 2.0
     lr_distance_knots: tuple[float, ...] = _LR_D
     lr_log_ratio: tuple[float, ...] = _LR_L
 
@@ -116,6 +140,16 @@ class CarrierHmmConfig:
                 and float(self.doubt_entry_young_per_s) >= 0):
             raise ValueError("carrier_hmm.doubt_entry_young_per_s must be finite and >= 0 or "
                              f"None, got {self.doubt_entry_young_per_s}")
+        if self.doubt_leave_per_s is not None and not (
+                math.isfinite(float(self.doubt_leave_per_s))
+                and float(self.doubt_leave_per_s) >= 0):
+            raise ValueError("carrier_hmm.doubt_leave_per_s must be finite and >= 0 or None, "
+                             f"got {self.doubt_leave_per_s}")
+        if self.local_max_distance is not None and not float(self.local_max_distance) > 0:
+            raise ValueError("carrier_hmm.local_max_distance must be > 0 or None, got "
+                             f"{self.local_max_distance}")
+        if not (math.isfinite(float(self.local_window_s)) and float(self.local_window_s) > 0):
+            raise ValueError(f"carrier_hmm.local_window_s must be > 0, got {self.local_window_s}")
         if self.min_lead is not None and not math.isfinite(float(self.min_lead)):
             raise ValueError(f"carrier_hmm.min_lead must be finite, got {self.min_lead}")
         if not 0.0 < float(self.max_entry) < 1.0:

@@ -1339,6 +1339,8 @@ def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarra
     models = [hmm]
     if hmm.doubt_entry_young_per_s is not None:
         models.append(replace(hmm, entry_young_per_s=float(hmm.doubt_entry_young_per_s)))
+    if hmm.doubt_leave_per_s is not None:
+        models.append(replace(hmm, leave_per_s=float(hmm.doubt_leave_per_s)))
     for i in range(K):
         lr = np.r_[log_ratios(row_dist[i, on], hmm), np.zeros(int(coast.sum()))]
         post = np.full(R, np.nan)
@@ -1403,13 +1405,17 @@ def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_
                             cfg.max_tag_gap_s)
             rescue[r[~fresh]] = False
     r = np.flatnonzero(rescue)
+    tag_r = np.full(len(t_rows), -1)
+    tag_r[r] = best[r]
     if cfg.away_window_s is not None and cfg.away_factor_offline is not None and len(r):
-        tag_r = np.full(len(t_rows), -1)
-        tag_r[r] = best[r]
         away = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
                          0.5 * float(cfg.away_window_s),
                          float(cfg.away_factor_offline) * c_th)
         r = r[~away[r]]
+    if hmm.local_max_distance is not None and len(r):
+        far = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
+                        0.5 * float(hmm.local_window_s), float(hmm.local_max_distance))
+        r = r[~far[r]]
     row_tag[r] = best[r]
     reason[r] = _R_OK
     conf[r] = post[best[r], r]
