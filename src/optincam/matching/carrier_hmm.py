@@ -27,10 +27,14 @@ Emissions: each moment's distance ``d`` between the tag and a tracklet
 ratio ``evidence_weight * log(p_carrier(d) / p_other(d))`` of that tracklet against ``U``
 (``U`` and every other tracklet share the rest of the likelihood, which cancels). The
 table (``lr_distance_knots``, ``lr_log_ratio``, interpolated linearly and held at its ends)
-is the measured log ratio of the densities of a carrier's moment distances and everyone
-else's on the development scenes of the simulator (seeds below 100: 30,000 carrier and
-270,000 other moments, smoothed tag states; made non-increasing: below 0.25 the measured
-3.0 is raised to the 3.3 of the next bin, a closer moment never weighs less);
+was measured on the development scenes of the simulator (seeds below 100, smoothed tag
+states): ``p_carrier`` the density of the carriers' own moment distances (30,000
+moments), ``p_other`` that of everyone else's *at the moments the carrier had no box*
+(19,000): weighing a tracklet against ``U`` (the carrier untracked) is weighing it against
+the people near an untracked carrier, and those are nearer the tag (who occludes the
+carrier walks beside them) than everyone else at other moments (251,000 moments, whose
+table would be about 0.5-0.9 higher below d = 1.5: it showed more people beside an
+untracked carrier). Made non-increasing (a closer moment never weighs less).
 ``evidence_weight`` (< 1) discounts it for the moments' correlation (the tag's error and a
 person's path change slowly), so the posterior is not over-confident. A moment without a
 valid distance (tag too uncertain, no ground position) says nothing.
@@ -41,10 +45,17 @@ the carrier loosely (``doubt_leave_per_s``): a decision that rests on the prior 
 of a cut, the continuity of a track) rather than on the tag is in doubt, and masked.
 
 How it is used (:func:`~optincam.matching.matcher.match`, offline, ``MatchingConfig.
-carrier_hmm``): a row the assignment's rules mask is revealed where exactly one tag's
-posterior reaches ``reveal_posterior`` (and the tag's readings are recent, and no other
-row of that frame shows the tag); a row the rules reveal for one tag is masked where
-another tag's posterior reaches it.
+carrier_hmm``; :func:`~optincam.matching.matcher.tag_posteriors` builds the moments, a
+tracklet present at every moment of its span): a row the rules mask as ``unassigned`` or
+``tracklet_rival`` is revealed where exactly one tag's posterior reaches
+``reveal_posterior``, that tag's readings are recent (``max_tag_gap_s``), the row is not
+away from the tag (``away_factor_offline``), its tracklet does not overlap one the
+assignment gave that tag (Eq. 4 with ``overlap_tolerance_s``: the program chose the
+other) and no other row of the frame shows the tag; a row the rules mask for any other
+reason (stale, away, shared, another tag) stays masked, and a row they reveal for one tag
+is masked (``tag_rival``) where another tag's posterior reaches ``reveal_posterior``.
+Online it is not used (the filter alone, without the moments after, measured below the
+online rules on the development scenes).
 """
 
 from __future__ import annotations
@@ -56,7 +67,8 @@ import numpy as np
 
 __all__ = ["CarrierHmmConfig", "carrier_posteriors", "fill_off_moments", "log_ratios"]
 
-#: Moment distance (knots) and the measured log density ratio carrier / anyone else there.
+#: Moment distance (knots) and the measured log density ratio carrier / someone else near
+#: an untracked carrier (module docstring).
 _LR_D = (0.125, 0.375, 0.625, 0.875, 1.125, 1.375, 1.625, 1.875, 2.125, 2.375, 2.625, 2.875,
          3.125, 3.5, 4.4, 6.0)
 _LR_L = (2.45, 2.45, 2.44, 1.98, 1.31, 0.68, -0.07, -0.82, -1.62, -1.92, -2.40, -2.61,
@@ -103,8 +115,10 @@ class CarrierHmmConfig:
             no such test). Someone walking a steady 0.5 m beside a carrier the tracker
             never boxes (the one beside occluding them, say) is the best explanation of
             the tag there is, at distances (about 1.5) that the carriers' own moments
-            often have in the simulator's crowds: the model alone would show them.
-            Default 1.25.
+            often have in the simulator's crowds. Default None: off (at 1.25 on the
+            development scenes offline recall fell 0.73 -> 0.69 for 4% fewer wrong
+            boxes; the ratio table against the people near an untracked carrier is the
+            default's answer to the same hazard).
         local_window_s: The window of ``local_max_distance``. Default 2 s.
         lr_distance_knots: Moment distances of the log-ratio table (increasing).
         lr_log_ratio: The log ratio at each knot.
