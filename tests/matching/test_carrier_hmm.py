@@ -33,10 +33,12 @@ def _p(rate: float, dt: float) -> float:
 
 
 def _transition(prev: int | None, cur: int | None, prev_cols: list[int], cols: list[int],
-                t: float, dt: float, start: np.ndarray, cfg: CarrierHmmConfig) -> float:
+                t: float, dt: float, dt0: float, start: np.ndarray, cfg: CarrierHmmConfig
+                ) -> float:
     """P(cur | prev) as the module docstring defines it (None: in no tracklet)."""
     entry = {c: _p(cfg.entry_young_per_s if t - start[c] < cfg.young_s
-                   else cfg.entry_old_per_s, dt) for c in cols}
+                   else cfg.entry_old_per_s, min(dt, max(t - start[c], 0.0) + dt0))
+             for c in cols}
     total = sum(entry.values())
     if total > cfg.max_entry:
         entry = {c: e * cfg.max_entry / total for c, e in entry.items()}
@@ -48,8 +50,10 @@ def _transition(prev: int | None, cur: int | None, prev_cols: list[int], cols: l
     if prev is None or prev not in cols:
         return from_free(cur)
     n = len(cols)
-    p_leave = _p(cfg.leave_per_s, dt)
-    p_sw = _p(cfg.switch_per_s, dt) if n > 1 else 0.0
+    sw_rate = cfg.switch_per_s if n > 1 else 0.0
+    p_out = _p(cfg.leave_per_s + sw_rate, dt)
+    p_leave = p_out * cfg.leave_per_s / (cfg.leave_per_s + sw_rate)
+    p_sw = p_out - p_leave
     out = p_leave * from_free(cur)
     if cur == prev:
         out += 1.0 - p_leave - p_sw
@@ -69,7 +73,8 @@ def _brute(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
             w, prev, prev_cols = 1.0, None, []
             for s in range(upto):
                 dt = dt_first if s == 0 else t[s] - t[s - 1]
-                w *= _transition(prev, path[s], prev_cols, steps[s], t[s], dt, start, cfg)
+                w *= _transition(prev, path[s], prev_cols, steps[s], t[s], dt, dt_first,
+                                 start, cfg)
                 if path[s] is not None:
                     w *= math.exp(lr[s][path[s]])
                 prev, prev_cols = path[s], steps[s]
@@ -80,11 +85,13 @@ def _brute(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
 
 
 @pytest.mark.parametrize("causal", [False, True])
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
     rng = np.random.default_rng(seed)
     steps = [[0, 1], [0, 1, 2], [1, 2], [2], [3], [2, 3], [0, 3]]
     t = np.cumsum(rng.uniform(0.05, 0.6, len(steps)))
+    if seed == 3:  # a long stretch with no moment: leaving and switching compete
+        t[3:] += 200.0
     start = np.array([t[0] - 2.0, t[0], t[1], t[4]])  # track 0 old, the others young
     # fast rates so that every branch of the model weighs
     cfg = CarrierHmmConfig(entry_young_per_s=2.0, entry_old_per_s=0.3, leave_per_s=0.4,
@@ -100,6 +107,22 @@ def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
     want = _brute(steps, t, lr, start, cfg, causal)
     exp = np.array([want[k][c] for k, s in enumerate(steps) for c in s])
     np.testing.assert_allclose(got, exp, rtol=1e-9, atol=1e-12)
+    assert ((got >= 0) & (got <= 1)).all()
+
+
+@pytest.mark.parametrize("y_other", [0.45, 0.5])
+def test_someone_entering_an_empty_view_gets_no_extra_belief(y_other):
+    """The carrier is never tracked; someone far away leaves the view at 5 s, no one is in
+    view for 30 s, then someone walks ``y_other`` beside the tag for 10 s: never shown (a
+    tracklet can be entered only since it exists, not over the empty stretch before)."""
+    for seed in (1, 2, 3, 4):
+        rng = np.random.default_rng(seed)
+        tu = uwb_times(0, 50)
+        tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.05))})
+        t_far, t_by = frame_times(0, 5), frame_times(35, 45)
+        tr = track_table({9: (t_far, noisy(rng, walk(t_far, vx=0.5, y0=-6.0), 0.05)),
+                          1: (t_by, noisy(rng, walk(t_by, vx=0.5, y0=y_other), 0.05))})
+        assert (match(tags, tr, PARAMS).tag_id == "").all()
 
 
 def test_the_entries_of_one_step_are_capped():

@@ -13,14 +13,18 @@ probability that a row's person carries the tag.
 Transitions between two consecutive moments ``dt`` apart (rates per second, so any frame
 rate and a variable ``dt`` mean the same; ``p = 1 - exp(-rate * dt)``):
 
-* a tracklet that continues keeps the carrier (``1 - p_leave - p_switch``), loses it to
-  ``U`` (``leave_per_s``: the track drifted off the carrier) or hands it to one of the other
-  tracklets present (``switch_per_s``, shared equally: an identity switch of the tracker);
-* a tracklet that ended hands its mass to ``U``;
+* a tracklet that continues keeps the carrier, loses it (``leave_per_s``: the track
+  drifted off the carrier) or hands it to one of the other tracklets present
+  (``switch_per_s``, shared equally: an identity switch of the tracker); leaving and
+  switching are competing risks (``p_out = 1 - exp(-(leave + switch) dt)``, split in
+  proportion to the rates);
+* the mass that left and that of a tracklet that ended joins ``U``'s (and may enter a
+  tracklet in the same step, as ``U``'s does);
 * from ``U`` the carrier enters a tracklet present: at ``entry_young_per_s`` one that began
   less than ``young_s`` ago (a new track starts on the carrier after a cut or on entering
-  the view), at ``entry_old_per_s`` an older one; the entries of one step sum to at most
-  ``max_entry``.
+  the view), at ``entry_old_per_s`` an older one, over ``min(dt, age + dt0)`` (a tracklet
+  can be entered only since it exists; ``dt0`` the median step); the entries of one step
+  sum to at most ``max_entry``.
 
 Emissions: each moment's distance ``d`` between the tag and a tracklet
 (:func:`~optincam.matching.costs.compute_costs`' ``row_dist``) gives the log likelihood
@@ -46,14 +50,11 @@ of a cut, the continuity of a track) rather than on the tag is in doubt, and mas
 
 How it is used (:func:`~optincam.matching.matcher.match`, offline, ``MatchingConfig.
 carrier_hmm``; :func:`~optincam.matching.matcher.tag_posteriors` builds the moments, a
-tracklet present at every moment of its span): a row the rules mask as ``unassigned`` or
-``tracklet_rival`` is revealed where exactly one tag's posterior reaches
-``reveal_posterior``, that tag's readings are recent (``max_tag_gap_s``), the row is not
-away from the tag (``away_factor_offline``), its tracklet does not overlap one the
-assignment gave that tag (Eq. 4 with ``overlap_tolerance_s``: the program chose the
-other) and no other row of the frame shows the tag; a row the rules mask for any other
-reason (stale, away, shared, another tag) stays masked, and a row they reveal for one tag
-is masked (``tag_rival``) where another tag's posterior reaches ``reveal_posterior``.
+tracklet present at every moment of its span): the matcher module's docstring lists the
+conditions under which a row the rules mask as ``unassigned`` or ``tracklet_rival`` is
+revealed (one tag's posterior at least ``reveal_posterior``, enough moments, the tag fresh,
+the row not away, no overlap with the tag's assigned tracklet, one box of the tag a frame)
+and where a row the rules show is masked (another tag sure of it).
 Online it is not used (the filter alone, without the moments after, measured below the
 online rules on the development scenes).
 """
@@ -245,13 +246,21 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
         t = float(t_step[s])
         dt = dt_first if t_prev is None else max(t - t_prev, 0.0)
         t_prev = t
-        entry = _rate_p(np.where(t - start_s[cols] < cfg.young_s, young_rate, old_rate), dt)
+        # a tracklet can be entered only since it exists (after a stretch with no one in
+        # view, the first one to appear would otherwise get the whole stretch's entry)
+        age = np.maximum(t - start_s[cols], 0.0)
+        entry = _rate_p(np.where(age < cfg.young_s, young_rate, old_rate),
+                        np.minimum(dt, age + dt_first))
         e_sum = float(entry.sum())
         if e_sum > max_e:
             entry *= max_e / e_sum
             e_sum = max_e
-        p_leave = float(_rate_p(cfg.leave_per_s, dt))
-        p_sw = float(_rate_p(cfg.switch_per_s, dt)) if n > 1 else 0.0
+        # leaving and switching compete (their sum stays below 1 over any dt)
+        rate_sw = float(cfg.switch_per_s) if n > 1 else 0.0
+        rate_out = float(cfg.leave_per_s) + rate_sw
+        p_out = float(_rate_p(rate_out, dt))
+        p_leave = p_out * float(cfg.leave_per_s) / rate_out if rate_out > 0 else 0.0
+        p_sw = p_out - p_leave
         if len(prev_cols):
             k = np.minimum(np.searchsorted(prev_cols, cols), len(prev_cols) - 1)
             cont = prev_cols[k] == cols
@@ -272,7 +281,7 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
         total = float(a.sum())
         a = a / total if total > 0 else np.r_[1.0, np.zeros(n)]
         if causal:
-            post[rows] = a[1:]
+            post[rows] = np.clip(a[1:], 0.0, 1.0)
         else:
             saved.append((rows, a, ev, cont, entry, e_sum, p_leave, p_sw, sw))
         a_prev, prev_cols = a, cols

@@ -95,6 +95,19 @@ The rules:
     nearest reading within ``max_tag_gap_s``; tags that are uncertain there, eigenvalue
     > ``u_th``, are ignored; rows without a ground position skip this rule).
 
+Offline the carrier model (``MatchingConfig.carrier_hmm``, :mod:`~optincam.matching.
+carrier_hmm`) then overrides two of these: a row masked as ``unassigned`` or
+``tracklet_rival`` is revealed where the model is sure of exactly one tag for it (its
+posterior at least ``reveal_posterior`` under the model and its two doubt variants), the
+pair has ``min_common_moments`` valid moments, the tag's readings are fresh (as for
+``tag_stale``), the tracklet is not away from the tag around the row (as for ``tag_away``,
+over all its moments with that tag), it overlaps no tracklet the assignment gave that tag
+(Eq. 4 with ``overlap_tolerance_s``) and the frame shows no other box of that tag (beside
+one of the rules' own, the row keeps its reason; two of the model's: both ``tag_shared``);
+``moment_ambiguous`` then applies to it as to any shown row. A row shown by the rules for
+one tag is masked as ``tag_rival`` where the model is sure of another tag for it. A row
+the model reveals has its posterior as confidence.
+
 Confidence (tracklet level, [0, 1], 0 when masked): with ``c`` the assigned cost, ``n`` its
 valid moments and ``c_alt`` the lowest cost of another tag with enough moments for the
 same tracklet, capped at ``confidence_ref_factor * c_th``::
@@ -379,11 +392,11 @@ class MatchingConfig:
             -> 0.68%; the hazard is real, ``tests/matching/test_matching_online.py``),
             where the misidentification goal is met without it (docs/RESULTS.md).
         carrier_hmm: Offline, the carrier model of :mod:`~optincam.matching.carrier_hmm`
-            over the rules' decisions: a row they mask is revealed where exactly one
-            tag's posterior reaches ``reveal_posterior`` (its readings recent, no other
-            row of the frame showing that tag), a row they reveal is masked
-            (``tag_rival``) where another tag's does. None: the rules alone (session 12).
-            Not used online.
+            over the rules' decisions (the module docstring lists every condition): a
+            row they mask as ``unassigned`` or ``tracklet_rival`` is revealed where
+            exactly one tag's posterior reaches ``reveal_posterior``, a row they reveal is
+            masked (``tag_rival``) where another tag's does. None: the rules alone
+            (session 12; ``benchmarks/configs/carrier_hmm_off.json``). Not used online.
     """
 
     min_common_moments: int = 20
@@ -1276,6 +1289,11 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
                          0.5 * float(cfg.away_window_s),
                          float(cfg.away_factor_offline) * params.c_th)
         reason = np.where((reason == _R_OK) & away, _R_AWAY, reason)
+    conf = conf_t[pc.row_track]
+    if cfg.carrier_hmm is not None:
+        row_tag, reason, conf = _apply_carrier_hmm(tracklets, pc, tag_data, asg.tag_of,
+                                                   row_tag, reason, conf, bound, params.c_th,
+                                                   cfg)
     # Near-equally close to another tag at this moment.
     if cfg.check_moment_ambiguity and K > 1:
         r = np.nonzero(reason == _R_OK)[0]
@@ -1289,11 +1307,6 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
             amb = _moment_ambiguous(dist, row_tag[r], cfg.ambiguity_ratio,
                                     cfg.ambiguity_floor)
             reason[r[amb]] = _R_MOMENT
-    conf = conf_t[pc.row_track]
-    if cfg.carrier_hmm is not None:
-        row_tag, reason, conf = _apply_carrier_hmm(tracklets, pc, tag_data, asg.tag_of,
-                                                   row_tag, reason, conf, bound, params.c_th,
-                                                   cfg)
     names = np.asarray(pc.tag_ids + [""], dtype=object)[row_tag]
     return _identities(tracklets, names, conf, reason)
 
@@ -1324,7 +1337,7 @@ def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarra
     n_cols = int(row_track.max()) + 1
     key = step.astype(np.int64) * n_cols + row_track[on]
     key, first = np.unique(key, return_index=True)  # one row per tracklet and moment
-    on, step = on[first], step[first]  # (a duplicate row stays at 0)
+    on, step = on[first], step[first]  # (a duplicate row: its neighbours' posterior)
     # A tracklet stays present at the moments within its span where it has no row (it
     # coasts): those moments say nothing about it.
     lo = np.searchsorted(t_step, start_s[:n_cols])
@@ -1369,10 +1382,9 @@ def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_
     other = shown & ((n_sure - sure[np.maximum(row_tag, 0), np.arange(len(t_rows))]) > 0)
     reason[other] = _R_TAGRIVAL
     # Only rows the rules left unjudged or masked for a rival are candidates (a tag away
-    # from the track, stale, shared or near another tag stays masked), and only on a
-    # tracklet that was never behind anyone present by more than it was ahead (someone
-    # walking beside the carrier throughout, across the carrier's cuts, explains the tag
-    # about as well as the carrier's fragments: the lead says who was closer).
+    # from the track, stale, shared or near another tag stays masked); with
+    # ``carrier_hmm.min_lead`` set (off by default), only on a tracklet that was never
+    # behind anyone present by more than it was ahead.
     rescue = np.isin(reason, (_R_UNASSIGNED, _R_TRACKRIVAL)) & (n_sure == 1)
     # Nor on a tracklet overlapping one the assignment gave that tag (Eq. 4 with the
     # tolerance: the two cannot both be the carrier, and the program chose the other).
@@ -1404,28 +1416,49 @@ def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_
             fresh = _recent(_valid_reading_times(t, cov, measured, bound), t_rows[r],
                             cfg.max_tag_gap_s)
             rescue[r[~fresh]] = False
+    # No reveal without evidence: the pair has the assignment's least count of moments.
     r = np.flatnonzero(rescue)
-    tag_r = np.full(len(t_rows), -1)
-    tag_r[r] = best[r]
-    if cfg.away_window_s is not None and cfg.away_factor_offline is not None and len(r):
-        away = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
-                         0.5 * float(cfg.away_window_s),
-                         float(cfg.away_factor_offline) * c_th)
-        r = r[~away[r]]
-    if hmm.local_max_distance is not None and len(r):
-        far = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
-                        0.5 * float(hmm.local_window_s), float(hmm.local_max_distance))
-        r = r[~far[r]]
+    rescue[r[pc.n_common[best[r], pc.row_track[r]] < cfg.min_common_moments]] = False
+    # Not away from the tag: the window is over all the tracklet's moments with that tag.
+    for i in range(len(pc.tag_ids)):
+        r = np.flatnonzero(rescue & (best == i))
+        if len(r) == 0:
+            continue
+        tag_r = np.where(np.isin(pc.row_track, np.unique(pc.row_track[r])), i, -1)
+        if cfg.away_window_s is not None and cfg.away_factor_offline is not None:
+            away = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
+                             0.5 * float(cfg.away_window_s),
+                             float(cfg.away_factor_offline) * c_th)
+            rescue[r[away[r]]] = False
+        if hmm.local_max_distance is not None:
+            far = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
+                            0.5 * float(hmm.local_window_s), float(hmm.local_max_distance))
+            rescue[r[far[r]]] = False
+    r = np.flatnonzero(rescue)
     row_tag[r] = best[r]
+    before = reason[r]
     reason[r] = _R_OK
     conf[r] = post[best[r], r]
-    # never two boxes of one tag in a frame
+    # Never two boxes of one tag in a frame: a revealed row beside the rules' own row of
+    # that tag stays masked as it was; two of the model's are both masked (tag_shared).
     shown = np.flatnonzero(reason == _R_OK)
     if len(shown):
         _, frame_idx = np.unique(t_rows, return_inverse=True)
         key = frame_idx[shown].astype(np.int64) * len(pc.tag_ids) + row_tag[shown]
         _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        reason[shown[counts[inv] > 1]] = _R_SHARED
+        dup = np.zeros(len(t_rows), bool)
+        dup[shown[counts[inv] > 1]] = True
+        model = np.zeros(len(t_rows), bool)
+        model[r] = True
+        keyed = np.zeros(len(key), bool)  # keys holding one of the rules' rows
+        np.logical_or.at(keyed, inv, ~model[shown])
+        rules_there = np.zeros(len(t_rows), bool)
+        rules_there[shown] = keyed[inv]
+        back = dup[r] & rules_there[r]
+        reason[r[back]] = before[back]
+        row_tag[r[back]] = -1
+        reason[dup & model & ~rules_there] = _R_SHARED
+        row_tag[dup & model & ~rules_there] = -1
     return row_tag, reason, conf
 
 
