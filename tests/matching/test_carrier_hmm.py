@@ -14,6 +14,7 @@ from optincam.matching.carrier_hmm import (
     fill_off_moments,
     log_ratios,
 )
+from optincam.matching.costs import compute_costs
 from optincam.matching.matcher import MatchingConfig, match, tag_posteriors
 
 from .test_matching_offline import (
@@ -26,6 +27,21 @@ from .test_matching_offline import (
     uwb_times,
     walk,
 )
+
+
+def _spans(tr) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row columns and each column's first and last time, as ``compute_costs`` gives them."""
+    ids, col = np.unique(tr.track_id, return_inverse=True)
+    start = np.array([tr.t_s[col == j].min() for j in range(len(ids))])
+    end = np.array([tr.t_s[col == j].max() for j in range(len(ids))])
+    return col, start, end
+
+
+def _row_dist(tags, tr, cfg: MatchingConfig) -> np.ndarray:
+    return compute_costs(tags, tr, PARAMS.u_th, min_common=cfg.min_common_moments,
+                         velocity_sd_mps=cfg.velocity_sd_mps,
+                         moment_period_s=cfg.moment_period_s,
+                         smoothed=cfg.smoothed_tags).row_dist
 
 
 def _p(rate: float, dt: float) -> float:
@@ -173,7 +189,7 @@ def test_config_is_validated():
                {"evidence_weight": -1.0}, {"leave_per_s": math.inf},
                {"doubt_entry_young_per_s": -1.0}, {"doubt_leave_per_s": math.nan},
                {"lr_distance_knots": (1.0, 1.0)},
-               {"lr_log_ratio": (1.0,)}, {"min_lead": math.nan}):
+               {"lr_log_ratio": (1.0,)}):
         with pytest.raises(ValueError, match="carrier_hmm"):
             CarrierHmmConfig(**kw)
 
@@ -231,9 +247,14 @@ def test_someone_near_a_bursty_tag_whose_carrier_is_untracked_is_never_shown(y_o
 
 
 def test_the_model_reveals_nothing_once_the_tag_is_stale():
-    tags, tr = _bursts(1, t_end=26.0)  # the readings stop at 26 s
+    """The readings stop at 26 s. The firm model alone (no loose variant to let its belief
+    fade) stays sure of the carrier after that: the stale test masks them."""
+    tags, tr = _bursts(1, t_end=26.0)
     assert (match(tags, tr, PARAMS, MatchingConfig(carrier_hmm=None)).tag_id == "").all()
-    ids = match(tags, tr, PARAMS)
+    firm = MatchingConfig(carrier_hmm=CarrierHmmConfig(doubt_leave_per_s=None))
+    post = tag_posteriors(tr.t_s, *_spans(tr), _row_dist(tags, tr, firm), firm)[0]
+    assert (post[(tr.track_id == 1) & (tr.t_s > 28.0)] >= 0.9).any()
+    ids = match(tags, tr, PARAMS, firm)
     assert (ids.tag_id[(tr.track_id == 1) & (tr.t_s < 20.0)] == "A").mean() > 0.3
     assert (ids.tag_id[tr.t_s > 26.0 + MatchingConfig().max_tag_gap_s] == "").all()
 

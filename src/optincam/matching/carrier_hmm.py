@@ -32,13 +32,14 @@ ratio ``evidence_weight * log(p_carrier(d) / p_other(d))`` of that tracklet agai
 (``U`` and every other tracklet share the rest of the likelihood, which cancels). The
 table (``lr_distance_knots``, ``lr_log_ratio``, interpolated linearly and held at its ends)
 was measured on the development scenes of the simulator (seeds below 100, smoothed tag
-states): ``p_carrier`` the density of the carriers' own moment distances (30,000
-moments), ``p_other`` that of everyone else's *at the moments the carrier had no box*
-(19,000): weighing a tracklet against ``U`` (the carrier untracked) is weighing it against
-the people near an untracked carrier, and those are nearer the tag (who occludes the
-carrier walks beside them) than everyone else at other moments (251,000 moments, whose
-table would be about 0.5-0.9 higher below d = 1.5: it showed more people beside an
-untracked carrier). Made non-increasing (a closer moment never weighs less).
+states, with a harness outside the repository): ``p_carrier`` the density of the
+carriers' own moment distances, ``p_other`` that of everyone else's *at the moments the
+carrier had no box*: weighing a tracklet against ``U`` (the carrier untracked) is weighing
+it against the people near an untracked carrier, and those are nearer the tag (who
+occludes the carrier walks beside them) than everyone else at other moments (a table
+against everyone would be higher at small distances, and showed more people beside an
+untracked carrier). Made non-increasing (a closer moment never weighs less). It is a
+setting like the rates: a deployment may measure its own.
 ``evidence_weight`` (< 1) discounts it for the moments' correlation (the tag's error and a
 person's path change slowly), so the posterior is not over-confident. A moment without a
 valid distance (tag too uncertain, no ground position) says nothing.
@@ -92,10 +93,6 @@ class CarrierHmmConfig:
         switch_per_s: Rate at which a continuing tracklet hands the carrier to another one
             present. Default 0.001.
         max_entry: Most probability of entering any tracklet in one step. Default 0.5.
-        min_lead: Least :func:`~optincam.matching.matcher.alternative_lead` of a tracklet
-            for the model to reveal its rows. Default None: no such test (on the
-            development scenes most carriers' tracklets the model rightly revealed had
-            a negative lead in crowds).
         doubt_entry_young_per_s: The posterior used is the smaller of this model's and
             the same model's with this ``entry_young_per_s`` (cuts cheap): a decision
             that rests on the price of a cut is in doubt, and masked. Someone walking
@@ -110,17 +107,7 @@ class CarrierHmmConfig:
             the switch from the carrier's, and only the tracklet's past carries them: with
             the firm model alone, one held-out 23-person scene (seed 3247, no video)
             showed 14 boxes of that other person. Default 0.03 per s (on the development
-            scenes offline recall 0.748 -> 0.732 without the video); None: off.
-        local_max_distance: A row is revealed only where its tracklet's mean moment
-            distance to the tag over ``local_window_s`` around it is at most this (None:
-            no such test). Someone walking a steady 0.5 m beside a carrier the tracker
-            never boxes (the one beside occluding them, say) is the best explanation of
-            the tag there is, at distances (about 1.5) that the carriers' own moments
-            often have in the simulator's crowds. Default None: off (at 1.25 on the
-            development scenes offline recall fell 0.73 -> 0.69 for 4% fewer wrong
-            boxes; the ratio table against the people near an untracked carrier is the
-            default's answer to the same hazard).
-        local_window_s: The window of ``local_max_distance``. Default 2 s.
+            scenes it cost a little recall); None: off.
         lr_distance_knots: Moment distances of the log-ratio table (increasing).
         lr_log_ratio: The log ratio at each knot.
     """
@@ -133,11 +120,8 @@ class CarrierHmmConfig:
     leave_per_s: float = 0.002
     switch_per_s: float = 0.001
     max_entry: float = 0.5
-    min_lead: float | None = None
     doubt_entry_young_per_s: float | None = 5.0
     doubt_leave_per_s: float | None = 0.03
-    local_max_distance: float | None = None
-    local_window_s: float = 2.0
     lr_distance_knots: tuple[float, ...] = _LR_D
     lr_log_ratio: tuple[float, ...] = _LR_L
 
@@ -160,13 +144,6 @@ class CarrierHmmConfig:
                 and float(self.doubt_leave_per_s) >= 0):
             raise ValueError("carrier_hmm.doubt_leave_per_s must be finite and >= 0 or None, "
                              f"got {self.doubt_leave_per_s}")
-        if self.local_max_distance is not None and not float(self.local_max_distance) > 0:
-            raise ValueError("carrier_hmm.local_max_distance must be > 0 or None, got "
-                             f"{self.local_max_distance}")
-        if not (math.isfinite(float(self.local_window_s)) and float(self.local_window_s) > 0):
-            raise ValueError(f"carrier_hmm.local_window_s must be > 0, got {self.local_window_s}")
-        if self.min_lead is not None and not math.isfinite(float(self.min_lead)):
-            raise ValueError(f"carrier_hmm.min_lead must be finite, got {self.min_lead}")
         if not 0.0 < float(self.max_entry) < 1.0:
             raise ValueError(f"carrier_hmm.max_entry must be in (0, 1), got {self.max_entry}")
         d = np.asarray(self.lr_distance_knots, float)

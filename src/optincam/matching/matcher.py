@@ -1291,9 +1291,9 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
         reason = np.where((reason == _R_OK) & away, _R_AWAY, reason)
     conf = conf_t[pc.row_track]
     if cfg.carrier_hmm is not None:
-        row_tag, reason, conf = _apply_carrier_hmm(tracklets, pc, tag_data, asg.tag_of,
-                                                   row_tag, reason, conf, bound, params.c_th,
-                                                   cfg)
+        row_tag, reason, conf = _apply_carrier_hmm(tracklets, pc, frame_idx, tag_data,
+                                                   asg.tag_of, row_tag, reason, conf, bound,
+                                                   params.c_th, cfg)
     # Near-equally close to another tag at this moment.
     if cfg.check_moment_ambiguity and K > 1:
         r = np.nonzero(reason == _R_OK)[0]
@@ -1363,11 +1363,12 @@ def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarra
     return out
 
 
-def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_of: np.ndarray,
-                       row_tag: np.ndarray, reason: np.ndarray, conf: np.ndarray, bound: float,
-                       c_th: float, cfg: MatchingConfig
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The carrier model over the rules' decisions (``MatchingConfig.carrier_hmm``)."""
+def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, frame_idx: np.ndarray,
+                       tag_data: list, tag_of: np.ndarray, row_tag: np.ndarray,
+                       reason: np.ndarray, conf: np.ndarray, bound: float, c_th: float,
+                       cfg: MatchingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The carrier model over the rules' decisions (``MatchingConfig.carrier_hmm``; the
+    module docstring lists the conditions)."""
     hmm = cfg.carrier_hmm
     assert hmm is not None
     t_rows = tracklets.t_s
@@ -1382,83 +1383,51 @@ def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, tag_data: list, tag_
     other = shown & ((n_sure - sure[np.maximum(row_tag, 0), np.arange(len(t_rows))]) > 0)
     reason[other] = _R_TAGRIVAL
     # Only rows the rules left unjudged or masked for a rival are candidates (a tag away
-    # from the track, stale, shared or near another tag stays masked); with
-    # ``carrier_hmm.min_lead`` set (off by default), only on a tracklet that was never
-    # behind anyone present by more than it was ahead.
+    # from the track, stale, shared or near another tag stays masked).
     rescue = np.isin(reason, (_R_UNASSIGNED, _R_TRACKRIVAL)) & (n_sure == 1)
-    # Nor on a tracklet overlapping one the assignment gave that tag (Eq. 4 with the
-    # tolerance: the two cannot both be the carrier, and the program chose the other).
     lo, hi = overlap_intervals(pc.start_s, pc.end_s, cfg.overlap_tolerance_s)
-    for i in range(len(pc.tag_ids)):
-        b = np.flatnonzero(tag_of == i)
-        r = np.flatnonzero(rescue & (best == i))
-        if len(b) == 0 or len(r) == 0:
-            continue
-        cand, inv = np.unique(pc.row_track[r], return_inverse=True)
-        clash = ((lo[cand, None] <= hi[None, b]) & (lo[None, b] <= hi[cand, None])
-                 & (cand[:, None] != b[None, :])).any(axis=1)
-        rescue[r[clash[inv]]] = False
-    if rescue.any() and hmm.min_lead is not None:
-        _, frame_idx = np.unique(t_rows, return_inverse=True)
-        J = len(pc.track_ids)
-        for i in range(len(pc.tag_ids)):
-            r = np.flatnonzero(rescue & (best == i))
-            if len(r) == 0:
-                continue
-            valid = np.flatnonzero(np.isfinite(pc.row_dist[i]))
-            lead = alternative_lead(frame_idx[valid], pc.row_track[valid],
-                                    pc.row_dist[i, valid], J, cfg.alternative_cap,
-                                    cfg.ambiguity_ratio, cfg.ambiguity_floor)
-            rescue[r[lead[pc.row_track[r]] < float(hmm.min_lead)]] = False
     for i, (t, _, cov, measured) in enumerate(tag_data):
-        r = np.flatnonzero(rescue & (best == i))
-        if len(r):
-            fresh = _recent(_valid_reading_times(t, cov, measured, bound), t_rows[r],
-                            cfg.max_tag_gap_s)
-            rescue[r[~fresh]] = False
-    # No reveal without evidence: the pair has the assignment's least count of moments.
-    r = np.flatnonzero(rescue)
-    rescue[r[pc.n_common[best[r], pc.row_track[r]] < cfg.min_common_moments]] = False
-    # Not away from the tag: the window is over all the tracklet's moments with that tag.
-    for i in range(len(pc.tag_ids)):
         r = np.flatnonzero(rescue & (best == i))
         if len(r) == 0:
             continue
-        tag_r = np.where(np.isin(pc.row_track, np.unique(pc.row_track[r])), i, -1)
+        cols = pc.row_track[r]
+        ok = pc.n_common[i, cols] >= cfg.min_common_moments  # no reveal without evidence
+        # no overlap with a tracklet the assignment gave the tag (Eq. 4 with the
+        # tolerance: the two cannot both be the carrier, and the program chose the other)
+        b = np.flatnonzero(tag_of == i)
+        if len(b):
+            cand, inv = np.unique(cols, return_inverse=True)
+            clash = ((lo[cand, None] <= hi[None, b]) & (lo[None, b] <= hi[cand, None])
+                     & (cand[:, None] != b[None, :])).any(axis=1)
+            ok &= ~clash[inv]
+        ok &= _recent(_valid_reading_times(t, cov, measured, bound), t_rows[r],
+                      cfg.max_tag_gap_s)
+        # not away from the tag, over all the tracklet's moments with it
         if cfg.away_window_s is not None and cfg.away_factor_offline is not None:
-            away = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
+            tag_r = np.where(np.isin(pc.row_track, cols), i, -1)
+            ok &= ~away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
                              0.5 * float(cfg.away_window_s),
-                             float(cfg.away_factor_offline) * c_th)
-            rescue[r[away[r]]] = False
-        if hmm.local_max_distance is not None:
-            far = away_rows(t_rows, pc.row_track, tag_r, pc.row_dist,
-                            0.5 * float(hmm.local_window_s), float(hmm.local_max_distance))
-            rescue[r[far[r]]] = False
+                             float(cfg.away_factor_offline) * c_th)[r]
+        rescue[r[~ok]] = False
     r = np.flatnonzero(rescue)
+    before = reason.copy()
     row_tag[r] = best[r]
-    before = reason[r]
     reason[r] = _R_OK
     conf[r] = post[best[r], r]
     # Never two boxes of one tag in a frame: a revealed row beside the rules' own row of
     # that tag stays masked as it was; two of the model's are both masked (tag_shared).
     shown = np.flatnonzero(reason == _R_OK)
     if len(shown):
-        _, frame_idx = np.unique(t_rows, return_inverse=True)
         key = frame_idx[shown].astype(np.int64) * len(pc.tag_ids) + row_tag[shown]
         _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        dup = np.zeros(len(t_rows), bool)
-        dup[shown[counts[inv] > 1]] = True
-        model = np.zeros(len(t_rows), bool)
-        model[r] = True
-        keyed = np.zeros(len(key), bool)  # keys holding one of the rules' rows
-        np.logical_or.at(keyed, inv, ~model[shown])
-        rules_there = np.zeros(len(t_rows), bool)
-        rules_there[shown] = keyed[inv]
-        back = dup[r] & rules_there[r]
-        reason[r[back]] = before[back]
-        row_tag[r[back]] = -1
-        reason[dup & model & ~rules_there] = _R_SHARED
-        row_tag[dup & model & ~rules_there] = -1
+        by_model = rescue[shown]
+        with_rules = np.bincount(inv, weights=~by_model, minlength=len(counts)) > 0
+        clash = by_model & (counts[inv] > 1)
+        back = shown[clash & with_rules[inv]]
+        both = shown[clash & ~with_rules[inv]]
+        reason[back] = before[back]
+        reason[both] = _R_SHARED
+        row_tag[back] = row_tag[both] = -1
     return row_tag, reason, conf
 
 
