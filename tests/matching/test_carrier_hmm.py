@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from optincam.matching.carrier_hmm import (
     CarrierHmmConfig,
     carrier_posteriors,
     fill_off_moments,
+    link_weights,
     log_ratios,
 )
 from optincam.matching.costs import compute_costs
@@ -126,6 +128,127 @@ def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
     assert ((got >= 0) & (got <= 1)).all()
 
 
+def _brute_links(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
+                 start: np.ndarray, links: dict[tuple[int, int], float],
+                 cfg: CarrierHmmConfig, causal: bool) -> list[dict[int, float]]:
+    """Brute force over the paths of the model with pending tracklets and links (module
+    docstring): states None (in no tracklet), ("P", j) (j ended, its carrier not found
+    since, for at most ``link_window_s``) and the tracklets present."""
+    dt_first = float(np.median(np.diff(t)))
+    first_t: dict[int, float] = {}
+    last_before: list[dict[int, float]] = []
+    last: dict[int, float] = {}
+    pending: list[list[int]] = []
+    for s, cols in enumerate(steps):
+        for c in cols:
+            first_t.setdefault(c, float(t[s]))
+        last_before.append(dict(last))
+        pending.append(sorted(j for j, tl in last.items()
+                              if j not in cols and t[s] - tl <= cfg.link_window_s))
+        for c in cols:
+            last[c] = float(t[s])
+
+    def trans(prev, cur, s: int) -> float:
+        cols, tt = steps[s], float(t[s])
+        dt = dt_first if s == 0 else tt - t[s - 1]
+        span = {c: min(dt, max(tt - start[c], 0.0) + dt_first) for c in cols}
+        young = {c: tt - start[c] < cfg.young_s for c in cols}
+        entry = {c: _p(cfg.entry_young_per_s if young[c] else cfg.entry_old_per_s, span[c])
+                 for c in cols}
+        total = sum(entry.values())
+        if total > cfg.max_entry:
+            entry = {c: e * cfg.max_entry / total for c, e in entry.items()}
+            total = cfg.max_entry
+
+        def free(c) -> float:
+            if isinstance(c, tuple):
+                return 0.0
+            return 1.0 - total if c is None else entry[c]
+
+        def pend(j: int, c) -> float:
+            out = {}
+            for k in cols:
+                lk = 0.0
+                if first_t[k] > last_before[s][j] and young[k]:
+                    lk = links.get((j, k), 0.0) * _p(cfg.link_per_s, span[k])
+                out[k] = entry[k] + lk
+            tot = sum(out.values())
+            if tot > cfg.max_link:
+                out = {k: v * cfg.max_link / tot for k, v in out.items()}
+            if c == ("P", j):
+                return 1.0 - sum(out.values())
+            return out.get(c, 0.0) if not isinstance(c, tuple) and c is not None else 0.0
+
+        if prev is None:
+            return free(cur)
+        j = prev[1] if isinstance(prev, tuple) else prev
+        if isinstance(prev, tuple) or prev not in cols:
+            return pend(j, cur) if j in pending[s] else free(cur)
+        n = len(cols)
+        sw_rate = cfg.switch_per_s if n > 1 else 0.0
+        p_out = _p(cfg.leave_per_s + sw_rate, dt)
+        p_leave = p_out * cfg.leave_per_s / (cfg.leave_per_s + sw_rate)
+        p_sw = p_out - p_leave
+        out = p_leave * free(cur)
+        if cur == prev:
+            out += 1.0 - p_leave - p_sw
+        elif cur is not None and not isinstance(cur, tuple):
+            out += p_sw / (n - 1)
+        return out
+
+    out = []
+    for k in range(len(steps)):
+        upto = k + 1 if causal else len(steps)
+        weight: dict = {}
+        options = [[None, *[("P", j) for j in pending[s]], *steps[s]] for s in range(upto)]
+        for path in itertools.product(*options):
+            w, prev = 1.0, None
+            for s in range(upto):
+                w *= trans(prev, path[s], s)
+                if w == 0.0:
+                    break
+                if path[s] is not None and not isinstance(path[s], tuple):
+                    w *= math.exp(lr[s][path[s]])
+                prev = path[s]
+            weight[path[k]] = weight.get(path[k], 0.0) + w
+        z = sum(weight.values())
+        out.append({c: weight.get(c, 0.0) / z for c in steps[k]})
+    return out
+
+
+@pytest.mark.parametrize("causal", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_posteriors_with_links_are_those_of_the_model_by_brute_force(seed, causal):
+    """Tracklets 0 and 1 end; 2, 3 and 4 begin after them (2 and 3 links of 0 and 1, 4 a
+    link of 0 too late for the window in seed 2); 0 comes back once (a gap)."""
+    rng = np.random.default_rng(seed)
+    steps = [[0, 1], [0, 1], [1], [2], [2, 3], [3], [3, 4], [0, 4]]
+    t = np.cumsum(rng.uniform(0.1, 0.5, len(steps)))
+    if seed == 2:
+        t[6:] += 3.0
+    start = np.array([t[0] - 2.0, t[0], t[3], t[4], t[6]])
+    cfg = CarrierHmmConfig(entry_young_per_s=1.0, entry_old_per_s=0.3, leave_per_s=0.4,
+                           switch_per_s=0.5, max_entry=0.6, young_s=1.0,
+                           link_window_s=2.0, link_per_s=3.0, max_link=0.8)
+    links = {(0, 2): 0.9, (1, 2): 0.3, (1, 3): 0.7, (0, 3): 0.05, (0, 4): 0.6}
+    lr = [{c: float(rng.normal(0, 1.5)) for c in s} for s in steps]
+    step = np.array([k for k, s in enumerate(steps) for _ in s])
+    col = np.array([c for s in steps for c in s])
+    llr = np.array([lr[k][c] for k, s in enumerate(steps) for c in s])
+    lj, lk = np.array([k[0] for k in links]), np.array([k[1] for k in links])
+    lw = np.array(list(links.values()))
+    perm = rng.permutation(len(step))
+    got = np.empty(len(step))
+    got[perm] = carrier_posteriors(step[perm], t, col[perm], start, llr[perm], cfg,
+                                   causal=causal, links=(lj, lk, lw))
+    want = _brute_links(steps, t, lr, start, links, cfg, causal)
+    exp = np.array([want[k][c] for k, s in enumerate(steps) for c in s])
+    np.testing.assert_allclose(got, exp, rtol=1e-9, atol=1e-12)
+    # the links carry belief: without them the new tracklets' posteriors differ
+    plain = carrier_posteriors(step, t, col, start, llr, cfg, causal=causal)
+    assert np.abs(plain - exp).max() > 1e-3
+
+
 @pytest.mark.parametrize("y_other", [0.45, 0.5])
 def test_someone_entering_an_empty_view_gets_no_extra_belief(y_other):
     """The carrier is never tracked; someone far away leaves the view at 5 s, no one is in
@@ -189,7 +312,8 @@ def test_config_is_validated():
                {"evidence_weight": -1.0}, {"leave_per_s": math.inf},
                {"doubt_entry_young_per_s": -1.0}, {"doubt_leave_per_s": math.nan},
                {"lr_distance_knots": (1.0, 1.0)},
-               {"lr_log_ratio": (1.0,)}):
+               {"lr_log_ratio": (1.0,)}, {"link_window_s": -1.0}, {"link_per_s": math.inf},
+               {"link_sd_m": 0.0}, {"max_link": 1.0}):
         with pytest.raises(ValueError, match="carrier_hmm"):
             CarrierHmmConfig(**kw)
 
@@ -283,16 +407,61 @@ def test_a_decision_resting_on_the_tracks_continuity_alone_is_in_doubt():
 
 def test_someone_beside_the_carrier_across_its_cuts_is_in_doubt_and_masked():
     """Someone walks 0.3 m beside the carrier throughout while the carrier's track is cut
-    every 1.8 s: with costly cuts alone the model is sure of the one beside (who pays for
-    no cut), with the cheap-cut model beside it (``doubt_entry_young_per_s``) it is not,
-    and no one is shown."""
+    every 1.8 s: with costly cuts alone (no links, no doubt) the model is sure of the one
+    beside (who pays for no cut); the cheap-cut model beside it
+    (``doubt_entry_young_per_s``) puts that in doubt, and so do the links (the carrier's
+    fragments continue one another): no one is shown."""
     tags, tracks, tr = _cut_carrier_with_bystander(24.0, 23.0, 22.0, 0.3)
     beside = tr.track_id == 1
     sure = match(tags, tr, PARAMS, MatchingConfig(
-        carrier_hmm=CarrierHmmConfig(doubt_entry_young_per_s=None)))
+        carrier_hmm=CarrierHmmConfig(doubt_entry_young_per_s=None, link_window_s=0.0)))
     assert (sure.tag_id[beside] == "A").any()
-    ids = match(tags, tr, PARAMS)
-    assert (ids.tag_id == "").all()
+    for hmm in (CarrierHmmConfig(), CarrierHmmConfig(link_window_s=0.0),
+                CarrierHmmConfig(doubt_entry_young_per_s=None)):
+        ids = match(tags, tr, PARAMS, MatchingConfig(carrier_hmm=hmm))
+        assert (ids.tag_id == "").all()
+
+
+def test_link_weights_follow_the_kernel():
+    """A fragment that starts after another ended, within the window: its weight is the
+    Gaussian kernel of the Mahalanobis distance to the predicted end; none before the end,
+    past the window or far away."""
+    cfg = CarrierHmmConfig(link_window_s=2.0, link_sd_m=0.5, link_sd_per_s=0.5)
+    start = np.array([0.0, 10.5, 9.0, 13.0, 10.2])
+    end = np.array([10.0, 20.0, 20.0, 20.0, 20.0])
+    sxy = np.array([[0.0, 0.0], [5.5, 0.3], [5.0, 0.0], [6.0, 0.0], [20.0, 0.0]])
+    exy = np.array([[5.0, 0.0], [0, 0], [0, 0], [0, 0], [0, 0]], float)
+    v = np.array([[1.0, 0.0], [0, 0], [0, 0], [0, 0], [0, 0]], float)
+    cov = np.zeros((5, 2, 2))
+    j, k, w = link_weights(start, end, sxy, exy, v, cov, cov, cfg)
+    assert j.tolist() == [0] and k.tolist() == [1]  # 2 starts before, 3 too late, 4 far
+    sd = 0.5 + 0.5 * 0.5  # predicted (5.5, 0): 0.3 m off
+    np.testing.assert_allclose(w, [math.exp(-0.5 * (0.3 / sd) ** 2)])
+    none = link_weights(start, end, sxy, exy, v, cov, cov, replace(cfg, link_window_s=0.0))
+    assert len(none[0]) == 0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_link_to_two_new_tracks_goes_to_the_one_the_tag_follows(seed):
+    """The carrier's track ends at 10 s; 0.3 s later two tracks begin where it ended, the
+    carrier's (the tag follows it) and a bystander's that turns away 1.5 m to the side:
+    the link shares the belief between them and the tag decides: the carrier's new track
+    is shown, the bystander never (with links and without)."""
+    rng = np.random.default_rng(seed)
+    tu = uwb_times(0, 20)
+    tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.25))}, sigma=0.3)
+    t1, t2 = frame_times(0.0, 10.0), frame_times(10.3, 13.0)
+    by = walk(t2, vx=0.5) + np.column_stack([np.zeros(len(t2)),
+                                              np.minimum(1.5, 1.5 * (t2 - 10.3))])
+    tr = track_table({1: (t1, noisy(rng, walk(t1, vx=0.5), 0.05)),
+                      2: (t2, noisy(rng, walk(t2, vx=0.5), 0.05)),
+                      3: (t2, noisy(rng, by, 0.05))})
+    linked = match(tags, tr, PARAMS)
+    plain = match(tags, tr, PARAMS, MatchingConfig(
+        carrier_hmm=CarrierHmmConfig(link_window_s=0.0)))
+    assert (linked.tag_id[tr.track_id == 3] == "").all()
+    assert (plain.tag_id[tr.track_id == 3] == "").all()
+    assert (linked.tag_id[tr.track_id == 2] == "A").mean() > 0.8
 
 
 def test_a_bystander_far_from_a_carrier_with_no_track_is_never_shown():

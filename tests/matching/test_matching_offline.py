@@ -7,6 +7,7 @@ import pytest
 
 from optincam.io.calibration import MatchingParams
 from optincam.io.tables import Identities, TagTracks, Tracklets
+from optincam.matching.carrier_hmm import CarrierHmmConfig
 from optincam.matching.matcher import (
     MatchingConfig,
     alternative_lead,
@@ -368,12 +369,20 @@ def test_a_chain_links_only_a_fragment_that_starts_where_the_last_one_ended():
     xy1[-1] += np.array([0.0, 3.0])
     xy2 = noisy(rng, walk(t2, vx=0.3), 0.1)
     tr = track_table({1: (t1, xy1), 2: (t2, xy2)})
-    gated = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0, min_common_moments=10))
+    gated = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0, min_common_moments=10,
+                                                   carrier_hmm=None))
     open_ = match(tags, tr, PARAMS, MatchingConfig(chain_gap_s=1.0, min_common_moments=10,
-                                                  chain_jump_m=np.inf))
+                                                  chain_jump_m=np.inf, carrier_hmm=None))
     assert (gated.tag_id[tr.track_id == 1] == "A").mean() > 0.9
     assert (gated.tag_id[tr.track_id == 2] == "").all()
     assert (open_.tag_id[tr.track_id == 2] == "A").all()
+    # the second fragment is the carrier's (the tag follows it): the carrier model links
+    # it to the first from the first one's last half second, not its last row alone
+    model = {w: match(tags, tr, PARAMS, MatchingConfig(
+        chain_gap_s=1.0, min_common_moments=10, carrier_hmm=CarrierHmmConfig(link_window_s=w)))
+        for w in (0.0, 2.0)}
+    assert (model[0.0].tag_id[tr.track_id == 2] == "").all()
+    assert (model[2.0].tag_id[tr.track_id == 2] == "A").mean() > 0.3
 
 
 def test_a_passer_by_far_from_the_tag_most_of_the_time_is_no_rival():

@@ -26,6 +26,20 @@ rate and a variable ``dt`` mean the same; ``p = 1 - exp(-rate * dt)``):
   can be entered only since it exists; ``dt0`` the median step); the entries of one step
   sum to at most ``max_entry``.
 
+Links across the tracker's cuts (``link_window_s`` > 0; :func:`link_weights` gives their
+weights from the tracklets' end and start positions): a tracklet that ends with the
+carrier hands them to a *pending* state of its own rather than to ``U``. For up to
+``link_window_s`` the pending carrier enters a young tracklet that began after the end at
+``entry`` (as from ``U``) plus ``link_per_s`` times the link's weight, over
+``min(dt, age + dt0)`` (at most ``max_link`` a step); then the pending state joins ``U``.
+Without links a cut costs a new entry from ``U`` (``entry_young_per_s``), and a fragment
+shorter than the time the tag needs to overcome that prior stays masked however plain
+the carrier's path across the cut; with them the carrier's path through the cuts is
+about as cheap as a continuous track beside it. Where two tracklets begin near the end,
+the link shares the belief and the tag decides. A link is a prior, not evidence: where
+``MatchingConfig.chain_min_lead_offline`` is set, a row sure only through a link needs
+the lead over everyone present that the rules' chains need.
+
 Emissions: each moment's distance ``d`` between the tag and a tracklet
 (:func:`~optincam.matching.costs.compute_costs`' ``row_dist``) gives the log likelihood
 ratio ``evidence_weight * log(p_carrier(d) / p_other(d))`` of that tracklet against ``U``
@@ -55,7 +69,8 @@ tracklet present at every moment of its span): the matcher module's docstring li
 conditions under which a row the rules mask as ``unassigned`` or ``tracklet_rival`` is
 revealed (one tag's posterior at least ``reveal_posterior``, enough moments, the tag fresh,
 the row not away, no overlap with the tag's assigned tracklet, one box of the tag a frame)
-and where a row the rules show is masked (another tag sure of it).
+and where a row the rules show is masked (another tag sure of it);
+:func:`~optincam.matching.matcher.tracklet_links` gives the links.
 Online it is not used (the filter alone, without the moments after, measured below the
 online rules on the development scenes).
 """
@@ -67,7 +82,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CarrierHmmConfig", "carrier_posteriors", "fill_off_moments", "log_ratios"]
+__all__ = ["CarrierHmmConfig", "carrier_posteriors", "fill_off_moments", "link_weights",
+           "log_ratios"]
 
 #: Moment distance (knots) and the measured log density ratio carrier / someone else near
 #: an untracked carrier (module docstring).
@@ -108,6 +124,17 @@ class CarrierHmmConfig:
             the firm model alone, one held-out 23-person scene (seed 3247, no video)
             showed 14 boxes of that other person. Default 0.03 per s (on the development
             scenes it cost a little recall); None: off.
+        link_window_s: How long a tracklet that ended stays *pending* (its carrier not
+            yet found in a new tracklet) and how soon after its end a new one may be its
+            link (:func:`link_weights`). Default 2.0 s; 0: no links (session 13's model).
+        link_per_s: Rate at which a pending carrier enters a young linked tracklet, times
+            the link's weight. Default 5 per s.
+        link_sd_m: The link kernel's spread at a gap of 0 (per axis, besides the two
+            positions' own covariances). Default 0.5 m: a person's ground position from
+            the head width jumps that much across the tracker's cuts.
+        link_sd_per_s: Its growth per second of gap. Default 0.5 m/s.
+        max_link: Most probability of a pending carrier entering tracklets in one step.
+            Default 0.9.
         lr_distance_knots: Moment distances of the log-ratio table (increasing).
         lr_log_ratio: The log ratio at each knot.
     """
@@ -122,6 +149,11 @@ class CarrierHmmConfig:
     max_entry: float = 0.5
     doubt_entry_young_per_s: float | None = 5.0
     doubt_leave_per_s: float | None = 0.03
+    link_window_s: float = 2.0
+    link_per_s: float = 5.0
+    link_sd_m: float = 0.5
+    link_sd_per_s: float = 0.5
+    max_link: float = 0.9
     lr_distance_knots: tuple[float, ...] = _LR_D
     lr_log_ratio: tuple[float, ...] = _LR_L
 
@@ -144,6 +176,14 @@ class CarrierHmmConfig:
                 and float(self.doubt_leave_per_s) >= 0):
             raise ValueError("carrier_hmm.doubt_leave_per_s must be finite and >= 0 or None, "
                              f"got {self.doubt_leave_per_s}")
+        for name in ("link_window_s", "link_per_s", "link_sd_m", "link_sd_per_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"carrier_hmm.{name} must be finite and >= 0, got {v}")
+        if float(self.link_window_s) > 0 and float(self.link_sd_m) <= 0:
+            raise ValueError("carrier_hmm.link_sd_m must be > 0 with links")
+        if not 0.0 < float(self.max_link) < 1.0:
+            raise ValueError(f"carrier_hmm.max_link must be in (0, 1), got {self.max_link}")
         if not 0.0 < float(self.max_entry) < 1.0:
             raise ValueError(f"carrier_hmm.max_entry must be in (0, 1), got {self.max_entry}")
         d = np.asarray(self.lr_distance_knots, float)
@@ -177,14 +217,86 @@ def _rate_p(rate: float | np.ndarray, dt: float) -> float | np.ndarray:
     return -np.expm1(-np.asarray(rate, float) * dt)
 
 
+def link_weights(start_s: np.ndarray, end_s: np.ndarray, start_xy: np.ndarray,
+                 end_xy: np.ndarray, end_v: np.ndarray, start_cov: np.ndarray,
+                 end_cov: np.ndarray, config: CarrierHmmConfig
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The link kernel between tracklets that end and tracklets that begin soon after.
+
+    A tracklet ``k`` that begins at most ``link_window_s`` after ``j`` ended (and not
+    before) is a candidate to continue ``j``'s person; its weight is the Gaussian kernel
+    ``exp(-d^2 / 2)`` of the Mahalanobis distance ``d`` between ``k``'s first ground
+    position and ``j``'s last one moved on by ``j``'s last velocity over the gap, the
+    covariance the two positions' plus ``(link_sd_m + link_sd_per_s * gap)^2`` on each
+    axis (people turn, stop, start).
+
+    Args:
+        start_s, end_s: (J,) each tracklet's first and last time.
+        start_xy, end_xy: (J, 2) its first and last ground position (NaN: unknown).
+        end_v: (J, 2) its velocity at the end (NaN: unknown, taken as 0).
+        start_cov, end_cov: (J, 2, 2) the positions' covariances (NaN: 0).
+        config: The model (``link_window_s``, ``link_sd_m``, ``link_sd_per_s``).
+
+    Returns:
+        ``(j, k, weight)``: (L,) the pairs with a weight above 1e-6, ``j`` ending, ``k``
+        beginning.
+    """
+    w = float(config.link_window_s)
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    if w <= 0 or len(start_s) < 2:
+        return none
+    start_s, end_s = np.asarray(start_s, float), np.asarray(end_s, float)
+    order = np.argsort(start_s, kind="stable")
+    ss = start_s[order]
+    lo = np.searchsorted(ss, end_s, side="right")  # begins after the end ...
+    hi = np.searchsorted(ss, end_s + w, side="right")  # ... within the window
+    n = np.maximum(hi - lo, 0)
+    if n.sum() == 0:
+        return none
+    jj = np.repeat(np.arange(len(end_s)), n)
+    kk = order[np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n) + np.repeat(lo, n)]
+    g = start_s[kk] - end_s[jj]
+    v = np.nan_to_num(end_v[jj])
+    pred = end_xy[jj] + v * g[:, None]
+    diff = start_xy[kk] - pred
+    sd = float(config.link_sd_m) + float(config.link_sd_per_s) * g
+    cov = np.nan_to_num(start_cov[kk]) + np.nan_to_num(end_cov[jj]) \
+        + (sd ** 2)[:, None, None] * np.eye(2)
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+    d2 = (cov[:, 1, 1] * diff[:, 0] ** 2 - 2 * cov[:, 0, 1] * diff[:, 0] * diff[:, 1]
+          + cov[:, 0, 0] * diff[:, 1] ** 2) / np.maximum(det, 1e-12)
+    weight = np.exp(-0.5 * np.where(np.isfinite(d2), d2, np.inf))
+    keep = weight > 1e-6
+    return jj[keep], kk[keep], weight[keep]
+
+
+def _step_states(t: float, cols: np.ndarray, last_t: dict[int, float], window: float
+                 ) -> np.ndarray:
+    """The tracklets pending at a moment: absent now, last present at most ``window``
+    before (their carrier not yet found in a new tracklet). Forgets the older ones in
+    ``last_t`` (a long recording's tracklets are not scanned at every moment)."""
+    if window <= 0:
+        return np.zeros(0, np.int64)
+    present = set(cols.tolist())
+    for j in [j for j, tl in last_t.items() if t - tl > window]:
+        del last_t[j]
+    return np.array(sorted(j for j in last_t if j not in present), np.int64)
+
+
 def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
                        start_s: np.ndarray, log_ratio: np.ndarray, config: CarrierHmmConfig,
-                       causal: bool = False) -> np.ndarray:
+                       causal: bool = False,
+                       links: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                       ) -> np.ndarray:
     """Posterior that each row's tracklet carries the tag (forward-backward).
 
     A tracklet is present at a moment where it has a row there; give a row with ratio 0
     where it coasts (no row within its span) to keep it present. A moment with no row at
     all is skipped.
+
+    The states of a moment: ``U``, the pending tracklets (with ``links``: absent now,
+    present at most ``link_window_s`` before; the carrier was in it when it ended and
+    is in no tracklet since) and the tracklets present.
 
     Args:
         step: (m,) the moment index of each row (rows of one moment: the tracklets present
@@ -195,6 +307,7 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
         log_ratio: (m,) the row's weighted log likelihood ratio (:func:`log_ratios`).
         config: The model.
         causal: Only the moments up to each one (forward filter) instead of all.
+        links: ``(j, k, weight)`` of :func:`link_weights` (None: no links).
 
     Returns:
         (m,) posterior in [0, 1].
@@ -208,8 +321,19 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
     cfg = config
     young_rate, old_rate = float(cfg.entry_young_per_s), float(cfg.entry_old_per_s)
     max_e = float(cfg.max_entry)
-    prev_cols = np.zeros(0, np.int64)
-    a_prev = np.ones(1)  # [U, prev_cols...]
+    window = float(cfg.link_window_s) if links is not None and len(links[0]) else 0.0
+    n_all = int(max(int(col.max()) + 1, len(start_s)))
+    if window > 0:
+        lj, lk, lw = (np.asarray(a) for a in links)  # type: ignore[union-attr]
+        lkey = lj.astype(np.int64) * n_all + lk
+        lo = np.argsort(lkey)
+        lkey, lw = lkey[lo], np.asarray(lw, float)[lo]
+    link_rate, max_link = float(cfg.link_per_s), float(cfg.max_link)
+    last_t: dict[int, float] = {}
+    first_t: dict[int, float] = {}
+    prev_states = np.array([-1], np.int64)  # -1: U; j >= 0 pending tracklet; then cols
+    prev_n_pend = 0
+    a_prev = np.ones(1)
     t_prev = None
     gaps = np.diff(np.asarray(t_step, float))
     dt_first = float(np.median(gaps)) if len(gaps) else 0.1  # the first moment's entry
@@ -223,11 +347,15 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
         t = float(t_step[s])
         dt = dt_first if t_prev is None else max(t - t_prev, 0.0)
         t_prev = t
+        for c in cols.tolist():
+            first_t.setdefault(c, t)
+        pend = _step_states(t, cols, last_t, window)
+        p = len(pend)
         # a tracklet can be entered only since it exists (after a stretch with no one in
         # view, the first one to appear would otherwise get the whole stretch's entry)
         age = np.maximum(t - start_s[cols], 0.0)
-        entry = _rate_p(np.where(age < cfg.young_s, young_rate, old_rate),
-                        np.minimum(dt, age + dt_first))
+        span = np.minimum(dt, age + dt_first)
+        entry = _rate_p(np.where(age < cfg.young_s, young_rate, old_rate), span)
         e_sum = float(entry.sum())
         if e_sum > max_e:
             entry *= max_e / e_sum
@@ -238,51 +366,71 @@ def carrier_posteriors(step: np.ndarray, t_step: np.ndarray, col: np.ndarray,
         p_out = float(_rate_p(rate_out, dt))
         p_leave = p_out * float(cfg.leave_per_s) / rate_out if rate_out > 0 else 0.0
         p_sw = p_out - p_leave
-        if len(prev_cols):
-            k = np.minimum(np.searchsorted(prev_cols, cols), len(prev_cols) - 1)
-            cont = prev_cols[k] == cols
-            a_cont = np.where(cont, a_prev[1 + k], 0.0)
-        else:
-            cont = np.zeros(n, bool)
-            a_cont = np.zeros(n)
-        s_cont = float(a_cont.sum())
-        free = float(a_prev.sum()) - (1.0 - p_leave) * s_cont
         sw = p_sw / (n - 1) if n > 1 else 0.0
-        a = np.empty(n + 1)
-        a[0] = free * (1.0 - e_sum)
-        a[1:] = (1.0 - p_leave - p_sw) * a_cont + sw * (s_cont - a_cont) + free * entry
+        n_cur = 1 + p + n
+        free = np.zeros(n_cur)
+        free[0] = 1.0 - e_sum
+        free[1 + p:] = entry
+        # pending rows: stay pending, or enter (entry as U's, plus the link)
+        pend_rows = np.zeros((p, n_cur))
+        if p:
+            keys = pend[:, None] * n_all + cols[None, :]
+            pos = np.minimum(np.searchsorted(lkey, keys), len(lkey) - 1)
+            g = np.where(lkey[pos] == keys, lw[pos], 0.0)
+            first = np.array([first_t[c] for c in cols.tolist()])
+            last = np.array([last_t[j] for j in pend.tolist()])
+            cand = (first[None, :] > last[:, None]) & (age < cfg.young_s)[None, :]
+            link = np.where(cand, g, 0.0) * _rate_p(link_rate, span)[None, :]
+            out = entry[None, :] + link
+            tot = out.sum(axis=1)
+            scale = np.where(tot > max_link, max_link / np.maximum(tot, 1e-300), 1.0)
+            out *= scale[:, None]
+            pend_rows[np.arange(p), 1 + np.arange(p)] = 1.0 - out.sum(axis=1)
+            pend_rows[:, 1 + p:] = out
+        # rows: U; pending (again, or expired: as U's); tracklets that continue, that
+        # ended (pending now) or ended past the window (as U's)
+        T = np.tile(free, (len(prev_states), 1))
+        is_col = np.arange(len(prev_states)) > prev_n_pend
+        q = np.minimum(np.searchsorted(cols, prev_states), n - 1)
+        cont = is_col & (cols[q] == prev_states)
+        if cont.any():
+            r = np.flatnonzero(cont)
+            T[r] *= p_leave
+            T[r, 1 + p:] += sw
+            T[r, 1 + p + q[r]] += (1.0 - p_leave - p_sw) - sw
+        if p:
+            qp = np.minimum(np.searchsorted(pend, prev_states), p - 1)
+            pending = (np.arange(len(prev_states)) > 0) & (pend[qp] == prev_states) & ~cont
+            T[pending] = pend_rows[qp[pending]]
+        a = a_prev @ T
         lr = log_ratio[rows]
         top = max(float(lr.max()), 0.0)
-        ev = np.exp(np.r_[0.0, lr] - top)
+        ev = np.r_[np.full(1 + p, math.exp(-top)), np.exp(lr - top)]
         a *= ev
         total = float(a.sum())
-        a = a / total if total > 0 else np.r_[1.0, np.zeros(n)]
-        if causal:
-            post[rows] = np.clip(a[1:], 0.0, 1.0)
+        if total > 0:
+            a = a / total
         else:
-            saved.append((rows, a, ev, cont, entry, e_sum, p_leave, p_sw, sw))
-        a_prev, prev_cols = a, cols
+            a = np.zeros(n_cur)
+            a[0] = 1.0
+        if causal:
+            post[rows] = np.clip(a[1 + p:], 0.0, 1.0)
+        else:
+            saved.append((rows, a, ev, T, p))
+        for c in cols.tolist():
+            last_t[c] = t
+        a_prev = a
+        prev_states = np.r_[np.array([-1], np.int64), pend, cols]
+        prev_n_pend = p
     if causal:
         return post
     beta = np.ones(len(saved[-1][1])) if saved else np.ones(1)
     for idx in range(len(saved) - 1, -1, -1):
-        rows, a, ev, cont, entry, e_sum, p_leave, p_sw, sw = saved[idx]
+        rows, a, ev, T, p = saved[idx]
         g = a * beta
         g_sum = float(g.sum())
-        post[rows] = g[1:] / g_sum if g_sum > 0 else 0.0
-        eb = ev * beta
-        f = (1.0 - e_sum) * eb[0] + float((entry * eb[1:]).sum())
-        if idx == 0:
-            break
-        prev_n = len(saved[idx - 1][1]) - 1
-        b = np.full(prev_n + 1, f)
-        # the previous moment's tracklets that continue here
-        prev_cols = col[saved[idx - 1][0]]
-        cols = col[rows]
-        kk = np.searchsorted(prev_cols, cols[cont])
-        total_eb = float(eb[1:].sum())
-        ebk = eb[1:][cont]
-        b[1 + kk] = ((1.0 - p_leave - p_sw) * ebk + sw * (total_eb - ebk) + p_leave * f)
+        post[rows] = g[1 + p:] / g_sum if g_sum > 0 else 0.0
+        b = T @ (ev * beta)
         top = float(b.max())
         beta = b / top if top > 0 else np.ones_like(b)
     return np.clip(post, 0.0, 1.0)

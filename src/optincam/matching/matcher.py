@@ -106,7 +106,10 @@ over all its moments with that tag), it overlaps no tracklet the assignment gave
 one of the rules' own, the row keeps its reason; two of the model's: both ``tag_shared``);
 ``moment_ambiguous`` then applies to it as to any shown row. A row shown by the rules for
 one tag is masked as ``tag_rival`` where the model is sure of another tag for it. A row
-the model reveals has its posterior as confidence.
+the model reveals has its posterior as confidence. The model follows the carrier across
+the person tracker's cuts by links from each tracklet's end to those beginning within
+``carrier_hmm.link_window_s`` after it (:func:`tracklet_links`); with
+``chain_min_lead_offline`` set, a row sure only through a link needs that lead.
 
 Confidence (tracklet level, [0, 1], 0 when masked): with ``c`` the assigned cost, ``n`` its
 valid moments and ``c_alt`` the lowest cost of another tag with enough moments for the
@@ -135,6 +138,7 @@ from optincam.matching.carrier_hmm import (
     CarrierHmmConfig,
     carrier_posteriors,
     fill_off_moments,
+    link_weights,
     log_ratios,
 )
 from optincam.matching.costs import (
@@ -390,7 +394,9 @@ class MatchingConfig:
             None: off. With 0, held out without the video, offline recall 0.617 ->
             0.595 for 133 -> 120 wrong boxes of about 39,000 revealed (worst case 1.03%
             -> 0.68%; the hazard is real, ``tests/matching/test_matching_online.py``),
-            where the misidentification goal is met without it (docs/RESULTS.md).
+            where the misidentification goal is met without it (docs/RESULTS.md). When
+            set, the carrier model's rows that are sure only through a link between
+            tracklets (``carrier_hmm.link_window_s``) need the same lead.
         carrier_hmm: Offline, the carrier model of :mod:`~optincam.matching.carrier_hmm`
             over the rules' decisions (the module docstring lists every condition): a
             row they mask as ``unassigned`` or ``tracklet_rival`` is revealed where
@@ -1311,8 +1317,53 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     return _identities(tracklets, names, conf, reason)
 
 
+def tracklet_links(tracklets: Tracklets, row_track: np.ndarray, start_s: np.ndarray,
+                   end_s: np.ndarray, config: MatchingConfig
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The carrier model's links between tracklets (:func:`~optincam.matching.carrier_hmm.
+    link_weights`), from each tracklet's mean ground position over its first and last
+    ``0.5`` s, its velocity over its last second (a least-squares slope, at most 3 m/s)
+    and those means' covariances.
+
+    Returns:
+        ``(j, k, weight)``, or None where ``carrier_hmm.link_window_s`` is 0.
+    """
+    hmm = config.carrier_hmm or CarrierHmmConfig()
+    if float(hmm.link_window_s) <= 0:
+        return None
+    J = len(start_s)
+    sxy, exy, ev = (np.full((J, 2), np.nan) for _ in range(3))
+    scov, ecov = np.zeros((J, 2, 2)), np.zeros((J, 2, 2))
+    xy = tracklets.xy_world_m
+    cov = ground_covariances(tracklets, config.default_ground_var_m2)
+    ok = np.isfinite(xy).all(1) & np.isfinite(cov).all(axis=(1, 2))
+    r = np.flatnonzero(ok)
+    order = r[np.lexsort((tracklets.t_s[r], row_track[r]))]
+    col = row_track[order]
+    bounds = np.searchsorted(col, np.arange(J + 1))
+    for j in range(J):
+        rr = order[bounds[j]:bounds[j + 1]]
+        if len(rr) == 0:
+            continue
+        t = tracklets.t_s[rr]
+        for sel, out_xy, out_cov in ((t <= t[0] + 0.5, sxy, scov),
+                                     (t >= t[-1] - 0.5, exy, ecov)):
+            k = rr[sel]
+            out_xy[j] = xy[k].mean(axis=0)
+            out_cov[j] = cov[k].mean(axis=0) / len(k)
+        tail = t >= t[-1] - 1.0
+        if tail.sum() >= 3 and t[tail][-1] - t[tail][0] >= 0.4:
+            tt = t[tail] - t[tail].mean()
+            v = (tt[:, None] * (xy[rr[tail]] - xy[rr[tail]].mean(axis=0))).sum(axis=0) \
+                / (tt ** 2).sum()
+            speed = float(np.hypot(*v))
+            ev[j] = v * min(1.0, 3.0 / speed) if speed > 0 else v
+    return link_weights(start_s, end_s, sxy, exy, ev, scov, ecov, hmm)
+
+
 def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarray,
-                   end_s: np.ndarray, row_dist: np.ndarray, config: MatchingConfig
+                   end_s: np.ndarray, row_dist: np.ndarray, config: MatchingConfig,
+                   links: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                    ) -> np.ndarray:
     """The carrier model's posterior of every tag for every row (offline, both ways).
 
@@ -1323,6 +1374,7 @@ def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarra
             at every moment of its span, a moment where it coasts saying nothing).
         row_dist: (K, R) moment distances (NaN: not a valid moment).
         config: ``config.carrier_hmm`` the model, ``config.moment_period_s`` its moments.
+        links: The model's links between tracklets (:func:`tracklet_links`; None: none).
 
     Returns:
         (K, R) posteriors (rows between moments: :func:`fill_off_moments`).
@@ -1357,7 +1409,8 @@ def tag_posteriors(t_rows: np.ndarray, row_track: np.ndarray, start_s: np.ndarra
     for i in range(K):
         lr = np.r_[log_ratios(row_dist[i, on], hmm), np.zeros(int(coast.sum()))]
         post = np.full(R, np.nan)
-        post[on] = np.min([carrier_posteriors(c_step, t_step, c_col, start_s, lr, m)[:len(on)]
+        post[on] = np.min([carrier_posteriors(c_step, t_step, c_col, start_s, lr, m,
+                                               links=links)[:len(on)]
                            for m in models], axis=0)
         out[i] = fill_off_moments(t_rows, row_track, post)
     return out
@@ -1372,9 +1425,23 @@ def _apply_carrier_hmm(tracklets: Tracklets, pc: PairCosts, frame_idx: np.ndarra
     hmm = cfg.carrier_hmm
     assert hmm is not None
     t_rows = tracklets.t_s
+    links = tracklet_links(tracklets, pc.row_track, pc.start_s, pc.end_s, cfg)
     post = tag_posteriors(t_rows, pc.row_track, pc.start_s, pc.end_s, pc.row_dist,
-                          cfg)  # (K, R)
+                          cfg, links)  # (K, R)
     sure = post >= float(hmm.reveal_posterior)
+    if links is not None and cfg.chain_min_lead_offline is not None:
+        # As for the rules' chains: a row sure only through a link needs its tracklet's
+        # lead over everyone else present (``chain_min_lead_offline``).
+        post0 = tag_posteriors(t_rows, pc.row_track, pc.start_s, pc.end_s, pc.row_dist, cfg)
+        by_link = sure & (post0 < float(hmm.reveal_posterior))
+        for i in np.flatnonzero(by_link.any(axis=1)):
+            fin = np.flatnonzero(np.isfinite(pc.row_dist[i]))
+            lead = alternative_lead(frame_idx[fin], pc.row_track[fin], pc.row_dist[i, fin],
+                                    len(pc.start_s), cfg.alternative_cap,
+                                    cfg.ambiguity_ratio, cfg.ambiguity_floor)
+            bad = by_link[i] & (lead[pc.row_track] < float(cfg.chain_min_lead_offline))
+            sure[i, bad] = False
+            post[i, bad] = post0[i, bad]
     n_sure = sure.sum(axis=0)
     best = np.argmax(post, axis=0)
     row_tag, reason, conf = row_tag.copy(), reason.copy(), conf.copy()
