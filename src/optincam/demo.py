@@ -89,7 +89,8 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
         f"Simulated scene: {DEMO_PEOPLE} people, {DEMO_TAGS} carrying tags, "
         f"{DEMO_SECONDS:.0f} s at 10 fps (seed {seed}). The system was calibrated from a "
         f"{DEMO_WALK_SECONDS:.0f} s walk of one tag carrier alone (`calibration.json`, "
-        f"`nlos_model.json`; the paper's RANSAC + CMA-ES method) and run offline with it.",
+        f"`calibration_nlos_model.json`; the paper's RANSAC + CMA-ES method) and run offline "
+        f"with it.",
         "",
         f"Calibration against the simulator's truth (`recording/calibration_true.json`): "
         f"anchor position error {pos_err:.2f} m, anchor yaw error {yaw_err:.1f} degrees, "

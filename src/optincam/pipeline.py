@@ -11,6 +11,7 @@ import math
 import os
 import platform
 import queue
+import shutil
 import sys
 import threading
 import time
@@ -297,12 +298,83 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     config = config or RunConfig()
     timer = StageTimer()
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputFileError(out_dir, "the output folder is a file")
     with timer.stage("load"):
         calib = calibration if isinstance(calibration, Calibration) else \
             Calibration.from_json(calibration)
         recording = load_recording(recording_dir)
         nlos = load_nlos_detector(calib)
+        if recording.video_path is not None:
+            check_video(recording.video_path, calib.camera.image_size)
+    # Outputs are written into a staging folder inside ``out_dir`` and moved in when the
+    # run has succeeded: a failed run leaves the folder as it was, and a run leaves no
+    # output of an earlier run beside its own (a masked video of an earlier consent).
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stage = out_dir / f".optincam-run-{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir()
+    try:
+        inputs = list(recording.input_files)
+        if not isinstance(calibration, Calibration):
+            inputs.append(Path(calibration))
+        if calib.nlos_model is not None and Path(calib.nlos_model).is_file():
+            inputs.append(Path(calib.nlos_model))
+        result = _run_stages(recording, calib, nlos, stage, online, detector_path, config,
+                             write_video, progress, timer, recording_dir, inputs)
+        for name in RUN_OUTPUTS:
+            if (out_dir / name).exists() and not (stage / name).exists():
+                (out_dir / name).unlink()
+        for f in sorted(stage.iterdir(), key=lambda q: q.name == "run.json"):
+            os.replace(f, out_dir / f.name)  # run.json last: it says the run is complete
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        if created and not any(out_dir.iterdir()):
+            out_dir.rmdir()  # a failed run into a new folder leaves no folder
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
+    return replace(result, out_dir=out_dir)
+
+
+#: Every file ``run_recording`` may write; a run removes those it did not write this time.
+RUN_OUTPUTS = ("tag_tracks.csv", "tracklets.csv", "identities.csv", "masked.mp4",
+               "masked_frames.csv", "debug.mp4", "run.json")
+
+
+def check_video(video_path: Path, image_size: tuple[int, int]) -> None:
+    """Refuse a video OpenCV cannot open or whose frames are not the camera's size (the
+    detections' and the calibration's pixels would not be the video's: boxes would mask
+    and reveal the wrong places).
+
+    Raises:
+        InputFileError: Naming the video and the problem.
+    """
+    import cv2
+
+    cap = cv2.VideoCapture(str(video_path))
+    try:
+        if not cap.isOpened():
+            raise InputFileError(video_path, "OpenCV cannot open this video")
+        ok, img = cap.read()
+        if not ok or img is None:
+            raise InputFileError(video_path, "no frame can be decoded from this video")
+        h, w = img.shape[:2]
+    finally:
+        cap.release()
+    want = tuple(int(v) for v in image_size)
+    if (w, h) != want:
+        raise InputFileError(video_path, f"frames are {w}x{h} pixels, the calibration's "
+                             f"camera image_size is {want[0]}x{want[1]}")
+
+
+def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  # noqa: ANN001
+                online: bool, detector_path: str | Path | None, config: RunConfig,
+                write_video: bool, progress: Progress | None, timer: StageTimer,
+                recording_dir: str | Path, inputs: list[Path]) -> RunResult:
+    """The stages of :func:`run_recording`, writing into ``out_dir`` (``inputs``: the
+    files whose hashes ``run.json`` records)."""
     with timer.stage("uwb_tracking"):
         tag_tracks = make_tag_tracks(recording, calib, config, nlos, online)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
@@ -365,7 +437,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         "config": to_dict(config),
         "detector": str(detector_path) if detector_path else
         ("detections.csv" if recording.detections is not None else "default"),
-        "inputs_sha256": {p.name: file_sha256(p) for p in recording.input_files},
+        "inputs_sha256": {p.name: file_sha256(p) for p in inputs},
         "counts": {
             "frames": n_frames,
             "uwb_readings": len(recording.uwb),

@@ -200,10 +200,11 @@ def test_written_calibration_reads_back_with_detector(walk):
     from optincam.uwb.nlos import LightGbmNlosDetector
 
     text = walk["out"].read_text()
-    assert '"nlos_model": "nlos_model.json"' in text
+    name = f"{walk['out'].stem}_nlos_model.json"  # named after the calibration
+    assert f'"nlos_model": "{name}"' in text
     cal = Calibration.from_json(walk["out"])
     assert cal.nlos_model is not None and cal.nlos_model.is_file()
-    assert cal.nlos_model == (walk["out"].parent / "nlos_model.json").resolve()
+    assert cal.nlos_model == (walk["out"].parent / name).resolve()
     det = LightGbmNlosDetector.load(cal.nlos_model)
     assert det.feature_names
     assert (cal.matching.c_th, cal.matching.u_th) == (1.5, 1.5)

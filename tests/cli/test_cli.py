@@ -42,7 +42,8 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     assert set(summary["timings_s"]) >= {"uwb_tracking", "person_tracking", "matching",
                                          "masking", "total"}
     assert summary["config"]["online"]["delay_s"] == 0.0
-    assert set(summary["inputs_sha256"]) >= {"uwb.csv", "frames.csv", "camera.json"}
+    assert set(summary["inputs_sha256"]) >= {"uwb.csv", "frames.csv", "camera.json",
+                                            "calibration_true.json"}
     ids = Identities.from_csv(run / "identities.csv")
     tracklets = Tracklets.from_csv(run / "tracklets.csv")
     tags = TagTracks.from_csv(run / "tag_tracks.csv")
@@ -138,6 +139,19 @@ def test_bad_inputs_give_a_message_and_exit_2(recording, tmp_path, capsys):
                  str(recording / "calibration_true.json"), "--out", str(tmp_path / "o"),
                  "--online", "--delay", "-1"]) == 2
     assert main(["simulate", "--out", str(tmp_path / "s"), "--people", "2", "--tags", "3"]) == 2
+    # a folder that already holds a recording is not overwritten without --force
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "uwb.csv").write_text("t_s,tag_id,range_m,azimuth_deg,elevation_deg\n")
+    capsys.readouterr()
+    assert main(["simulate", "--out", str(mine), "--people", "2", "--tags", "1",
+                 "--seconds", "2", "--no-video"]) == 2
+    assert "already holds a recording" in capsys.readouterr().err
+    assert (mine / "uwb.csv").read_text() == "t_s,tag_id,range_m,azimuth_deg,elevation_deg\n"
+    assert not (mine / "frames.csv").exists()
+    assert main(["simulate", "--out", str(mine), "--people", "2", "--tags", "1",
+                 "--seconds", "2", "--no-video", "--force"]) == 0
+    assert (mine / "frames.csv").exists()
 
 
 def test_run_output_does_not_clobber_inputs_on_error(recording, tmp_path):
@@ -155,6 +169,58 @@ def test_run_output_does_not_clobber_inputs_on_error(recording, tmp_path):
     assert main(["run", str(rec), "--calibration", str(rec / "calibration_true.json"),
                  "--out", str(out), "--quiet"]) == 2
     assert (out / "identities.csv").read_text() == "keep me\n"
+
+
+def test_a_video_of_another_size_than_the_camera_is_refused(recording, tmp_path, capsys):
+    """Detections and calibration are in the camera's pixels: a video of another size
+    would have its boxes mask and reveal the wrong places. Refused, nothing written."""
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    cap = cv2.VideoCapture(str(recording / "video.mp4"))
+    ok, img = cap.read()
+    cap.release()
+    h, w = img.shape[:2]
+    out_v = cv2.VideoWriter(str(rec / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10,
+                            (w // 2, h // 2))
+    out_v.write(cv2.resize(img, (w // 2, h // 2)))
+    out_v.release()
+    out = tmp_path / "out"
+    assert main(["run", str(rec), "--calibration", str(rec / "calibration_true.json"),
+                 "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "video.mp4" in err and f"{w // 2}x{h // 2}" in err and f"{w}x{h}" in err
+    assert not out.exists()
+
+
+def test_a_run_leaves_no_output_of_an_earlier_run_and_a_failed_one_changes_nothing(
+        recording, tmp_path):
+    """A run without the video after one with it: the earlier masked video (of an earlier
+    consent) is removed, the user's own files in the folder are kept; a run that fails
+    (a missing detector) leaves the folder exactly as it was."""
+    out = tmp_path / "out"
+    cal = str(recording / "calibration_true.json")
+    assert main(["run", str(recording), "--calibration", cal, "--out", str(out),
+                 "--quiet"]) == 0
+    assert (out / "masked.mp4").exists()
+    (out / "notes.txt").write_text("mine\n")
+    assert main(["run", str(recording), "--calibration", cal, "--out", str(out),
+                 "--quiet", "--no-video"]) == 0
+    assert not (out / "masked.mp4").exists() and not (out / "masked_frames.csv").exists()
+    assert (out / "notes.txt").read_text() == "mine\n"
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    assert main(["run", str(recording), "--calibration", cal, "--out", str(out), "--quiet",
+                 "--detector", str(tmp_path / "missing.onnx")]) == 2
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    assert main(["run", str(recording), "--calibration", cal, "--out", str(tmp_path / "o3"),
+                 "--quiet", "--detector", str(tmp_path / "missing.onnx")]) == 2
+    assert not (tmp_path / "o3").exists()  # a failed run into a new folder leaves none
+    assert main(["run", str(recording), "--calibration", cal, "--out",
+                 str(out / "notes.txt"), "--quiet"]) == 2
+    assert main(["run", str(recording), "--calibration", cal, "--out", str(tmp_path / "o2"),
+                 "--quiet", "--delay", "0.5"]) == 2  # a delay without --online
+    assert not (tmp_path / "o2").exists()
 
 
 def test_masked_video_hides_unrevealed_people(recording, tmp_path):

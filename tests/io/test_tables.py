@@ -27,6 +27,33 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
     return p
 
 
+@pytest.mark.parametrize("rows, where, what", [
+    ("0.0,A,3,10,-5\n0.1,A,3,10,200\n", 3, "elevation_deg"),
+    ("0.0,A,3,720,5\n", 2, "azimuth_deg"),
+])
+def test_uwb_rejects_impossible_angles(tmp_path, rows, where, what):
+    p = write(tmp_path, "uwb.csv", UWB_HEADER + "\n" + rows)
+    with pytest.raises(InputFileError) as e:
+        UwbReadings.from_csv(p)
+    assert e.value.line == where and what in str(e.value) and "degrees" in str(e.value)
+
+
+def test_uwb_rejects_several_anchors_and_a_text_cell_among_numbers(tmp_path):
+    """One anchor per recording (its pose is the calibration's): several are refused, not
+    merged; a feature column with a stray text cell names that cell's line (not a
+    missing feature later)."""
+    p = write(tmp_path, "uwb.csv", UWB_HEADER + ",anchor_id\n0.0,A,3,1,2,a1\n"
+              "0.1,A,3,1,2,a1\n0.2,A,3,1,2,a2\n")
+    with pytest.raises(InputFileError) as e:
+        UwbReadings.from_csv(p)
+    assert e.value.line == 4 and "anchor_id" in str(e.value) and "2 anchors" in str(e.value)
+    p = write(tmp_path, "uwb2.csv", UWB_HEADER + ",cir_peak\n0.0,A,3,1,2,0.5\n"
+              "0.1,A,3,1,2,abc\n0.2,A,3,1,2,\n")
+    with pytest.raises(InputFileError) as e:
+        UwbReadings.from_csv(p)
+    assert e.value.line == 3 and "cir_peak" in str(e.value) and "'abc'" in str(e.value)
+
+
 def test_uwb_reads_degrees_range_only_failed_and_keeps_extra_columns(tmp_path):
     p = write(tmp_path, "uwb.csv", UWB_HEADER + ",snr_db,note,nlos\n"
               "0.2,A,3.0,10,-5,20.5,x,0\n"
@@ -97,6 +124,12 @@ def test_frames_must_strictly_increase(tmp_path):
         Frames.from_csv(write(tmp_path, "h.csv", "frame,t_s\n0,0.0\n0,0.1\n"))
     with pytest.raises(InputFileError, match="not an integer"):
         Frames.from_csv(write(tmp_path, "i.csv", "frame,t_s\n0.5,0.0\n"))
+    # frame i is row i: counting from 1, or a gap (a dropped row), is refused
+    for name, text, line in (("j.csv", "frame,t_s\n1,0.0\n2,0.1\n", 2),
+                             ("k.csv", "frame,t_s\n0,0.0\n1,0.1\n3,0.3\n", 4)):
+        with pytest.raises(InputFileError, match="frames count from 0") as e:
+            Frames.from_csv(write(tmp_path, name, text))
+        assert e.value.line == line
 
 
 def test_detections_unknown_class_and_bad_box(tmp_path):

@@ -38,7 +38,7 @@ camera known (``camera.json``), :func:`calibrate` estimates, in order:
    sees tracklets.
 
 :func:`calibrate_recording` reads a recording folder, calibrates and writes
-``calibration.json`` with ``nlos_model.json`` next to it.
+``calibration.json`` with ``calibration_nlos_model.json`` next to it.
 """
 
 from __future__ import annotations
@@ -85,6 +85,15 @@ __all__ = ["CalibrationConfig", "CalibrationReport", "calibrate", "calibrate_rec
 
 #: File name of the trained NLoS detector, next to ``calibration.json``.
 NLOS_MODEL_NAME = "nlos_model.json"
+
+
+def nlos_model_path(calibration_path: str | Path) -> Path:
+    """Where ``optincam calibrate`` writes the NLoS detector of ``calibration_path``:
+    beside it, named after it (``calibration.json`` -> ``calibration_nlos_model.json``),
+    so that two calibrations in one folder never share or overwrite one detector, and
+    a calibration written as ``nlos_model.json`` does not overwrite its own."""
+    p = Path(calibration_path)
+    return p.with_name(f"{p.stem}_{NLOS_MODEL_NAME}")
 
 
 @dataclass(frozen=True)
@@ -559,7 +568,8 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
     """``optincam calibrate``: calibrate from a recording folder and write the files.
 
     Writes ``out_path`` (``calibration.json``) and, when a detector was trained,
-    ``nlos_model.json`` in the same folder (referenced relative to it).
+    :func:`nlos_model_path` (``calibration_nlos_model.json``) beside it (referenced
+    relative to it).
 
     Args:
         recording_dir: The calibration-walk recording.
@@ -581,7 +591,7 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
     out_path.parent.mkdir(parents=True, exist_ok=True)
     calib, report = calibrate(rec, camera, config or CalibrationConfig(),
                               np.random.default_rng(seed),
-                              nlos_model_path=out_path.parent / NLOS_MODEL_NAME)
+                              nlos_model_path=nlos_model_path(out_path))
     calib.to_json(out_path)
     written = Calibration.from_json(out_path)
     return written, report.summary() + f"\n  wrote {out_path}"

@@ -52,6 +52,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.delay is not None:
         if args.delay < 0:
             raise ValueError("--delay must be >= 0")
+        if not args.online:
+            raise ValueError("--delay applies to --online runs (offline decides from the "
+                             "whole recording)")
         config = replace(config, online=replace(config.online, delay_s=args.delay))
     if args.debug_video:
         config = replace(config, masking=replace(config.masking, debug_video=True))

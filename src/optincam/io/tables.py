@@ -98,6 +98,14 @@ class Table:
 # --------------------------------------------------------------------------- uwb.csv
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 @dataclass(frozen=True)
 class UwbReadings(Table):
     """UWB readings, one row per reading (``uwb.csv``).
@@ -194,10 +202,33 @@ class UwbReadings(Table):
         bad = np.isfinite(r) & (r < 0)
         if bad.any():
             raise tab.error(int(np.argmax(bad)), f"column 'range_m': negative range {r[bad][0]}")
+        # (an infinite range or angle reads as a failed round or a range-only reading)
+        for name, lim in (("azimuth_deg", 360.0), ("elevation_deg", 90.0)):
+            v = c[name]
+            bad = np.isfinite(v) & (np.abs(v) > lim)
+            if bad.any():
+                raise tab.error(int(np.argmax(bad)), f"column '{name}': {v[bad][0]} is "
+                                f"outside [-{lim:g}, {lim:g}] degrees")
         nl = c["nlos"]
         bad = np.isfinite(nl) & ~np.isin(nl, (0.0, 1.0))
         if bad.any():
             raise tab.error(int(np.argmax(bad)), "column 'nlos': must be 0 or 1")
+        anchors = np.unique(np.asarray(c["anchor_id"], object).astype(str))
+        if len(anchors) > 1:
+            first = np.asarray(c["anchor_id"], object).astype(str)
+            raise tab.error(int(np.argmax(first != first[0])), "column 'anchor_id': "
+                            f"{len(anchors)} anchors ({', '.join(anchors[:5])}); optincam "
+                            "tracks tags from one anchor: give each anchor its own recording")
+        for k, v in tab.extra.items():  # features are numeric (spec): a stray text cell
+            if v.dtype.kind == "f":
+                continue
+            cells = np.asarray(v, object).astype(str)
+            num = np.array([_is_number(x) for x in cells.tolist()])
+            blank = np.isin(cells, ("", "nan", "NaN"))
+            if num.any() and not (num | blank).all():
+                i = int(np.argmax(~(num | blank)))
+                raise tab.error(i, f"column '{k}': {cells[i]!r} is not a number (other "
+                                "columns are numeric signal-quality features)")
         features = {k: v for k, v in tab.extra.items() if v.dtype.kind == "f"}
         extra = {k: v for k, v in tab.extra.items() if v.dtype.kind != "f"}
         return cls(t_s=c["t_s"], tag_id=c["tag_id"], range_m=r,
@@ -266,7 +297,7 @@ class Frames(Table):
 
     @classmethod
     def from_csv(cls, path: str | Path) -> Frames:
-        """Read ``frames.csv``, checking strictly increasing frames and times."""
+        """Read ``frames.csv``, checking strictly increasing times and frames ``0, 1, ...``."""
         tab = read_csv_columns(path, cls.SCHEMA, min_rows=1, what="frame")
         f, t = tab.columns["frame"], tab.columns["t_s"]
         if (f < 0).any():
@@ -277,6 +308,12 @@ class Frames(Table):
                 i = int(np.argmax(bad)) + 1
                 raise tab.error(i, f"column '{name}': not strictly increasing "
                                    f"({v[i - 1]} then {v[i]})")
+        # frame i is row i (spec: one row per video frame, counting from 0)
+        off = f != np.arange(len(f))
+        if off.any():
+            i = int(np.argmax(off))
+            raise tab.error(i, f"column 'frame': {f[i]} on row {i} (frames count from 0, "
+                               "one row per video frame: frame i is row i)")
         return cls(frame=f, t_s=t, extra=tab.extra)
 
     def to_csv(self, path: str | Path) -> Path:

@@ -39,6 +39,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--clock-offset", type=float, default=0.0, metavar="S",
                    help="constant UWB clock offset, t_camera = t_uwb + S (default 0)")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite a recording already in --out")
     p.set_defaults(func=run)
     return p
 
@@ -58,7 +60,20 @@ def _check(args: argparse.Namespace) -> str | None:
         return f"--calibration-walk must be positive, got {walk}"
     if not math.isfinite(args.clock_offset):
         return "--clock-offset must be finite"
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return f"{out}: --out is a file"
+    if not getattr(args, "force", False) and out.is_dir():
+        found = sorted(f.name for f in out.iterdir() if f.name in RECORDING_FILES)
+        if found:
+            return (f"{out} already holds a recording ({', '.join(found)}); choose another "
+                    "folder or pass --force to overwrite it")
     return None
+
+
+#: The files of a recording folder (spec), which ``simulate`` would overwrite.
+RECORDING_FILES = ("uwb.csv", "frames.csv", "camera.json", "video.mp4", "detections.csv",
+                   "gt.csv", "calibration_walk")
 
 
 def run(args: argparse.Namespace) -> int:
