@@ -324,7 +324,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
             inputs.append(Path(calib.nlos_model))
         result = _run_stages(recording, calib, nlos, stage, online, detector_path, config,
                              write_video, progress, timer, recording_dir, inputs)
-        for name in RUN_OUTPUTS:
+        for name in RUN_OUTPUTS + EVALUATION_OUTPUTS:
             if (out_dir / name).exists() and not (stage / name).exists():
                 (out_dir / name).unlink()
         for f in sorted(stage.iterdir(), key=lambda q: q.name == "run.json"):
@@ -341,6 +341,8 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
 #: Every file ``run_recording`` may write; a run removes those it did not write this time.
 RUN_OUTPUTS = ("tag_tracks.csv", "tracklets.csv", "identities.csv", "masked.mp4",
                "masked_frames.csv", "debug.mp4", "run.json")
+#: What ``optincam evaluate`` writes into a run folder: about an earlier run, removed too.
+EVALUATION_OUTPUTS = ("evaluation.json", "evaluation.png")
 
 
 def check_video(video_path: Path, image_size: tuple[int, int]) -> None:

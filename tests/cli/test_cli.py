@@ -205,9 +205,12 @@ def test_a_run_leaves_no_output_of_an_earlier_run_and_a_failed_one_changes_nothi
                  "--quiet"]) == 0
     assert (out / "masked.mp4").exists()
     (out / "notes.txt").write_text("mine\n")
+    assert main(["evaluate", str(out), "--gt", str(recording / "gt.csv")]) == 0
+    assert (out / "evaluation.json").exists()
     assert main(["run", str(recording), "--calibration", cal, "--out", str(out),
                  "--quiet", "--no-video"]) == 0
     assert not (out / "masked.mp4").exists() and not (out / "masked_frames.csv").exists()
+    assert not (out / "evaluation.json").exists()  # it was about the earlier run
     assert (out / "notes.txt").read_text() == "mine\n"
     before = {f.name: f.read_bytes() for f in out.iterdir()}
     assert main(["run", str(recording), "--calibration", cal, "--out", str(out), "--quiet",
