@@ -50,58 +50,6 @@ def _p(rate: float, dt: float) -> float:
     return 1.0 - math.exp(-rate * dt)
 
 
-def _transition(prev: int | None, cur: int | None, prev_cols: list[int], cols: list[int],
-                t: float, dt: float, dt0: float, start: np.ndarray, cfg: CarrierHmmConfig
-                ) -> float:
-    """P(cur | prev) as the module docstring defines it (None: in no tracklet)."""
-    entry = {c: _p(cfg.entry_young_per_s if t - start[c] < cfg.young_s
-                   else cfg.entry_old_per_s, min(dt, max(t - start[c], 0.0) + dt0))
-             for c in cols}
-    total = sum(entry.values())
-    if total > cfg.max_entry:
-        entry = {c: e * cfg.max_entry / total for c, e in entry.items()}
-        total = cfg.max_entry
-
-    def from_free(c: int | None) -> float:  # the carrier in no tracklet enters one, or not
-        return 1.0 - total if c is None else entry[c]
-
-    if prev is None or prev not in cols:
-        return from_free(cur)
-    n = len(cols)
-    sw_rate = cfg.switch_per_s if n > 1 else 0.0
-    p_out = _p(cfg.leave_per_s + sw_rate, dt)
-    p_leave = p_out * cfg.leave_per_s / (cfg.leave_per_s + sw_rate)
-    p_sw = p_out - p_leave
-    out = p_leave * from_free(cur)
-    if cur == prev:
-        out += 1.0 - p_leave - p_sw
-    elif cur is not None:
-        out += p_sw / (n - 1)
-    return out
-
-
-def _brute(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
-           start: np.ndarray, cfg: CarrierHmmConfig, causal: bool) -> list[dict[int, float]]:
-    dt_first = float(np.median(np.diff(t)))
-    out = []
-    for k in range(len(steps)):
-        upto = k + 1 if causal else len(steps)
-        weight: dict[int | None, float] = {}
-        for path in itertools.product(*[[None, *s] for s in steps[:upto]]):
-            w, prev, prev_cols = 1.0, None, []
-            for s in range(upto):
-                dt = dt_first if s == 0 else t[s] - t[s - 1]
-                w *= _transition(prev, path[s], prev_cols, steps[s], t[s], dt, dt_first,
-                                 start, cfg)
-                if path[s] is not None:
-                    w *= math.exp(lr[s][path[s]])
-                prev, prev_cols = path[s], steps[s]
-            weight[path[k]] = weight.get(path[k], 0.0) + w
-        z = sum(weight.values())
-        out.append({c: weight.get(c, 0.0) / z for c in steps[k]})
-    return out
-
-
 @pytest.mark.parametrize("causal", [False, True])
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
@@ -113,7 +61,7 @@ def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
     start = np.array([t[0] - 2.0, t[0], t[1], t[4]])  # track 0 old, the others young
     # fast rates so that every branch of the model weighs
     cfg = CarrierHmmConfig(entry_young_per_s=2.0, entry_old_per_s=0.3, leave_per_s=0.4,
-                           switch_per_s=0.5, max_entry=0.6, young_s=1.0)
+                           switch_per_s=0.5, max_entry=0.6, young_s=1.0, link_window_s=0.0)
     lr = [{c: float(rng.normal(0, 1.5)) for c in s} for s in steps]
     step = np.array([k for k, s in enumerate(steps) for _ in s])
     col = np.array([c for s in steps for c in s])
@@ -122,15 +70,15 @@ def test_posteriors_are_those_of_the_model_by_brute_force(seed, causal):
     got = np.empty(len(step))
     got[perm] = carrier_posteriors(step[perm], t, col[perm], start, llr[perm], cfg,
                                    causal=causal)
-    want = _brute(steps, t, lr, start, cfg, causal)
+    want = _brute(steps, t, lr, start, {}, cfg, causal)  # no links: no pending states
     exp = np.array([want[k][c] for k, s in enumerate(steps) for c in s])
     np.testing.assert_allclose(got, exp, rtol=1e-9, atol=1e-12)
     assert ((got >= 0) & (got <= 1)).all()
 
 
-def _brute_links(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
-                 start: np.ndarray, links: dict[tuple[int, int], float],
-                 cfg: CarrierHmmConfig, causal: bool) -> list[dict[int, float]]:
+def _brute(steps: list[list[int]], t: np.ndarray, lr: list[dict[int, float]],
+           start: np.ndarray, links: dict[tuple[int, int], float],
+           cfg: CarrierHmmConfig, causal: bool) -> list[dict[int, float]]:
     """Brute force over the paths of the model with pending tracklets and links (module
     docstring): states None (in no tracklet), ("P", j) (j ended, its carrier not found
     since, for at most ``link_window_s``) and the tracklets present."""
@@ -241,7 +189,7 @@ def test_posteriors_with_links_are_those_of_the_model_by_brute_force(seed, causa
     got = np.empty(len(step))
     got[perm] = carrier_posteriors(step[perm], t, col[perm], start, llr[perm], cfg,
                                    causal=causal, links=(lj, lk, lw))
-    want = _brute_links(steps, t, lr, start, links, cfg, causal)
+    want = _brute(steps, t, lr, start, links, cfg, causal)
     exp = np.array([want[k][c] for k, s in enumerate(steps) for c in s])
     np.testing.assert_allclose(got, exp, rtol=1e-9, atol=1e-12)
     # the links carry belief: without them the new tracklets' posteriors differ
@@ -445,8 +393,10 @@ def test_link_weights_follow_the_kernel():
 def test_a_link_to_two_new_tracks_goes_to_the_one_the_tag_follows(seed):
     """The carrier's track ends at 10 s; 0.3 s later two tracks begin where it ended, the
     carrier's (the tag follows it) and a bystander's that turns away 1.5 m to the side:
-    the link shares the belief between them and the tag decides: the carrier's new track
-    is shown, the bystander never (with links and without)."""
+    the link offers the belief to both and the tag decides: the bystander is never shown
+    (with links and without) and the carrier's new track is (the rules show it here
+    too: this is the links' privacy check, not their gain, which
+    ``test_a_chain_links_only_a_fragment_that_starts_where_the_last_one_ended`` shows)."""
     rng = np.random.default_rng(seed)
     tu = uwb_times(0, 20)
     tags = tag_table({"A": (tu, noisy(rng, walk(tu, vx=0.5), 0.25))}, sigma=0.3)

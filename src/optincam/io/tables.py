@@ -213,10 +213,10 @@ class UwbReadings(Table):
         bad = np.isfinite(nl) & ~np.isin(nl, (0.0, 1.0))
         if bad.any():
             raise tab.error(int(np.argmax(bad)), "column 'nlos': must be 0 or 1")
-        anchors = np.unique(np.asarray(c["anchor_id"], object).astype(str))
+        anchor_ids = np.asarray(c["anchor_id"], object).astype(str)
+        anchors = np.unique(anchor_ids)
         if len(anchors) > 1:
-            first = np.asarray(c["anchor_id"], object).astype(str)
-            raise tab.error(int(np.argmax(first != first[0])), "column 'anchor_id': "
+            raise tab.error(int(np.argmax(anchor_ids != anchor_ids[0])), "column 'anchor_id': "
                             f"{len(anchors)} anchors ({', '.join(anchors[:5])}); optincam "
                             "tracks tags from one anchor: give each anchor its own recording")
         for k, v in tab.extra.items():  # features are numeric (spec): a stray text cell

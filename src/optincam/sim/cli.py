@@ -63,7 +63,7 @@ def _check(args: argparse.Namespace) -> str | None:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         return f"{out}: --out is a file"
-    if not getattr(args, "force", False) and out.is_dir():
+    if not args.force and out.is_dir():
         found = sorted(f.name for f in out.iterdir() if f.name in RECORDING_FILES)
         if found:
             return (f"{out} already holds a recording ({', '.join(found)}); choose another "
