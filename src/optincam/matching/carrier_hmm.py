@@ -130,8 +130,9 @@ class CarrierHmmConfig:
         link_per_s: Rate at which a pending carrier enters a young linked tracklet, times
             the link's weight. Default 5 per s.
         link_sd_m: The link kernel's spread at a gap of 0 (per axis, besides the two
-            positions' own covariances). Default 0.5 m: a person's ground position from
-            the head width jumps that much across the tracker's cuts.
+            positions' own covariances). Default 0.5 m: on the simulator's development
+            scenes a person's ground position from the head width jumps about that much
+            across the tracker's cuts (harness outside the repository).
         link_sd_per_s: Its growth per second of gap. Default 0.5 m/s.
         max_link: Most probability of a pending carrier entering tracklets in one step.
             Default 0.9.
