@@ -152,8 +152,10 @@ class RunConfig:
     """Everything ``optincam run`` can be told, by stage."""
 
     #: ``optincam run`` adapts the tags' R to their innovations (the tracker's own default
-    #: is the paper's fixed-R filter, which the noise calibration tunes).
-    uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(adaptive_noise=True))
+    #: is the paper's fixed-R filter, which the noise calibration tunes) and keeps a row
+    #: for every reading (``tag_tracks.csv``: one per reading, stateless ones empty).
+    uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(
+        adaptive_noise=True, keep_stateless_rows=True))
     person_tracking: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
     #: Where a recording has a video: clothes colour re-links the tracker's fragments
     #: (:mod:`optincam.vision.linking`) and masks rows whose look departs from their

@@ -32,6 +32,7 @@ from optincam.io.recording import Recording, file_sha256, load_recording
 from optincam.io.tables import Detections, Frames, Identities, TagTracks, Tracklets
 
 if TYPE_CHECKING:
+    from optincam.geometry.camera import CameraModel
     from optincam.masking.masker import Masker
     from optincam.vision.detectors import Detector
     from optincam.vision.linking import LinkResult
@@ -307,6 +308,13 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         nlos = load_nlos_detector(calib)
         if recording.video_path is not None:
             check_video(recording.video_path, calib.camera.image_size)
+        notes = []
+        differ = camera_differences(recording.camera, calib.camera)
+        if differ:
+            notes.append(f"{Path(recording_dir) / 'camera.json'}: differs from the "
+                         f"calibration's camera in {', '.join(differ)}; the calibration's "
+                         "camera is used (its anchor pose and head width belong to it: "
+                         "recalibrate if the camera has moved)")
     # Outputs are written into a staging folder inside ``out_dir`` and moved in when the
     # run has succeeded: a failed run leaves the folder as it was, and a run leaves no
     # output of an earlier run beside its own (a masked video of an earlier consent).
@@ -323,7 +331,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         if calib.nlos_model is not None and Path(calib.nlos_model).is_file():
             inputs.append(Path(calib.nlos_model))
         result = _run_stages(recording, calib, nlos, stage, online, detector_path, config,
-                             write_video, progress, timer, recording_dir, inputs)
+                             write_video, progress, timer, recording_dir, inputs, notes)
         for name in RUN_OUTPUTS + EVALUATION_OUTPUTS:
             if (out_dir / name).exists() and not (stage / name).exists():
                 (out_dir / name).unlink()
@@ -336,6 +344,43 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         raise
     shutil.rmtree(stage, ignore_errors=True)
     return replace(result, out_dir=out_dir)
+
+
+#: The packages whose versions ``run.json`` records (no pins: figures can move with them).
+RECORDED_PACKAGES = ("numpy", "scipy", "opencv-python", "onnxruntime", "lightgbm", "cmaes",
+                     "trackers", "filterpy")
+
+
+def package_versions() -> dict[str, str | None]:
+    """The installed version of each of :data:`RECORDED_PACKAGES` (None: not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out: dict[str, str | None] = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def camera_differences(recorded: CameraModel, calibrated: CameraModel,
+                       tol: float = 1e-6) -> list[str]:
+    """The fields (``image_size``, ``K``, ``dist``, ``R``, ``t``) in which a recording's
+    ``camera.json`` differs from the calibration's camera (relative and absolute
+    tolerance ``tol``; a shorter ``dist`` counts as padded with zeros)."""
+    out = []
+    if tuple(recorded.image_size) != tuple(calibrated.image_size):
+        out.append("image_size")
+    for name in ("K", "dist", "R", "t"):
+        a = np.ravel(np.asarray(getattr(recorded, name), float))
+        b = np.ravel(np.asarray(getattr(calibrated, name), float))
+        if name == "dist":
+            n = max(a.size, b.size)
+            a, b = np.pad(a, (0, n - a.size)), np.pad(b, (0, n - b.size))
+        if a.shape != b.shape or not np.allclose(a, b, rtol=tol, atol=tol):
+            out.append(name)
+    return out
 
 
 #: Every file ``run_recording`` may write; a run removes those it did not write this time.
@@ -374,9 +419,10 @@ def check_video(video_path: Path, image_size: tuple[int, int]) -> None:
 def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  # noqa: ANN001
                 online: bool, detector_path: str | Path | None, config: RunConfig,
                 write_video: bool, progress: Progress | None, timer: StageTimer,
-                recording_dir: str | Path, inputs: list[Path]) -> RunResult:
+                recording_dir: str | Path, inputs: list[Path],
+                notes: list[str] | None = None) -> RunResult:
     """The stages of :func:`run_recording`, writing into ``out_dir`` (``inputs``: the
-    files whose hashes ``run.json`` records)."""
+    files whose hashes ``run.json`` records; ``notes``: warnings for ``run.json``)."""
     with timer.stage("uwb_tracking"):
         tag_tracks = make_tag_tracks(recording, calib, config, nlos, online)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
@@ -433,6 +479,7 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
         "optincam_version": __version__,
         "python": sys.version.split()[0],
         "platform": platform.platform(),
+        "packages": package_versions(),
         "mode": "online" if online else "offline",
         "recording": str(Path(recording_dir).resolve()),
         "calibration": calib.to_dict(),
@@ -459,6 +506,7 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
                 tag_tracks, calib.matching.u_th, config.matching.smoothed_tags),
         },
         "video": {k: v for k, v in video_info.items() if isinstance(v, (int, float, str))},
+        "warnings": list(notes or []),
         "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},
         "stage_details_s": {k: round(v, 4) for k, v in details.items()},
     }

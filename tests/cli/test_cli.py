@@ -42,6 +42,8 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     assert set(summary["timings_s"]) >= {"uwb_tracking", "person_tracking", "matching",
                                          "masking", "total"}
     assert summary["config"]["online"]["delay_s"] == 0.0
+    import numpy  # the versions of the packages the figures depend on
+    assert summary["packages"]["numpy"] == numpy.__version__
     assert set(summary["inputs_sha256"]) >= {"uwb.csv", "frames.csv", "camera.json",
                                             "calibration_true.json"}
     ids = Identities.from_csv(run / "identities.csv")
@@ -336,3 +338,83 @@ def test_the_whole_online_run_is_causal(tmp_path):
         np.testing.assert_array_equal(getattr(whole, col)[early], getattr(part, col))
     np.testing.assert_array_equal(whole.extra["mask_reason"][early], part.extra["mask_reason"])
     assert (part.tag_id != "").sum() > 50  # people are shown: the comparison means something
+
+
+def test_tag_tracks_csv_has_one_row_per_reading_and_stateless_ones_change_nothing(
+        recording, tmp_path):
+    """The spec's ``tag_tracks.csv`` holds the filtered state of every UWB reading. A
+    duplicate reading, failed rounds before a tag's first state and a tag that only ever
+    failed have no state of their own: their rows are there, with empty state cells, and
+    the identities are those of the recording without them."""
+    import csv
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    with (rec / "uwb.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    fields = list(rows[0])
+    first0 = min(float(r["t_s"]) for r in rows if r["tag_id"] == "tag0")
+    # a failed round: no range, no angles, no signal features
+    failed = {k: "" for k in fields} | {"anchor_id": rows[0]["anchor_id"], "nlos": "0"}
+    extra = [dict(rows[7]), dict(rows[40]),  # duplicates
+             failed | {"t_s": f"{first0 - 0.3:.6f}", "tag_id": "tag0"},  # before its state
+             failed | {"t_s": f"{first0 - 0.1:.6f}", "tag_id": "tag0"},
+             failed | {"t_s": "3.0", "tag_id": "tag9"}]  # a tag that only failed
+    with (rec / "uwb.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows + extra)
+    cal = recording / "calibration_true.json"
+    offset = json.loads(cal.read_text()).get("clock_offset_s", 0.0)
+    runs = {}
+    for name, src in (("plain", recording), ("more", rec)):
+        runs[name] = tmp_path / name
+        assert main(["run", str(src), "--calibration", str(cal), "--out", str(runs[name]),
+                     "--quiet", "--no-video"]) == 0
+    tags = TagTracks.from_csv(runs["more"] / "tag_tracks.csv")
+    assert len(tags) == len(rows) + len(extra)
+    # the same readings (time, tag) as uwb.csv, each once per reading
+    want = sorted((round(float(r["t_s"]) + offset, 4), r["tag_id"]) for r in rows + extra)
+    assert sorted(zip(np.round(tags.t_s, 4).tolist(), tags.tag_id.tolist(),
+                      strict=True)) == want
+    assert np.all(np.diff(tags.t_s) >= 0)  # in time order
+    none = ~tags.has_state
+    assert none.sum() >= len(extra)
+    assert set(tags.tag_id[none].tolist()) >= {"tag0", "tag9"}
+    assert np.isnan(tags.xyz_world_m[none]).all() and np.isnan(tags.cov_xy_m2[none]).all()
+    assert (tags.extra["used"][none] == 0).all()
+    plain = TagTracks.from_csv(runs["plain"] / "tag_tracks.csv")
+    np.testing.assert_allclose(tags.with_state().xyz_world_m, plain.with_state().xyz_world_m)
+    a = Identities.from_csv(runs["plain"] / "identities.csv")
+    b = Identities.from_csv(runs["more"] / "identities.csv")
+    np.testing.assert_array_equal(a.tag_id, b.tag_id)
+    assert "tag9" not in b.tag_id.tolist()
+
+
+def test_a_recording_camera_unlike_the_calibrations_is_named_in_a_warning(
+        recording, tmp_path, capsys):
+    """The calibration's camera is the one used (the anchor pose was found with it); a
+    recording whose ``camera.json`` says otherwise gets a warning naming the file and the
+    fields, on stderr and in ``run.json``. The same camera: no warning."""
+    import shutil
+
+    cal = str(recording / "calibration_true.json")
+    out = tmp_path / "same"
+    assert main(["run", str(recording), "--calibration", cal, "--out", str(out), "--quiet",
+                 "--no-video"]) == 0
+    assert json.loads((out / "run.json").read_text())["warnings"] == []
+    assert "warning" not in capsys.readouterr().err
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    cam = json.loads((rec / "camera.json").read_text())
+    cam["K"][0][0] *= 1.1
+    cam["t"][2] += 0.5
+    (rec / "camera.json").write_text(json.dumps(cam))
+    out = tmp_path / "moved"
+    assert main(["run", str(rec), "--calibration", cal, "--out", str(out), "--quiet",
+                 "--no-video"]) == 0
+    err = capsys.readouterr().err
+    (note,) = json.loads((out / "run.json").read_text())["warnings"]
+    assert "camera.json" in note and "K, t" in note and "dist" not in note
+    assert note in err

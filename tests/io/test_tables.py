@@ -168,6 +168,16 @@ def test_run_outputs_round_trip(tmp_path):
     tt2 = TagTracks.from_csv(tt.to_csv(tmp_path / "tag_tracks.csv"))
     np.testing.assert_allclose(tt2.cov_xy_m2, cov, rtol=1e-5)
     assert tt2.nlos.tolist() == [0, 1, 0, 0, 1] and "used" in tt2.extra
+    # a reading without a state: empty state cells, read back as such
+    xyz = tt.xyz_world_m.copy()
+    xyz[1] = np.nan
+    cov_n = cov.copy()
+    cov_n[1] = np.nan
+    tt3 = TagTracks.from_csv(TagTracks(tt.t_s, tt.tag_id, xyz, cov_n, tt.nlos).to_csv(
+        tmp_path / "stateless.csv"))
+    assert tt3.has_state.tolist() == [True, False, True, True, True]
+    assert len(tt3.with_state()) == 4
+    assert (tmp_path / "stateless.csv").read_text().splitlines()[2].split(",")[2:8] == [""] * 6
 
     xy = rng.normal(size=(n, 2))
     xy[2] = np.nan
@@ -219,3 +229,17 @@ def test_writer_is_atomic_on_failure(tmp_path):
         write_csv_columns(p, {"a": np.array([1.0]), "b": Boom()})  # type: ignore[dict-item]
     assert p.read_text() == "precious\n"
     assert [q.name for q in tmp_path.iterdir()] == ["identities.csv"]
+
+
+def test_a_tag_track_row_with_part_of_a_state_is_refused(tmp_path):
+    """A row has a whole state or none: one with a position and no covariance (or an
+    infinite cell) is refused naming its line and the empty cells."""
+    p = tmp_path / "tag_tracks.csv"
+    head = "t_s,tag_id,x_m,y_m,z_m,cov_xx,cov_xy,cov_yy,nlos\n"
+    p.write_text(head + "0.0,a,1,2,1,0.1,0,0.1,0\n0.2,a,1,2,1,,,,0\n")
+    with pytest.raises(InputFileError, match=r"tag_tracks.csv:3: .*cov_xx, cov_xy, cov_yy") as e:
+        TagTracks.from_csv(p)
+    assert "tag_tracks.csv" in str(e.value)
+    p.write_text(head + "0.0,a,1,2,inf,0.1,0,0.1,0\n")
+    with pytest.raises(InputFileError, match=r"tag_tracks.csv:2: .*z_m"):
+        TagTracks.from_csv(p)

@@ -213,6 +213,21 @@ def test_out_of_order_and_duplicates_are_handled_and_reported():
     assert (np.diff(out.t_s) >= 0).all()
     np.testing.assert_allclose(out.xyz_world_m, ref.xyz_world_m, atol=1e-12)
     np.testing.assert_array_equal(out.tag_id, ref.tag_id)
+    # with keep_stateless_rows every reading has a row: the duplicates too, each right
+    # after its original, without a state; the smoothed states are those without them
+    every, rep2 = track_tags_with_report(messy, cal, UwbTrackerConfig(keep_stateless_rows=True))
+    assert len(every) == len(messy) == rep2.n_rows
+    assert sorted(every.extra["reading_index"].tolist()) == list(range(len(messy)))
+    is_dup = every.extra["reading_index"] >= len(rd)
+    assert (~every.has_state == is_dup).all() and (every.extra["used"][is_dup] == 0).all()
+    assert (np.diff(every.t_s) >= 0).all()
+    before = np.flatnonzero(is_dup) - 1
+    assert (every.t_s[before] == every.t_s[is_dup]).all() and every.has_state[before].all()
+    kept = every.with_state()
+    np.testing.assert_allclose(kept.xyz_world_m, ref.xyz_world_m, atol=1e-12)
+    for k in ("x_smooth_m", "cov_smooth_xx"):
+        np.testing.assert_allclose(kept.extra[k], ref.extra[k], atol=1e-12)
+        assert np.isnan(every.extra[k][is_dup]).all()
     # reading_index points into the messy input
     np.testing.assert_array_equal(messy.t_s[out.extra["reading_index"]], out.t_s)
 

@@ -62,6 +62,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                            detector_path=args.detector, config=config,
                            write_video=not args.no_video, progress=Progress(args.quiet))
     s = result.summary
+    for note in s.get("warnings", []):
+        print(f"optincam run: warning: {note}", file=sys.stderr)
     c = s["counts"]
     links = "" if c.get("fragment_links") is None else \
         f" ({c['fragment_links']} fragments re-linked)"

@@ -289,6 +289,7 @@ def evaluate_tag_tracks(tag_tracks: TagTracks, truth_t_s: np.ndarray, truth_tag_
     """
     errs_all = []
     per_tag = {}
+    tag_tracks = tag_tracks.with_state()
     for tag in sorted(set(np.asarray(truth_tag_id).tolist())):
         tr = tag_tracks.of_tag(tag)
         m = np.asarray(truth_tag_id) == tag

@@ -479,6 +479,10 @@ class GroundTruth(Table):
 class TagTracks(Table):
     """Filtered tag states, one row per UWB reading (``tag_tracks.csv``).
 
+    A reading without a state (a failed round before its tag's first state or after its
+    track ended, a duplicate reading) has empty (NaN) position and covariance cells: a row
+    has a whole state or none. :meth:`with_state` keeps the rows with one.
+
     Attributes:
         t_s: (N,) time on the camera clock (clock offset applied).
         tag_id: (N,) tag identifier.
@@ -498,9 +502,14 @@ class TagTracks(Table):
     _row_fields: ClassVar[tuple[str, ...]] = ("t_s", "tag_id", "xyz_world_m", "cov_xy_m2",
                                               "nlos")
     SCHEMA: ClassVar[tuple[Column, ...]] = (
-        Column("t_s"), Column("tag_id", "str"), Column("x_m"), Column("y_m"), Column("z_m"),
-        Column("cov_xx"), Column("cov_xy"), Column("cov_yy"), Column("nlos", "int"),
+        Column("t_s"), Column("tag_id", "str"),
+        *(Column(n, allow_nan=True) for n in ("x_m", "y_m", "z_m", "cov_xx", "cov_xy",
+                                             "cov_yy")),
+        Column("nlos", "int"),
     )
+    #: The state cells of a row: all numbers, or all empty (a reading without a state).
+    STATE_COLUMNS: ClassVar[tuple[str, ...]] = ("x_m", "y_m", "z_m", "cov_xx", "cov_xy",
+                                                "cov_yy")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_s", _as_float(self.t_s))
@@ -526,11 +535,37 @@ class TagTracks(Table):
         """The distinct tag ids, sorted."""
         return sorted(set(self.tag_id.tolist()))
 
+    @property
+    def has_state(self) -> np.ndarray:
+        """(N,) bool: the row has a state (finite ground position and covariance)."""
+        return np.isfinite(self.xyz_world_m[:, :2]).all(axis=1) & \
+            np.isfinite(self.cov_xy_m2).all(axis=(1, 2))
+
+    def with_state(self) -> TagTracks:
+        """The rows that have a state (what tracking and matching read)."""
+        ok = self.has_state
+        return self if ok.all() else self.select(ok)
+
     @classmethod
     def from_csv(cls, path: str | Path) -> TagTracks:
-        """Read ``tag_tracks.csv``."""
+        """Read ``tag_tracks.csv`` (rows without a state included: :meth:`with_state`).
+
+        Raises:
+            InputFileError: As :func:`read_csv_columns`, and a row whose state cells are
+                partly empty or infinite (it has a whole state or none).
+        """
         tab = read_csv_columns(path, cls.SCHEMA, what="tag track")
         c = tab.columns
+        if len(c["t_s"]):
+            state = np.column_stack([c[n] for n in cls.STATE_COLUMNS])
+            fin, nan = np.isfinite(state), np.isnan(state)
+            bad = ~(fin.all(axis=1) | nan.all(axis=1))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise tab.error(i, "a row has a whole state or none: "
+                                + ", ".join(n for n, f in zip(cls.STATE_COLUMNS, fin[i],
+                                                              strict=True) if not f)
+                                + " empty or not finite where the others are numbers")
         cov = np.stack([np.stack([c["cov_xx"], c["cov_xy"]], -1),
                         np.stack([c["cov_xy"], c["cov_yy"]], -1)], -2)
         xyz = np.column_stack([c["x_m"], c["y_m"], c["z_m"]]) if len(c["t_s"]) else \

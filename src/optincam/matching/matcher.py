@@ -1185,7 +1185,8 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     """Match a whole recording (offline): who is shown in every tracklet row.
 
     Args:
-        tag_tracks: Filtered tag states on the camera clock.
+        tag_tracks: Filtered tag states on the camera clock (rows without a state are
+            left out).
         tracklets: Tracked people with ground positions.
         params: The calibrated thresholds ``c_th``, ``u_th``; None masks everyone.
         config: Further settings.
@@ -1199,6 +1200,7 @@ def match(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | 
     R = len(tracklets)
     if params is None:
         return _all_masked(tracklets, _R_NOCAL)
+    tag_tracks = tag_tracks.with_state()  # a reading without a state says nothing
     if R == 0 or len(tag_tracks) == 0:
         return _all_masked(tracklets, _R_UNASSIGNED)
     cfg = config
@@ -2280,7 +2282,7 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     is never revised.
 
     Args:
-        tag_tracks: Tag states on the camera clock.
+        tag_tracks: Tag states on the camera clock (rows without a state are left out).
         tracklets: Tracked people.
         params: The calibrated thresholds; None masks everyone.
         config: Settings.
@@ -2295,6 +2297,7 @@ def match_online(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPa
     R = len(tracklets)
     if params is None:
         return _all_masked(tracklets, _R_NOCAL)
+    tag_tracks = tag_tracks.with_state()  # a reading without a state says nothing
     # Row-local preparation only (nothing here looks across time). Tag rows with
     # fixed-lag smoothed states are known ``lag`` after their time; tracklet rows once
     # their ground position is (``ground_lag_s``).

@@ -49,7 +49,9 @@ subtracts an expected NLoS excess range.
 Readings of a tag without a live track (failed rounds before its first valid reading or
 after its track ended) have no state: they are counted
 (``n_without_track``) and dropped, or, with ``keep_stateless_rows``, returned with NaN
-state and covariance, ``cov_max_eig_m2 = inf`` and ``segment = -1``.
+state and covariance, ``cov_max_eig_m2 = inf`` and ``segment = -1``; with it a duplicate
+reading (a second reading of a tag at a time already seen) also gets such a row, after the
+first, so that every reading has one row.
 
 Limitation: a long run of range-only readings leaves the direction across the range
 unobserved; the covariance then grows (visible in ``cov_max_eig_m2``) and the mean drifts
@@ -122,9 +124,11 @@ class UwbTrackerConfig:
         range_only_azimuth_sd_rad: Azimuth standard deviation of a track started from a
             range-only reading (default 45 degrees).
         pull_height: Condition the initial height on ``tag_height_m`` (default True).
-        keep_stateless_rows: Also return rows of readings of tags without a live track
-            (NaN state; default False: such rows are dropped and counted, because
-            ``tag_tracks.csv`` requires finite positions).
+        keep_stateless_rows: Also return a row, with NaN state, for every reading that
+            has no state of its own: readings of tags without a live track and duplicate
+            readings (a tag's second reading at a time already seen). With it the tracker
+            returns one row per reading (``tag_tracks.csv``; ``optincam run`` sets it).
+            Default False: such readings are counted and get no row.
         smoother: ``"rts"`` (default): :func:`track_tags` also returns the
             Rauch-Tung-Striebel smoothed states as extra columns (``x_smooth_m``,
             ``y_smooth_m``, ``cov_smooth_xx``, ``cov_smooth_xy``, ``cov_smooth_yy``,
@@ -222,7 +226,8 @@ class TrackingReport:
         n_failed: Failed rounds (no finite range).
         n_implausible_range: Finite ranges < 0 or > ``max_range_m`` (treated as failed).
         n_invalid_time: Readings with a non-finite time (dropped: no row).
-        n_duplicates: Readings of a tag at a time already seen (later ones dropped: no row).
+        n_duplicates: Readings of a tag at a time already seen (later ones not used; no
+            row unless ``keep_stateless_rows``).
         n_out_of_order: Readings older than an earlier reading of the same tag (in the
             input, or processed by an earlier call); sorted before filtering.
         n_late: Readings older than what the tracker had already processed in an earlier
@@ -456,8 +461,8 @@ class TagTracker:
             readings_batch: UWB readings (UWB clock), any order.
 
         Returns:
-            One row per processed reading with a state, in time order (see the module
-            docstring).
+            One row per processed reading with a state, in time order (with
+            ``keep_stateless_rows`` one per reading; see the module docstring).
 
         Raises:
             ValueError: The NLoS detector needs feature columns the readings lack.
@@ -543,6 +548,24 @@ class TagTracker:
                                                 used[k], seg[k])
             nis = nis[k]
             tix = tix[k]
+            if hist is not None:
+                hist = (hist[0][k], hist[1][k])
+        if self.config.keep_stateless_rows and dup.any():
+            # a duplicate reading gets a row too, after the first (no state: not used)
+            d = o[dup]
+            m_d = d.size
+            nan_x = np.full((m_d, STATE_DIM), np.nan)
+            nan_p = np.full((m_d, STATE_DIM, STATE_DIM), np.nan)
+            rows, t, tix = np.r_[rows, d], np.r_[t, t_all[d]], np.r_[tix, tix_all[d]]
+            xo, Po = np.concatenate([xo, nan_x]), np.concatenate([Po, nan_p])
+            p, g = np.r_[p, prob[d]], np.r_[g, dec[d]]
+            used, seg = np.r_[used, np.zeros(m_d, bool)], np.r_[seg, np.full(m_d, -1)]
+            nis = np.r_[nis, np.full(m_d, np.nan)]
+            if hist is not None:
+                hist = (np.concatenate([hist[0], nan_x]), np.concatenate([hist[1], nan_p]))
+            k = np.argsort(t, kind="stable")
+            rows, t, tix, xo, Po, p, g, used, seg, nis = (
+                a[k] for a in (rows, t, tix, xo, Po, p, g, used, seg, nis))
             if hist is not None:
                 hist = (hist[0][k], hist[1][k])
         cnt["n_rows"] += rows.size
@@ -778,7 +801,8 @@ def track_tags(readings: UwbReadings, calibration: Calibration,
             ``optincam.uwb.nlos.load_detector(calibration.nlos_model)``.)
 
     Returns:
-        One row per processed reading with a state, in time order, camera clock.
+        One row per processed reading with a state (with ``keep_stateless_rows``: one per
+        reading), in time order, camera clock.
     """
     return track_tags_with_report(readings, calibration, config, nlos)[0]
 
