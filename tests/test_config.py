@@ -61,3 +61,16 @@ def test_online_runs_track_with_the_online_rescue_gate():
     assert person_tracker_config(RunConfig(), online=True).kalman.rescue_gate_chi2 is None
     with pytest.raises(ValueError, match="rescue_gate_chi2"):
         OnlineConfig(rescue_gate_chi2=-1.0)
+
+
+def test_an_online_delay_is_at_most_half_the_window():
+    """Frame t is judged from the window ending delay_s after it: a delay near the window
+    would leave the frame almost none of its past (everyone masked, silently)."""
+    from optincam.config import OnlineConfig
+
+    assert OnlineConfig(delay_s=10.0).window_s == 20.0  # half the default window: fine
+    with pytest.raises(ValueError, match="window_s"):
+        OnlineConfig(delay_s=10.5)
+    assert OnlineConfig(delay_s=15.0, window_s=30.0).delay_s == 15.0
+    with pytest.raises(ValueError, match="window_s"):
+        OnlineConfig(window_s=0.0)

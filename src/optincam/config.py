@@ -102,6 +102,8 @@ class OnlineConfig:
 
     Attributes:
         delay_s: Output delay: frame t is decided from data up to t + delay_s (0: causal).
+            At most half of ``window_s`` (a frame is judged from the window ending
+            ``delay_s`` after it, so a delay near the window would leave it no past).
         window_s: Length of the sliding matching window.
         refine_lag_s: Beyond the output delay, the tag states are also smoothed with
             this fixed lag, and the matcher replaces each moment's distance by the
@@ -135,6 +137,15 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):
             raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
+        if not (math.isfinite(float(self.window_s)) and float(self.window_s) > 0):
+            raise ValueError(f"window_s must be finite and positive, got {self.window_s}")
+        if float(self.delay_s) > 0.5 * float(self.window_s):
+            # a frame is decided from the window ending delay_s after it: what it has of
+            # its own past is window_s - delay_s, less and less as the delay nears it
+            raise ValueError(f"delay_s ({self.delay_s:g} s) must be at most half of window_s "
+                             f"({self.window_s:g} s): a frame is judged from the "
+                             f"{self.window_s:g} s ending delay_s after it; raise "
+                             "online.window_s for longer delays")
         if self.refine_lag_s is not None and not (math.isfinite(float(self.refine_lag_s))
                                                   and float(self.refine_lag_s) >= 0):
             raise ValueError(f"refine_lag_s must be finite and >= 0 or None, got "

@@ -140,6 +140,12 @@ def test_bad_inputs_give_a_message_and_exit_2(recording, tmp_path, capsys):
     assert main(["run", str(recording), "--calibration",
                  str(recording / "calibration_true.json"), "--out", str(tmp_path / "o"),
                  "--online", "--delay", "-1"]) == 2
+    capsys.readouterr()
+    # a delay beyond half the window would leave a frame little or none of its past
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(tmp_path / "o"),
+                 "--online", "--delay", "15"]) == 2
+    assert "window_s" in capsys.readouterr().err and not (tmp_path / "o").exists()
     assert main(["simulate", "--out", str(tmp_path / "s"), "--people", "2", "--tags", "3"]) == 2
     # a folder that already holds a recording is not overwritten without --force
     mine = tmp_path / "mine"
