@@ -74,3 +74,7 @@ def test_an_online_delay_is_at_most_half_the_window():
     assert OnlineConfig(delay_s=15.0, window_s=30.0).delay_s == 15.0
     with pytest.raises(ValueError, match="window_s"):
         OnlineConfig(window_s=0.0)
+    # no window: the matcher's online_window_s (15 s) is the one the delay is held to
+    assert OnlineConfig(window_s=None, delay_s=7.5).window_s is None
+    with pytest.raises(ValueError, match="window_s"):
+        OnlineConfig(window_s=None, delay_s=8.0)

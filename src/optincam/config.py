@@ -104,7 +104,8 @@ class OnlineConfig:
         delay_s: Output delay: frame t is decided from data up to t + delay_s (0: causal).
             At most half of ``window_s`` (a frame is judged from the window ending
             ``delay_s`` after it, so a delay near the window would leave it no past).
-        window_s: Length of the sliding matching window.
+        window_s: Length of the sliding matching window (None: the matcher's
+            ``online_window_s``).
         refine_lag_s: Beyond the output delay, the tag states are also smoothed with
             this fixed lag, and the matcher replaces each moment's distance by the
             refined one once that is known (``OnlineMatcher``): a frame is still decided
@@ -129,7 +130,7 @@ class OnlineConfig:
     """
 
     delay_s: float = 0.0
-    window_s: float = 20.0
+    window_s: float | None = 20.0
     refine_lag_s: float | None = 2.0
     contest_margin: float | None = 4.0
     rescue_gate_chi2: float | None = None
@@ -137,14 +138,18 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):
             raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
-        if not (math.isfinite(float(self.window_s)) and float(self.window_s) > 0):
+        if self.window_s is None:  # the matcher's online_window_s
+            window = float(MatchingConfig().online_window_s)
+        elif not (math.isfinite(float(self.window_s)) and float(self.window_s) > 0):
             raise ValueError(f"window_s must be finite and positive, got {self.window_s}")
-        if float(self.delay_s) > 0.5 * float(self.window_s):
+        else:
+            window = float(self.window_s)
+        if float(self.delay_s) > 0.5 * window:
             # a frame is decided from the window ending delay_s after it: what it has of
             # its own past is window_s - delay_s, less and less as the delay nears it
-            raise ValueError(f"delay_s ({self.delay_s:g} s) must be at most half of window_s "
-                             f"({self.window_s:g} s): a frame is judged from the "
-                             f"{self.window_s:g} s ending delay_s after it; raise "
+            raise ValueError(f"delay_s ({float(self.delay_s):g} s) must be at most half of "
+                             f"window_s ({window:g} s): a frame is judged from the "
+                             f"{window:g} s ending delay_s after it; raise "
                              "online.window_s for longer delays")
         if self.refine_lag_s is not None and not (math.isfinite(float(self.refine_lag_s))
                                                   and float(self.refine_lag_s) >= 0):

@@ -15,6 +15,7 @@ import shutil
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -330,8 +331,18 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
             inputs.append(Path(calibration))
         if calib.nlos_model is not None and Path(calib.nlos_model).is_file():
             inputs.append(Path(calib.nlos_model))
-        result = _run_stages(recording, calib, nlos, stage, online, detector_path, config,
-                             write_video, progress, timer, recording_dir, inputs, notes)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = _run_stages(recording, calib, nlos, stage, online, detector_path,
+                                 config, write_video, progress, timer, recording_dir, inputs,
+                                 notes)
+        package_dir = str(Path(__file__).resolve().parent)
+        for w in caught:
+            if str(Path(w.filename).resolve()).startswith(package_dir):
+                result.summary["warnings"].append(str(w.message))  # optincam's own
+            else:  # those of other packages are shown as they would have been
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        write_text_atomic(stage / "run.json", json.dumps(result.summary, indent=2) + "\n")
         for name in RUN_OUTPUTS + EVALUATION_OUTPUTS:
             if (out_dir / name).exists() and not (stage / name).exists():
                 (out_dir / name).unlink()
@@ -348,11 +359,12 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
 
 #: The packages whose versions ``run.json`` records (no pins: figures can move with them).
 RECORDED_PACKAGES = ("numpy", "scipy", "opencv-python", "onnxruntime", "lightgbm", "cmaes",
-                     "trackers", "filterpy")
+                     "trackers", "filterpy", "av", "matplotlib")
 
 
 def package_versions() -> dict[str, str | None]:
-    """The installed version of each of :data:`RECORDED_PACKAGES` (None: not installed)."""
+    """The installed version of each of :data:`RECORDED_PACKAGES` (None: not installed;
+    OpenCV from ``cv2`` where it came from another distribution, e.g. a headless one)."""
     from importlib.metadata import PackageNotFoundError, version
 
     out: dict[str, str | None] = {}
@@ -361,6 +373,13 @@ def package_versions() -> dict[str, str | None]:
             out[name] = version(name)
         except PackageNotFoundError:
             out[name] = None
+    if out["opencv-python"] is None:
+        try:
+            import cv2
+
+            out["opencv-python"] = f"cv2 {cv2.__version__}"
+        except ImportError:
+            pass
     return out
 
 
@@ -474,6 +493,7 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
                              tag_tracks, calib.camera, out_dir / "debug.mp4")
 
     n_frames = len(recording.frames)
+    states = tag_tracks.with_state()  # tag_tracks.csv has a row for every reading
     revealed = identities.revealed
     summary = {
         "optincam_version": __version__,
@@ -492,8 +512,10 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
             "uwb_readings": len(recording.uwb),
             "uwb_failed_rounds": int(recording.uwb.failed.sum()),
             "uwb_range_only": int(recording.uwb.range_only.sum()),
-            "tags": len(tag_tracks.tag_ids),
-            "nlos_decisions": int(tag_tracks.nlos.sum()),
+            "tags": len(states.tag_ids),
+            "tags_without_state": sorted(set(tag_tracks.tag_ids) - set(states.tag_ids)),
+            "uwb_readings_without_state": int(len(tag_tracks) - len(states)),
+            "nlos_decisions": int(states.nlos.sum()),
             "tracklets": int(len(tracklets.track_ids)),
             "tracker_looks": tracker_uses_looks(recording, config, online),
             "fragment_links": n_links,
@@ -503,7 +525,7 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
             "revealed_tracklets": int(len(np.unique(identities.track_id[revealed]))),
             "masked_rows_by_reason": mask_reason_counts(identities),
             "tag_states_uncertain_fraction": uncertain_fractions(
-                tag_tracks, calib.matching.u_th, config.matching.smoothed_tags),
+                states, calib.matching.u_th, config.matching.smoothed_tags),
         },
         "video": {k: v for k, v in video_info.items() if isinstance(v, (int, float, str))},
         "warnings": list(notes or []),
@@ -515,7 +537,6 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
     summary["fps_total"] = round(n_frames / total, 2) if total > 0 else None
     no_det = sum(v for k, v in timer.seconds.items() if k not in ("load",))
     summary["fps_all_stages"] = round(n_frames / no_det, 2) if no_det > 0 else None
-    write_text_atomic(out_dir / "run.json", json.dumps(summary, indent=2) + "\n")
     return RunResult(out_dir, tag_tracks, tracklets, identities, summary)
 
 

@@ -385,17 +385,29 @@ def test_tag_tracks_csv_has_one_row_per_reading_and_stateless_ones_change_nothin
     assert sorted(zip(np.round(tags.t_s, 4).tolist(), tags.tag_id.tolist(),
                       strict=True)) == want
     assert np.all(np.diff(tags.t_s) >= 0)  # in time order
+    plain = TagTracks.from_csv(runs["plain"] / "tag_tracks.csv")
     none = ~tags.has_state
-    assert none.sum() >= len(extra)
+    assert none.sum() == (~plain.has_state).sum() + len(extra)
     assert set(tags.tag_id[none].tolist()) >= {"tag0", "tag9"}
     assert np.isnan(tags.xyz_world_m[none]).all() and np.isnan(tags.cov_xy_m2[none]).all()
     assert (tags.extra["used"][none] == 0).all()
-    plain = TagTracks.from_csv(runs["plain"] / "tag_tracks.csv")
     np.testing.assert_allclose(tags.with_state().xyz_world_m, plain.with_state().xyz_world_m)
     a = Identities.from_csv(runs["plain"] / "identities.csv")
     b = Identities.from_csv(runs["more"] / "identities.csv")
     np.testing.assert_array_equal(a.tag_id, b.tag_id)
     assert "tag9" not in b.tag_id.tolist()
+    # run.json counts the tags with states, and names the one without
+    counts = json.loads((runs["more"] / "run.json").read_text())["counts"]
+    assert counts["tags"] == 2 and counts["tags_without_state"] == ["tag9"]
+    assert counts["uwb_readings_without_state"] == none.sum()
+    assert set(counts["tag_states_uncertain_fraction"]) == {"tag0", "tag1"}
+    # the evaluation of the tag tracks reads the rows with a state only
+    errs = {}
+    for name in runs:
+        assert main(["evaluate", str(runs[name]), "--gt", str(recording / "gt.csv")]) == 0
+        errs[name] = json.loads((runs[name] / "evaluation.json").read_text())["tag_tracks"]
+    assert np.isfinite(errs["more"]["rmse_m"])
+    assert errs["more"]["rmse_m"] == pytest.approx(errs["plain"]["rmse_m"])
 
 
 def test_a_recording_camera_unlike_the_calibrations_is_named_in_a_warning(
@@ -424,3 +436,26 @@ def test_a_recording_camera_unlike_the_calibrations_is_named_in_a_warning(
     (note,) = json.loads((out / "run.json").read_text())["warnings"]
     assert "camera.json" in note and "K, t" in note and "dist" not in note
     assert note in err
+
+
+def test_a_video_shorter_than_frames_csv_is_named_in_run_json(recording, tmp_path, capsys):
+    """The frames the video lacks are not in masked.mp4; the run says so (stderr and
+    run.json's warnings) rather than only through Python's warning machinery."""
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    cap = cv2.VideoCapture(str(recording / "video.mp4"))
+    frames = [cap.read()[1] for _ in range(5)]
+    cap.release()
+    h, w = frames[0].shape[:2]
+    out_v = cv2.VideoWriter(str(rec / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, (w, h))
+    for f in frames:
+        out_v.write(f)
+    out_v.release()
+    out = tmp_path / "out"
+    assert main(["run", str(rec), "--calibration", str(rec / "calibration_true.json"),
+                 "--out", str(out), "--quiet"]) == 0
+    notes = json.loads((out / "run.json").read_text())["warnings"]
+    assert any("video ends after 5 frames" in n for n in notes), notes
+    assert "video ends after 5 frames" in capsys.readouterr().err

@@ -243,3 +243,6 @@ def test_a_tag_track_row_with_part_of_a_state_is_refused(tmp_path):
     p.write_text(head + "0.0,a,1,2,inf,0.1,0,0.1,0\n")
     with pytest.raises(InputFileError, match=r"tag_tracks.csv:2: .*z_m"):
         TagTracks.from_csv(p)
+    # a state without a height (a tracker in the plane) is a state
+    p.write_text(head + "0.0,a,1,2,,0.1,0,0.1,0\n")
+    assert TagTracks.from_csv(p).has_state.tolist() == [True]

@@ -223,6 +223,7 @@ def test_out_of_order_and_duplicates_are_handled_and_reported():
     assert (np.diff(every.t_s) >= 0).all()
     before = np.flatnonzero(is_dup) - 1
     assert (every.t_s[before] == every.t_s[is_dup]).all() and every.has_state[before].all()
+    np.testing.assert_array_equal(every.tag_id[before], every.tag_id[is_dup])
     kept = every.with_state()
     np.testing.assert_allclose(kept.xyz_world_m, ref.xyz_world_m, atol=1e-12)
     for k in ("x_smooth_m", "cov_smooth_xx"):
@@ -481,3 +482,15 @@ def test_adaptive_noise_restores_consistency_and_never_shrinks_r():
     assert np.median(np.abs(a.xyz_world_m - b.xyz_world_m)) < 0.01
     ratio = np.trace(a.cov_xy_m2, axis1=1, axis2=2) / np.trace(b.cov_xy_m2, axis1=1, axis2=2)
     assert np.median(ratio) < 1.1 and (ratio > 1 - 1e-6).mean() > 0.95
+
+
+def test_a_duplicate_row_follows_its_own_reading_where_another_tag_shares_the_time():
+    cal = make_calibration()
+    t = np.arange(10) * 0.2
+    both = UwbReadings.concat([readings(t, np.full(10, 5.0), tag="a"),
+                               readings(t, np.full(10, 6.0), tag="b")])
+    messy = UwbReadings.concat([both, both.select(np.array([3]))])  # a's 4th reading again
+    out = track_tags(messy, cal, UwbTrackerConfig(keep_stateless_rows=True))
+    i = int(np.flatnonzero(~out.has_state)[0])
+    assert out.tag_id[i] == "a" and out.tag_id[i - 1] == "a" and out.t_s[i - 1] == out.t_s[i]
+    assert len(out) == 21 and (~out.has_state).sum() == 1

@@ -507,9 +507,9 @@ class TagTracks(Table):
                                              "cov_yy")),
         Column("nlos", "int"),
     )
-    #: The state cells of a row: all numbers, or all empty (a reading without a state).
-    STATE_COLUMNS: ClassVar[tuple[str, ...]] = ("x_m", "y_m", "z_m", "cov_xx", "cov_xy",
-                                                "cov_yy")
+    #: The state cells of a row: all numbers, or all empty (a reading without a state);
+    #: ``z_m`` may be empty beside a state (nothing downstream reads the height).
+    STATE_COLUMNS: ClassVar[tuple[str, ...]] = ("x_m", "y_m", "cov_xx", "cov_xy", "cov_yy")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_s", _as_float(self.t_s))
@@ -552,7 +552,8 @@ class TagTracks(Table):
 
         Raises:
             InputFileError: As :func:`read_csv_columns`, and a row whose state cells are
-                partly empty or infinite (it has a whole state or none).
+                partly empty or infinite (it has a whole state or none; ``z_m`` may be
+                empty beside one, never infinite).
         """
         tab = read_csv_columns(path, cls.SCHEMA, what="tag track")
         c = tab.columns
@@ -566,6 +567,9 @@ class TagTracks(Table):
                                 + ", ".join(n for n, f in zip(cls.STATE_COLUMNS, fin[i],
                                                               strict=True) if not f)
                                 + " empty or not finite where the others are numbers")
+            inf_z = np.isinf(c["z_m"])
+            if inf_z.any():
+                raise tab.error(int(np.argmax(inf_z)), "column 'z_m': not finite")
         cov = np.stack([np.stack([c["cov_xx"], c["cov_xy"]], -1),
                         np.stack([c["cov_xy"], c["cov_yy"]], -1)], -2)
         xyz = np.column_stack([c["x_m"], c["y_m"], c["z_m"]]) if len(c["t_s"]) else \

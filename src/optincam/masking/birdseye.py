@@ -53,6 +53,7 @@ def plot_birdseye(tag_tracks: TagTracks, tracklets: Tracklets, identities: Ident
     fig = Figure(figsize=(7, 6), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
+    tag_tracks = tag_tracks.with_state()  # a reading without a state has no position
     tags = tag_tracks.tag_ids
     colours = {t: f"C{k % 10}" for k, t in enumerate(tags)}
     xy = tracklets.xy_world_m

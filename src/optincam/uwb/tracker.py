@@ -128,7 +128,9 @@ class UwbTrackerConfig:
             has no state of its own: readings of tags without a live track and duplicate
             readings (a tag's second reading at a time already seen). With it the tracker
             returns one row per reading (``tag_tracks.csv``; ``optincam run`` sets it).
-            Default False: such readings are counted and get no row.
+            Default False: such readings are counted and get no row. (Online, a reading
+            older than what an earlier call processed is *late* rather than a duplicate,
+            even where it repeats one: it gets the tag's last state, not used.)
         smoother: ``"rts"`` (default): :func:`track_tags` also returns the
             Rauch-Tung-Striebel smoothed states as extra columns (``x_smooth_m``,
             ``y_smooth_m``, ``cov_smooth_xx``, ``cov_smooth_xy``, ``cov_smooth_yy``,
@@ -554,6 +556,13 @@ class TagTracker:
             # a duplicate reading gets a row too, after the first (no state: not used)
             d = o[dup]
             m_d = d.size
+            # place each right after its original (same tag and time); a duplicate of a
+            # reading of an earlier call after the rows of its time
+            at = {(float(a), int(b)): i for i, (a, b) in enumerate(zip(t, tix, strict=True))}
+            key = np.r_[np.arange(t.size, dtype=float), [
+                at[(float(a), int(b))] + 0.5 if (float(a), int(b)) in at
+                else np.searchsorted(t, a, side="right") - 0.5
+                for a, b in zip(t_all[d], tix_all[d], strict=True)]]
             nan_x = np.full((m_d, STATE_DIM), np.nan)
             nan_p = np.full((m_d, STATE_DIM, STATE_DIM), np.nan)
             rows, t, tix = np.r_[rows, d], np.r_[t, t_all[d]], np.r_[tix, tix_all[d]]
@@ -563,7 +572,7 @@ class TagTracker:
             nis = np.r_[nis, np.full(m_d, np.nan)]
             if hist is not None:
                 hist = (np.concatenate([hist[0], nan_x]), np.concatenate([hist[1], nan_p]))
-            k = np.argsort(t, kind="stable")
+            k = np.argsort(key, kind="stable")
             rows, t, tix, xo, Po, p, g, used, seg, nis = (
                 a[k] for a in (rows, t, tix, xo, Po, p, g, used, seg, nis))
             if hist is not None:
