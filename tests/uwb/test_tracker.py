@@ -268,9 +268,10 @@ def test_online_batches_equal_offline():
     online = type(offline).concat(parts)
     np.testing.assert_allclose(online.xyz_world_m, offline.xyz_world_m, atol=1e-12)
     np.testing.assert_allclose(online.cov_xy_m2, offline.cov_xy_m2, atol=1e-12)
-    # a reading older than what was processed is returned unused with the last state
+    # a reading older than what was processed is late: not used, no state of its own
+    # (the newer state stamped with its older time would bend the track back in time)
     late = tracker.update(rd.select([5]))
-    assert late.extra["used"][0] == 0 and tracker.report.n_late == 1
+    assert len(late) == 0 and tracker.report.n_late == 1
     again = tracker.update(rd.select([len(rd) - 1]))
     assert len(again) == 0 and tracker.report.n_duplicates == 1
     tracker.reset()
@@ -494,3 +495,17 @@ def test_a_duplicate_row_follows_its_own_reading_where_another_tag_shares_the_ti
     i = int(np.flatnonzero(~out.has_state)[0])
     assert out.tag_id[i] == "a" and out.tag_id[i - 1] == "a" and out.t_s[i - 1] == out.t_s[i]
     assert len(out) == 21 and (~out.has_state).sum() == 1
+
+
+def test_a_late_reading_online_gets_a_row_without_a_state():
+    cal = make_calibration()
+    rd, _ = walk_readings(cal, np.random.default_rng(4), n_tags=2, duration_s=6.0)
+    rd = rd.sorted_by_time()
+    tracker = TagTracker(cal, UwbTrackerConfig(keep_stateless_rows=True))
+    first = tracker.update(rd.select(slice(0, 20)))
+    late = tracker.update(UwbReadings.concat([rd.select([3]), rd.select(slice(20, 25))]))
+    assert tracker.report.n_late == 1 and len(late) == 6
+    row = np.flatnonzero(late.extra["reading_index"] == 0)[0]
+    assert not late.has_state[row] and late.extra["used"][row] == 0
+    assert late.t_s[row] == rd.t_s[3] and late.has_state.sum() == 5
+    assert first.has_state.all()

@@ -128,9 +128,9 @@ class UwbTrackerConfig:
             has no state of its own: readings of tags without a live track and duplicate
             readings (a tag's second reading at a time already seen). With it the tracker
             returns one row per reading (``tag_tracks.csv``; ``optincam run`` sets it).
-            Default False: such readings are counted and get no row. (Online, a reading
-            older than what an earlier call processed is *late* rather than a duplicate,
-            even where it repeats one: it gets the tag's last state, not used.)
+            Default False: such readings are counted and get no row. Online, a reading
+            older than what an earlier call processed is *late* (even where it repeats
+            one): no state either, a row only with this.
         smoother: ``"rts"`` (default): :func:`track_tags` also returns the
             Rauch-Tung-Striebel smoothed states as extra columns (``x_smooth_m``,
             ``y_smooth_m``, ``cov_smooth_xx``, ``cov_smooth_xy``, ``cov_smooth_yy``,
@@ -233,7 +233,8 @@ class TrackingReport:
         n_out_of_order: Readings older than an earlier reading of the same tag (in the
             input, or processed by an earlier call); sorted before filtering.
         n_late: Readings older than what the tracker had already processed in an earlier
-            call (online use; returned with the last state, not used).
+            call (online use; not used, and without a state of their own: no row unless
+            ``keep_stateless_rows``).
         n_gated: Updates rejected by the innovation gate.
         n_rejected_numeric: Updates rejected because they were not finite.
         n_tracks_started: Tracks started (incl. restarts after silence or gating).
@@ -455,9 +456,12 @@ class TagTracker:
         """Process a batch of readings causally (after everything processed before).
 
         The batch is sorted by time; readings of a tag at a time already seen are dropped
-        (the first kept), readings older than what an earlier call processed are returned
-        unused with the last state, and readings with a non-finite time are dropped (all
-        counted in :attr:`report`).
+        (the first kept), readings older than what an earlier call processed are late (not
+        used, no state of their own: the filter cannot take a reading out of order, and
+        its newer state stamped with the older time would mislead anything that
+        interpolates the track), and readings with a non-finite time are dropped (all
+        counted in :attr:`report`; with ``keep_stateless_rows`` the duplicates and the
+        late readings get rows without a state).
 
         Args:
             readings_batch: UWB readings (UWB clock), any order.
@@ -643,14 +647,7 @@ class TagTracker:
         upd = alive & valid
         start = ~alive & ~late & valid
 
-        # late rows and rows of tags without a track: the current state (or NaN)
-        if late.any():
-            li = idx[late]
-            lt = ti[late]
-            act = self._active[lt]
-            xo[li[act]] = self._x[lt[act]]
-            Po[li[act]] = self._P[lt[act]]
-            seg[li] = np.where(act, self._segment[lt], -1)
+        # late rows (and rows of tags without a track) keep no state: NaN, segment -1
 
         # failed rounds of live tracks: prediction only (not committed)
         fo = alive & ~valid
