@@ -63,18 +63,28 @@ def test_online_runs_track_with_the_online_rescue_gate():
         OnlineConfig(rescue_gate_chi2=-1.0)
 
 
-def test_an_online_delay_is_at_most_half_the_window():
+def test_an_online_delay_is_at_most_half_the_window(tmp_path):
     """Frame t is judged from the window ending delay_s after it: a delay near the window
-    would leave the frame almost none of its past (everyone masked, silently)."""
-    from optincam.config import OnlineConfig
+    would leave the frame almost none of its past (everyone masked, silently). The window
+    is the one the run uses: ``online.window_s``, or without it the matcher's."""
+    from dataclasses import replace
 
-    assert OnlineConfig(delay_s=10.0).window_s == 20.0  # half the default window: fine
-    with pytest.raises(ValueError, match="window_s"):
-        OnlineConfig(delay_s=10.5)
-    assert OnlineConfig(delay_s=15.0, window_s=30.0).delay_s == 15.0
+    from optincam.config import OnlineConfig
+    from optincam.matching.matcher import MatchingConfig
+
+    assert RunConfig(online=OnlineConfig(delay_s=10.0)).online.window_s == 20.0  # half: fine
+    with pytest.raises(ValueError, match="online window"):
+        RunConfig(online=OnlineConfig(delay_s=10.5))
+    assert RunConfig(online=OnlineConfig(delay_s=15.0, window_s=30.0)).online.delay_s == 15.0
     with pytest.raises(ValueError, match="window_s"):
         OnlineConfig(window_s=0.0)
-    # no window: the matcher's online_window_s (15 s) is the one the delay is held to
-    assert OnlineConfig(window_s=None, delay_s=7.5).window_s is None
-    with pytest.raises(ValueError, match="window_s"):
-        OnlineConfig(window_s=None, delay_s=8.0)
+    no_window = OnlineConfig(window_s=None, delay_s=8.0)
+    with pytest.raises(ValueError, match="15 s"):  # the matcher's default window
+        RunConfig(online=no_window)
+    wide = RunConfig(online=no_window, matching=MatchingConfig(online_window_s=16.0))
+    with pytest.raises(ValueError, match="online window"):  # replace checks again
+        replace(wide, online=replace(wide.online, delay_s=8.5))
+    p = tmp_path / "config.json"
+    p.write_text(json.dumps({"online": {"delay_s": 12.0}}))
+    with pytest.raises(InputFileError, match="online window"):
+        RunConfig.from_json(p)

@@ -105,7 +105,7 @@ class OnlineConfig:
             At most half of ``window_s`` (a frame is judged from the window ending
             ``delay_s`` after it, so a delay near the window would leave it no past).
         window_s: Length of the sliding matching window (None: the matcher's
-            ``online_window_s``).
+            ``online_window_s``). ``RunConfig`` holds ``delay_s`` to at most half of it.
         refine_lag_s: Beyond the output delay, the tag states are also smoothed with
             this fixed lag, and the matcher replaces each moment's distance by the
             refined one once that is known (``OnlineMatcher``): a frame is still decided
@@ -138,19 +138,9 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(float(self.delay_s)) and float(self.delay_s) >= 0):
             raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
-        if self.window_s is None:  # the matcher's online_window_s
-            window = float(MatchingConfig().online_window_s)
-        elif not (math.isfinite(float(self.window_s)) and float(self.window_s) > 0):
+        if self.window_s is not None and not (math.isfinite(float(self.window_s))
+                                              and float(self.window_s) > 0):
             raise ValueError(f"window_s must be finite and positive, got {self.window_s}")
-        else:
-            window = float(self.window_s)
-        if float(self.delay_s) > 0.5 * window:
-            # a frame is decided from the window ending delay_s after it: what it has of
-            # its own past is window_s - delay_s, less and less as the delay nears it
-            raise ValueError(f"delay_s ({float(self.delay_s):g} s) must be at most half of "
-                             f"window_s ({window:g} s): a frame is judged from the "
-                             f"{window:g} s ending delay_s after it; raise "
-                             "online.window_s for longer delays")
         if self.refine_lag_s is not None and not (math.isfinite(float(self.refine_lag_s))
                                                   and float(self.refine_lag_s) >= 0):
             raise ValueError(f"refine_lag_s must be finite and >= 0 or None, got "
@@ -181,6 +171,17 @@ class RunConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     masking: MaskingConfig = field(default_factory=MaskingConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
+
+    def __post_init__(self) -> None:
+        # a frame is decided from the window ending delay_s after it: what it has of its
+        # own past is window - delay_s, less and less as the delay nears the window
+        window = float(self.online.window_s if self.online.window_s is not None
+                       else self.matching.online_window_s)
+        if float(self.online.delay_s) > 0.5 * window:
+            raise ValueError(f"online.delay_s ({float(self.online.delay_s):g} s) must be at "
+                             f"most half of the online window ({window:g} s): a frame is "
+                             f"judged from the {window:g} s ending delay_s after it; raise "
+                             "online.window_s for longer delays")
 
     @classmethod
     def from_json(cls, path: str | Path) -> RunConfig:

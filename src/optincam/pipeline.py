@@ -334,14 +334,14 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             result = _run_stages(recording, calib, nlos, stage, online, detector_path,
-                                 config, write_video, progress, timer, recording_dir, inputs,
-                                 notes)
+                                 config, write_video, progress, timer, recording_dir, inputs)
         package_dir = str(Path(__file__).resolve().parent)
         for w in caught:
             if str(Path(w.filename).resolve()).startswith(package_dir):
-                result.summary["warnings"].append(str(w.message))  # optincam's own
+                notes.append(str(w.message))  # optincam's own: into run.json
             else:  # those of other packages are shown as they would have been
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        result.summary["warnings"] = notes
         write_text_atomic(stage / "run.json", json.dumps(result.summary, indent=2) + "\n")
         for name in RUN_OUTPUTS + EVALUATION_OUTPUTS:
             if (out_dir / name).exists() and not (stage / name).exists():
@@ -438,10 +438,10 @@ def check_video(video_path: Path, image_size: tuple[int, int]) -> None:
 def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  # noqa: ANN001
                 online: bool, detector_path: str | Path | None, config: RunConfig,
                 write_video: bool, progress: Progress | None, timer: StageTimer,
-                recording_dir: str | Path, inputs: list[Path],
-                notes: list[str] | None = None) -> RunResult:
+                recording_dir: str | Path, inputs: list[Path]) -> RunResult:
     """The stages of :func:`run_recording`, writing into ``out_dir`` (``inputs``: the
-    files whose hashes ``run.json`` records; ``notes``: warnings for ``run.json``)."""
+    files whose hashes ``run.json`` records) all but ``run.json``, whose content is the
+    result's ``summary`` (its ``warnings`` added by :func:`run_recording`)."""
     with timer.stage("uwb_tracking"):
         tag_tracks = make_tag_tracks(recording, calib, config, nlos, online)
     tag_tracks.to_csv(out_dir / "tag_tracks.csv")
@@ -528,7 +528,6 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
                 states, calib.matching.u_th, config.matching.smoothed_tags),
         },
         "video": {k: v for k, v in video_info.items() if isinstance(v, (int, float, str))},
-        "warnings": list(notes or []),
         "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},
         "stage_details_s": {k: round(v, 4) for k, v in details.items()},
     }

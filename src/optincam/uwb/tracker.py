@@ -557,30 +557,22 @@ class TagTracker:
             if hist is not None:
                 hist = (hist[0][k], hist[1][k])
         if self.config.keep_stateless_rows and dup.any():
-            # a duplicate reading gets a row too, after the first (no state: not used)
-            d = o[dup]
-            m_d = d.size
-            # place each right after its original (same tag and time); a duplicate of a
-            # reading of an earlier call after the rows of its time
-            at = {(float(a), int(b)): i for i, (a, b) in enumerate(zip(t, tix, strict=True))}
-            key = np.r_[np.arange(t.size, dtype=float), [
-                at[(float(a), int(b))] + 0.5 if (float(a), int(b)) in at
-                else np.searchsorted(t, a, side="right") - 0.5
-                for a, b in zip(t_all[d], tix_all[d], strict=True)]]
-            nan_x = np.full((m_d, STATE_DIM), np.nan)
-            nan_p = np.full((m_d, STATE_DIM, STATE_DIM), np.nan)
-            rows, t, tix = np.r_[rows, d], np.r_[t, t_all[d]], np.r_[tix, tix_all[d]]
-            xo, Po = np.concatenate([xo, nan_x]), np.concatenate([Po, nan_p])
-            p, g = np.r_[p, prob[d]], np.r_[g, dec[d]]
-            used, seg = np.r_[used, np.zeros(m_d, bool)], np.r_[seg, np.full(m_d, -1)]
-            nis = np.r_[nis, np.full(m_d, np.nan)]
+            # a duplicate reading gets a row too, right after its original (no state: not
+            # used): the kept rows are ``o`` without the duplicates in a stable time
+            # order, so the same order of all of ``o`` places each duplicate after them
+            full = o[np.argsort(t_all[o], kind="stable")]
+            kept = ~np.isin(full, o[dup])
+
+            def spread(a: np.ndarray, fill: float | bool | int) -> np.ndarray:
+                out = np.full((full.size, *a.shape[1:]), fill, a.dtype)
+                out[kept] = a
+                return out
+
+            xo, Po, nis = spread(xo, np.nan), spread(Po, np.nan), spread(nis, np.nan)
+            used, seg = spread(used, False), spread(seg, -1)
             if hist is not None:
-                hist = (np.concatenate([hist[0], nan_x]), np.concatenate([hist[1], nan_p]))
-            k = np.argsort(key, kind="stable")
-            rows, t, tix, xo, Po, p, g, used, seg, nis = (
-                a[k] for a in (rows, t, tix, xo, Po, p, g, used, seg, nis))
-            if hist is not None:
-                hist = (hist[0][k], hist[1][k])
+                hist = (spread(hist[0], np.nan), spread(hist[1], np.nan))
+            rows, t, tix, p, g = full, t_all[full], tix_all[full], prob[full], dec[full]
         cnt["n_rows"] += rows.size
         if hist is not None:
             self._history.append(FilterHistory(
