@@ -9,6 +9,9 @@ used seeds below 100.
 Misidentification is printed two ways: ``mis_*`` is the mean over a case's scenes of each
 scene's rate (a scene that reveals two boxes, both wrong, counts 100%), ``mis_pooled_*``
 the misidentified boxes over the revealed boxes of all the case's (or all) scenes.
+``mean_recall_ceiling_*`` / ``min_recall_ceiling_*`` (mean over the cases, smallest
+case) are the share of the carriers' boxes that some row of the run's tracklets covers
+(``evaluate_identities``' ``recall_ceiling``): the most any matcher could reach on them.
 
 "True calibration" here means:
 
@@ -221,6 +224,7 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
         ev = evaluate_identities(res.identities, gt, tracklets=res.tracklets)
         box = evaluate_identities(res.identities, gt, EvaluationConfig(match_heads=False))
         out[name] = {"recall": ev["recall"], "mis": ev["misidentification_rate"],
+                     "ceiling": ev["recall_ceiling"],
                      "leak": ev["leak_rate"], "fps": res.summary["fps_all_stages"],
                      "recall_box": box["recall"], "mis_box": box["misidentification_rate"],
                      "revealed": ev["counts"]["revealed_boxes"],
@@ -308,6 +312,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"max_mis_pooled_{label}: {max(pooled(mode, [c]) for c in CASES):.4f}")
         print(f"mis_pooled_{label}: {pooled(mode, CASES):.4f}")
         print(f"max_leak_{label}: {max(leak):.4f}")
+        # The most any matcher could reach on the run's tracklets: the share of the
+        # carriers' boxes some tracklet row covers (evaluate_identities' recall_ceiling).
+        ceil = [mean(mode, "ceiling", n, k) for n, k in CASES]
+        print(f"mean_recall_ceiling_{label}: {np.mean(ceil):.4f}")
+        print(f"min_recall_ceiling_{label}: {min(ceil):.4f}")
         # Tag states too uncertain to count as moments (largest eigenvalue > u_th), by
         # crowd: offline the smoothed states, online at delay 0 the filtered ones. The
         # mean over the crowd's scenes (all its tag counts) of each scene's mean over its

@@ -14,11 +14,25 @@ made ideal, everything else unchanged:
 ``true_tags``
     The tag tracks replaced by the true tag positions plus N(0, 0.3 m) noise per axis
     (covariance 0.3^2), at the tag's own reading times.
+``detected``
+    No tracker, no matcher: the share of the carriers' ground-truth boxes that some
+    detection of the recording matches (a person box with the person box, or a head box
+    with the head box, IoU >= 0.5; each class matched one to one per frame). Not a strict
+    ceiling: the person tracker bridges short gaps between detections, and its rows there
+    can cover boxes no detection matched (``row_oracle`` is the ceiling of the tracklets).
+    ``undetected_visible_below_half`` (printed) is the share of the carriers' undetected
+    boxes less than half visible (most of their box is someone in front of them).
+``row_oracle`` / ``online_row_oracle``
+    No matcher: every tracklet row (offline / online tracklets) revealed with the tag of
+    the person it matches (as in the evaluation): the most any matcher could reach on
+    these tracklets (a carrier's box that no tracklet row covers is lost to every one).
 ``tracklet_oracle``
     No matcher: every tracklet of at least 20 rows is revealed with the tag of the
     person most of its rows belong to (boxes matched as in the evaluation). The recall
     this reaches is the most a tracklet-level matcher could get from these tracklets;
     its misidentification comes from tracklets that switch people.
+    ``online_tracklet_oracle``: the same on the online tracklets (each revealed from its
+    first row: not causal, an upper bound for a tracklet-level online matcher).
 ``person_ids``
     The matcher unchanged, on tracklets whose ids are replaced by the true person of each
     row (boxes matched as in the evaluation; a row matching no one, or a second row of
@@ -43,9 +57,17 @@ made ideal, everything else unchanged:
     tracklets with person ids: with both ideal, the recall the online rules themselves
     allow (each track's first ``min_common_moments`` and ``min_evidence``, the rival
     and staleness rules).
+``ideal_depth`` / ``online_ideal_depth``
+    ``ideal`` / ``online_ideal`` with, moreover, every head-method ground position moved
+    along the line from the camera by its person's own range ratio (true over estimated
+    horizontal distance from the camera, the median over the person's rows): the depth
+    bias of a head wider or narrower than the calibrated ``head_width_m``, the same over
+    a person's whole track (so the time average of the cost does not shrink it), taken
+    away by an oracle.
 
-Each prints ``recall_<variant>`` and ``mis_<variant>`` (means over all scenes) and
-``max_mis_<variant>`` (largest per-case mean).
+Each prints ``recall_<variant>`` and ``mis_<variant>`` (means over all scenes),
+``max_mis_<variant>`` (largest per-case mean) and ``min_case_recall_<variant>`` (smallest
+per-case mean recall); ``detected``'s "recall" is its share (its "mis" 0).
 
     .venv/bin/python benchmarks/identification_limits.py [--seeds 2] [--workers 2]
         [--config run_config.json]
@@ -74,7 +96,13 @@ from optincam.evaluation.metrics import (  # noqa: E402
 )
 from optincam.io.calibration import Calibration  # noqa: E402
 from optincam.io.recording import load_recording  # noqa: E402
-from optincam.io.tables import GroundTruth, Identities, TagTracks, Tracklets  # noqa: E402
+from optincam.io.tables import (  # noqa: E402
+    Detections,
+    GroundTruth,
+    Identities,
+    TagTracks,
+    Tracklets,
+)
 from optincam.matching.costs import compute_costs  # noqa: E402
 from optincam.matching.matcher import end_positions, evidence, plausible_links  # noqa: E402
 from optincam.pipeline import (  # noqa: E402
@@ -85,9 +113,10 @@ from optincam.pipeline import (  # noqa: E402
 )
 from optincam.sim.scene import TagTruth  # noqa: E402
 
-VARIANTS = ("run", "filtered_tags", "true_nlos", "true_tags", "tracklet_oracle", "person_ids",
-            "tag_chains", "online", "online_person_ids", "ideal", "online_true_tags",
-            "online_ideal")
+VARIANTS = ("detected", "row_oracle", "online_row_oracle", "run", "filtered_tags", "true_nlos",
+            "true_tags", "tracklet_oracle", "online_tracklet_oracle", "person_ids",
+            "tag_chains", "online", "online_person_ids", "ideal", "ideal_depth",
+            "online_true_tags", "online_ideal", "online_ideal_depth")
 
 
 class _TrueNlos:
@@ -117,6 +146,50 @@ def tracklet_oracle(tracklets: Tracklets, gt: GroundTruth, min_rows: int = 20) -
     return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
                       xyxy=tracklets.xyxy, tag_id=tag,
                       confidence=np.where(tag != "", 1.0, 0.0))
+
+
+def row_oracle(tracklets: Tracklets, gt: GroundTruth) -> Identities:
+    """Every tracklet row revealed with the tag of the ground-truth person it matches."""
+    m = match_boxes_per_frame(tracklets.frame, tracklets.xyxy, gt.frame, gt.xyxy, 0.5,
+                              tracklets.head_xyxy, gt_head_boxes(gt))
+    tag = np.where(m >= 0, gt.tag_id[np.maximum(m, 0)], "").astype(object)
+    return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
+                      xyxy=tracklets.xyxy, tag_id=tag,
+                      confidence=np.where(tag != "", 1.0, 0.0))
+
+
+def detected_share(detections: Detections, gt: GroundTruth) -> tuple[float, float]:
+    """(share of the carriers' ground-truth boxes some detection matches, share of the
+    carriers' unmatched boxes less than half visible)."""
+    carrier = gt.tag_id != ""
+    hit = np.zeros(len(gt), bool)
+    for cls, gt_boxes in (("person", gt.xyxy), ("head", gt_head_boxes(gt))):
+        d = detections.class_name == cls
+        hit |= match_boxes_per_frame(gt.frame, gt_boxes, detections.frame[d],
+                                     detections.xyxy[d], 0.5) >= 0
+    missed = carrier & ~hit
+    vis = np.asarray(gt.visible, float) if gt.visible is not None else np.ones(len(gt))
+    return (float(hit[carrier].mean()) if carrier.any() else float("nan"),
+            float((vis[missed] < 0.5).mean()) if missed.any() else float("nan"))
+
+
+def depth_oracle_tracklets(tracklets: Tracklets, gt: GroundTruth, centre_xy_m: np.ndarray
+                           ) -> Tracklets:
+    """Head-method ground positions moved along the line from the camera (at
+    ``centre_xy_m``) by their person's median true / estimated range ratio."""
+    m = match_boxes_per_frame(tracklets.frame, tracklets.xyxy, gt.frame, gt.xyxy, 0.5,
+                              tracklets.head_xyxy, gt_head_boxes(gt))
+    head = np.asarray(tracklets.ground_method) == "head"
+    v = tracklets.xy_world_m - centre_xy_m
+    r_est = np.linalg.norm(v, axis=1)
+    r_true = np.linalg.norm(gt.xy_world_m[np.maximum(m, 0)] - centre_xy_m, axis=1)
+    pid = np.where(m >= 0, gt.person_id[np.maximum(m, 0)], "")
+    ok = (m >= 0) & head & np.isfinite(r_est) & (r_est > 0)
+    ratio = np.ones(len(tracklets))
+    for p in np.unique(pid[ok]):
+        sel = ok & (pid == p)
+        ratio[(pid == p) & head] = np.median(r_true[sel] / r_est[sel])
+    return replace(tracklets, xy_world_m=centre_xy_m + v * ratio[:, None])
 
 
 def person_id_tracklets(tracklets: Tracklets, gt: GroundTruth) -> Tracklets:
@@ -213,6 +286,9 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     def score(ids: Identities) -> tuple[float, float]:
         return score_on(ids, tracklets)
 
+    out["detected"], undetected_half = detected_share(rec.detections, gt)
+    out["detected"] = (out["detected"], 0.0)
+    out["row_oracle"] = score(row_oracle(tracklets, gt))
     base = make_identities(tags, tracklets, calib, run, False)
     out["run"] = score(base)
     unsmoothed = replace(run, matching=replace(run.matching, smoothed_tags=False))
@@ -241,6 +317,8 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     on_tags = make_tag_tracks(rec, calib, on, detector, online=True)
     out["online"] = score_on(make_identities(on_tags, on_tracklets, calib, on, True),
                              on_tracklets)
+    out["online_row_oracle"] = score_on(row_oracle(on_tracklets, gt), on_tracklets)
+    out["online_tracklet_oracle"] = score_on(tracklet_oracle(on_tracklets, gt), on_tracklets)
     on_person = person_id_tracklets(on_tracklets, gt)
     out["online_person_ids"] = score_on(make_identities(on_tags, on_person, calib, on, True),
                                         on_person)
@@ -254,6 +332,14 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
                                                        True), on_tracklets)
     out["online_ideal"] = score_on(make_identities(ideal_tags, on_person, calib, on, True),
                                    on_person)
+    centre = np.asarray(calib.camera.centre_world_m, float)[:2]
+    by_person_d = depth_oracle_tracklets(by_person, gt, centre)
+    out["ideal_depth"] = score_on(make_identities(ideal_tags, by_person_d, calib, run, False),
+                                  by_person_d)
+    on_person_d = depth_oracle_tracklets(on_person, gt, centre)
+    out["online_ideal_depth"] = score_on(make_identities(ideal_tags, on_person_d, calib, on,
+                                                         True), on_person_d)
+    out["undetected_visible_below_half"] = (undetected_half, 0.0)
     return (n_people, n_tags), out
 
 
@@ -287,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recall_{v}: {np.mean(rec):.4f}")
         print(f"mis_{v}: {np.mean(mis):.4f}")
         print(f"max_mis_{v}: {max(case_mis):.4f}")
+        case_rec = [np.mean([r[v][0] for r in rs]) for rs in by_case.values()]
+        print(f"min_case_recall_{v}: {min(case_rec):.4f}")
+    half = [r["undetected_visible_below_half"][0] for rs in by_case.values() for r in rs]
+    print(f"undetected_visible_below_half: {np.nanmean(half):.4f}")
     print(f"seconds: {time.perf_counter() - t0:.1f}")
     return 0
 

@@ -60,6 +60,19 @@ def test_everything_masked_has_zero_recall_and_no_leak():
     assert r["recall"] == 0.0 and r["leak_rate"] == 0.0 and r["misidentification_rate"] == 0.0
 
 
+def test_recall_ceiling_counts_the_carriers_boxes_any_row_covers():
+    # the carrier (A) is tracked in frame 0 only (masked there); in frame 1 only the
+    # bystander has a row: no decision could have shown the carrier in frame 1
+    r = evaluate_identities(ids([0, 0, 1], [A, B, B], ["", "", ""]), gt_two_frames())
+    assert r["recall"] == 0.0
+    assert r["recall_ceiling"] == 0.5
+    assert r["counts"]["opt_in_person_frames_tracked"] == 1
+    # a row far from the carrier (IoU below the threshold) does not cover it
+    far = [3.0, 20.0, 13.0, 50.0]
+    r = evaluate_identities(ids([0, 1], [far, A], ["tag0", "tag0"]), gt_two_frames())
+    assert r["recall"] == 0.5 and r["recall_ceiling"] == 0.5
+
+
 def test_revealed_box_on_nobody_counts_as_misidentification():
     r = evaluate_identities(ids([0, 0], [A, [200.0, 200, 210, 230]], ["tag0", "tag0"]),
                             gt_two_frames().select(np.array([0, 1])))

@@ -204,6 +204,10 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
 
     Returns:
         A JSON-ready dict with overall figures, per-tag recall and counts.
+        ``recall_ceiling`` is the share of the carriers' ground-truth boxes that some
+        identity row matches, revealed or not (``counts["opt_in_person_frames_tracked"]``):
+        the most any matcher could reach on these rows (a carrier's box that no tracked
+        row covers is lost to every decision).
     """
     heads_gt = gt_head_boxes(gt) if config.match_heads else None
     heads_id = identity_head_boxes(identities, tracklets) \
@@ -261,6 +265,8 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
     n_carrier = int(carrier.sum())
     return {
         "recall": float(correct.sum() / n_carrier) if n_carrier else float("nan"),
+        "recall_ceiling": float((carrier & (match >= 0)).sum() / n_carrier) if n_carrier
+        else float("nan"),
         "misidentification_rate": float((mis_other + mis_nobody) / n_rev) if n_rev else 0.0,
         "leak_rate": float(leaked[non].mean()) if non.any() else 0.0,
         "leak_mean_coverage": float(coverage[non].mean()) if non.any() else 0.0,
@@ -273,6 +279,7 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
             "non_consenting_person_frames": int(non.sum()), "leaked_person_frames":
                 int(leaked.sum()), "leaked_people": leaked_people,
             "gt_boxes_tracked": int((match >= 0).sum()),
+            "opt_in_person_frames_tracked": int((carrier & (match >= 0)).sum()),
         },
         "config": asdict(config),
     }
