@@ -86,10 +86,12 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
     assert main(["evaluate", str(run), "--gt", str(recording / "gt.csv")]) == 0
     ev = json.loads((run / "evaluation.json").read_text())
     ident = ev["identification"]
-    assert 0.0 <= ident["recall"] <= 1.0
+    assert 0.0 <= ident["recall"] <= ident["recall_ceiling"] <= 1.0
     assert set(ident["per_tag"]) == {"tag0", "tag1"}
     assert (run / "evaluation.png").is_file()
-    assert "recall" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"recall {ident['recall']:.3f}" in out
+    assert f"the most any matcher could reveal: {ident['recall_ceiling']:.3f}" in out
 
 
 def test_run_json_counts_a_tag_too_uncertain_to_check_anyone(recording, tmp_path):

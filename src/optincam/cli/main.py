@@ -81,7 +81,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate_run(args.run_dir, args.gt)
     files = write_evaluation(result, args.out or args.run_dir)
     ident = result["identification"]
-    line = (f"recall {ident['recall']:.3f}, misidentification "
+    line = (f"recall {ident['recall']:.3f} (carriers' boxes tracked, the most any "
+            f"matcher could reveal: {ident['recall_ceiling']:.3f}), misidentification "
             f"{ident['misidentification_rate']:.3%}, leak rate {ident['leak_rate']:.3%}")
     if "tag_tracks" in result:
         line += f", tag track RMSE {result['tag_tracks']['rmse_m']:.3f} m"
