@@ -98,6 +98,8 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
         f"{'trained' if calib.nlos_model else 'none'}.", "",
         "| figure | value |", "| --- | --- |",
         f"| recall | {_fmt(ident['recall'])} |",
+        f"| recall ceiling (carriers' frames in some track: the most any matcher could "
+        f"reveal) | {_fmt(ident['recall_ceiling'])} |",
         f"| misidentification rate | {_fmt(ident['misidentification_rate'], True)} |",
         f"| leak rate (non-consenting person-frames revealed) | "
         f"{_fmt(ident['leak_rate'], True)} |",
