@@ -12,6 +12,9 @@ the misidentified boxes over the revealed boxes of all the case's (or all) scene
 ``mean_recall_ceiling_*`` / ``min_recall_ceiling_*`` (mean over the cases, smallest
 case) are the share of the carriers' boxes that some row of the run's tracklets covers
 (``evaluate_identities``' ``recall_ceiling``): the most any matcher could reach on them.
+``carrier_share_<mode>_<outcome>`` says where all the carriers' boxes went, pooled over
+the scenes (``carrier_frames_by_outcome``: ``correct``, ``untracked``,
+``masked_<reason>``, ``other_tag``).
 
 "True calibration" here means:
 
@@ -225,6 +228,7 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
         box = evaluate_identities(res.identities, gt, EvaluationConfig(match_heads=False))
         out[name] = {"recall": ev["recall"], "mis": ev["misidentification_rate"],
                      "ceiling": ev["recall_ceiling"],
+                     "outcome": ev["carrier_frames_by_outcome"],
                      "leak": ev["leak_rate"], "fps": res.summary["fps_all_stages"],
                      "recall_box": box["recall"], "mis_box": box["misidentification_rate"],
                      "revealed": ev["counts"]["revealed_boxes"],
@@ -317,6 +321,16 @@ def main(argv: list[str] | None = None) -> int:
         ceil = [mean(mode, "ceiling", n, k) for n, k in CASES]
         print(f"mean_recall_ceiling_{label}: {np.mean(ceil):.4f}")
         print(f"min_recall_ceiling_{label}: {min(ceil):.4f}")
+        # Where the carriers' boxes went, pooled over all scenes (evaluate_identities'
+        # carrier_frames_by_outcome: correct, untracked, masked:<reason>, other_tag).
+        tot: dict[str, int] = {}
+        for c in CASES:
+            for v in table[c][mode]:
+                for key, cnt in v["outcome"].items():
+                    tot[key] = tot.get(key, 0) + cnt
+        n_all = sum(tot.values())
+        for key, cnt in sorted(tot.items(), key=lambda kv: -kv[1]):
+            print(f"carrier_share_{label}_{key.replace(':', '_')}: {cnt / n_all:.4f}")
         # Tag states too uncertain to count as moments (largest eigenvalue > u_th), by
         # crowd: offline the smoothed states, online at delay 0 the filtered ones. The
         # mean over the crowd's scenes (all its tag counts) of each scene's mean over its

@@ -20,6 +20,10 @@ def test_demo_writes_every_output_and_reports_the_evaluation(tmp_path):
     assert f"| recall | {ident['recall']:.3f} |" in text
     assert f"reveal) | {ident['recall_ceiling']:.3f} |" in text
     assert f"| misidentification rate | {ident['misidentification_rate']:.2%} |" in text
+    for outcome, frames in ident["carrier_frames_by_outcome"].items():
+        assert f"| {outcome} | {frames} |" in text
+    assert sum(ident["carrier_frames_by_outcome"].values()) == sum(
+        v["frames"] for v in ident["per_tag"].values())
     # the ceiling bounds the recall: no matcher reveals a box no track covers
     assert 0.0 < ident["recall"] <= ident["recall_ceiling"] <= 1.0
     # the calibration was fitted on the walk, not copied from the truth

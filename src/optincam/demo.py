@@ -117,6 +117,10 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
               "for `appearance_changed`, `optincam.vision.appearance`):",
               "", "| reason | rows |", "| --- | --- |"]
     lines += [f"| {k} | {v} |" for k, v in counts["masked_rows_by_reason"].items()]
+    lines += ["", "Where the carriers' frames went (`evaluation.json`'s "
+              "`carrier_frames_by_outcome`: shown with their tag, in no track, masked and "
+              "why, or shown with another tag):", "", "| outcome | frames |", "| --- | --- |"]
+    lines += [f"| {k} | {v} |" for k, v in ident["carrier_frames_by_outcome"].items()]
     lines += ["", "Share of each tag's states too uncertain to check anyone against "
               "(covariance above `u_th`; `tag_states_uncertain_fraction`): " + ", ".join(
                   f"{k} {_fmt(v, True)}" for k, v in

@@ -73,6 +73,28 @@ def test_recall_ceiling_counts_the_carriers_boxes_any_row_covers():
     assert r["recall"] == 0.5 and r["recall_ceiling"] == 0.5
 
 
+def test_carrier_frames_by_outcome_say_where_each_carrier_box_went():
+    gt = GroundTruth(frame=[0, 1, 2, 3, 0], person_id=["a", "a", "a", "a", "b"],
+                     xyxy=[A, A, A, A, B], tag_id=["tag0"] * 4 + [""],
+                     xy_world_m=np.zeros((5, 2)))
+    # frame 0 shown right, frame 1 masked as a rival, frame 2 shown as another tag,
+    # frame 3 no row on the carrier (only the bystander's, elsewhere)
+    run = Identities(frame=[0, 1, 2, 3], t_s=[0.0, 0.1, 0.2, 0.3], track_id=[1, 1, 1, 2],
+                     xyxy=[A, A, A, B], tag_id=["tag0", "", "tag1", ""],
+                     confidence=[1.0, 0.0, 1.0, 0.0],
+                     extra={"mask_reason": np.array(["", "tracklet_rival", "", "unassigned"],
+                                                    dtype=object)})
+    r = evaluate_identities(run, gt)
+    assert r["carrier_frames_by_outcome"] == {"correct": 1, "masked:tracklet_rival": 1,
+                                              "other_tag": 1, "untracked": 1}
+    assert sum(r["carrier_frames_by_outcome"].values()) == r["counts"]["opt_in_person_frames"]
+    # identities without reasons: masked rows are just "masked"
+    bare = Identities(frame=[0], t_s=[0.0], track_id=[1], xyxy=[A], tag_id=[""],
+                      confidence=[0.0])
+    r = evaluate_identities(bare, gt)
+    assert r["carrier_frames_by_outcome"] == {"masked": 1, "untracked": 3}
+
+
 def test_revealed_box_on_nobody_counts_as_misidentification():
     r = evaluate_identities(ids([0, 0], [A, [200.0, 200, 210, 230]], ["tag0", "tag0"]),
                             gt_two_frames().select(np.array([0, 1])))

@@ -207,7 +207,10 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
         ``recall_ceiling`` is the share of the carriers' ground-truth boxes that some
         identity row matches, revealed or not (``counts["opt_in_person_frames_tracked"]``):
         the most any matcher could reach on these rows (a carrier's box that no tracked
-        row covers is lost to every decision).
+        row covers is lost to every decision). ``carrier_frames_by_outcome`` says where
+        each carrier's ground-truth box went: ``correct``, ``untracked`` (no row),
+        ``other_tag`` (its row shows another tag) or ``masked:<reason>`` (its row is
+        masked; the identities' ``mask_reason``, ``masked`` where they have none).
     """
     heads_gt = gt_head_boxes(gt) if config.match_heads else None
     heads_id = identity_head_boxes(identities, tracklets) \
@@ -263,6 +266,20 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
     non = ~carrier
     leaked_people = sorted(set(gt.person_id[leaked].tolist()))
     n_carrier = int(carrier.sum())
+    reason = identities.extra.get("mask_reason")
+    outcome: dict[str, int] = {}
+    for i in np.flatnonzero(carrier).tolist():
+        j = int(match[i])
+        if j < 0:
+            key = "untracked"
+        elif correct[i]:
+            key = "correct"
+        elif identities.tag_id[j] != "":
+            key = "other_tag"
+        else:
+            why = str(reason[j]) if reason is not None else ""
+            key = f"masked:{why}" if why else "masked"
+        outcome[key] = outcome.get(key, 0) + 1
     return {
         "recall": float(correct.sum() / n_carrier) if n_carrier else float("nan"),
         "recall_ceiling": float((carrier & (match >= 0)).sum() / n_carrier) if n_carrier
@@ -271,6 +288,7 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
         "leak_rate": float(leaked[non].mean()) if non.any() else 0.0,
         "leak_mean_coverage": float(coverage[non].mean()) if non.any() else 0.0,
         "per_tag": per_tag,
+        "carrier_frames_by_outcome": dict(sorted(outcome.items())),
         "counts": {
             "gt_person_frames": len(gt), "opt_in_person_frames": n_carrier,
             "correct": int(correct.sum()), "revealed_boxes": n_rev,
