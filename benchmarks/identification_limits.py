@@ -23,9 +23,10 @@ made ideal, everything else unchanged:
     ``undetected_visible_below_half`` (printed) is the share of the carriers' undetected
     boxes less than half visible (most of their box is someone in front of them).
 ``row_oracle`` / ``online_row_oracle``
-    No matcher: every tracklet row (offline / online tracklets) revealed with the tag of
-    the person it matches (as in the evaluation): the most any matcher could reach on
-    these tracklets (a carrier's box that no tracklet row covers is lost to every one).
+    No matcher: the ``recall_ceiling`` of the ``run`` / ``online`` evaluation, the share
+    of the carriers' boxes some row of those tracklets covers: the most any matcher could
+    reach on them (every such row revealed with its person's tag; a carrier's box that
+    no tracklet row covers is lost to every one).
 ``tracklet_oracle``
     No matcher: every tracklet of at least 20 rows is revealed with the tag of the
     person most of its rows belong to (boxes matched as in the evaluation). The recall
@@ -143,16 +144,6 @@ def tracklet_oracle(tracklets: Tracklets, gt: GroundTruth, min_rows: int = 20) -
             continue
         major = Counter(p.tolist()).most_common(1)[0][0]
         tag[r] = tag_of_row[r][pid[r] == major][0]
-    return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
-                      xyxy=tracklets.xyxy, tag_id=tag,
-                      confidence=np.where(tag != "", 1.0, 0.0))
-
-
-def row_oracle(tracklets: Tracklets, gt: GroundTruth) -> Identities:
-    """Every tracklet row revealed with the tag of the ground-truth person it matches."""
-    m = match_boxes_per_frame(tracklets.frame, tracklets.xyxy, gt.frame, gt.xyxy, 0.5,
-                              tracklets.head_xyxy, gt_head_boxes(gt))
-    tag = np.where(m >= 0, gt.tag_id[np.maximum(m, 0)], "").astype(object)
     return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
                       xyxy=tracklets.xyxy, tag_id=tag,
                       confidence=np.where(tag != "", 1.0, 0.0))
@@ -279,18 +270,22 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     tags = make_tag_tracks(rec, calib, run, detector)
     out: dict[str, tuple[float, float]] = {}
 
-    def score_on(ids: Identities, trk: Tracklets) -> tuple[float, float]:
+    def score_on(ids: Identities, trk: Tracklets, ceiling: str | None = None
+                 ) -> tuple[float, float]:
+        """(recall, misidentification); with ``ceiling``, also records the run's
+        ``recall_ceiling`` (the row oracle) under that name."""
         ev = evaluate_identities(ids, gt, tracklets=trk)
+        if ceiling is not None:
+            out[ceiling] = (float(ev["recall_ceiling"]), 0.0)
         return float(ev["recall"]), float(ev["misidentification_rate"])
 
     def score(ids: Identities) -> tuple[float, float]:
         return score_on(ids, tracklets)
 
-    out["detected"], undetected_half = detected_share(rec.detections, gt)
-    out["detected"] = (out["detected"], 0.0)
-    out["row_oracle"] = score(row_oracle(tracklets, gt))
+    detected, undetected_half = detected_share(rec.detections, gt)
+    out["detected"] = (detected, 0.0)
     base = make_identities(tags, tracklets, calib, run, False)
-    out["run"] = score(base)
+    out["run"] = score_on(base, tracklets, ceiling="row_oracle")
     unsmoothed = replace(run, matching=replace(run.matching, smoothed_tags=False))
     out["filtered_tags"] = score(make_identities(tags, tracklets, calib, unsmoothed, False))
     u = rec.uwb
@@ -316,8 +311,7 @@ def run_case(args: tuple) -> tuple[tuple[int, int], dict[str, tuple[float, float
     on_tracklets = make_tracklets(rec, calib, on, online=True)
     on_tags = make_tag_tracks(rec, calib, on, detector, online=True)
     out["online"] = score_on(make_identities(on_tags, on_tracklets, calib, on, True),
-                             on_tracklets)
-    out["online_row_oracle"] = score_on(row_oracle(on_tracklets, gt), on_tracklets)
+                             on_tracklets, ceiling="online_row_oracle")
     out["online_tracklet_oracle"] = score_on(tracklet_oracle(on_tracklets, gt), on_tracklets)
     on_person = person_id_tracklets(on_tracklets, gt)
     out["online_person_ids"] = score_on(make_identities(on_tags, on_person, calib, on, True),

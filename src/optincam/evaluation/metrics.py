@@ -266,29 +266,25 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
     non = ~carrier
     leaked_people = sorted(set(gt.person_id[leaked].tolist()))
     n_carrier = int(carrier.sum())
+    tracked = carrier & (match >= 0)
+    # where each carrier box went: correct, untracked, other_tag or masked:<reason>
     reason = identities.extra.get("mask_reason")
-    outcome: dict[str, int] = {}
-    for i in np.flatnonzero(carrier).tolist():
-        j = int(match[i])
-        if j < 0:
-            key = "untracked"
-        elif correct[i]:
-            key = "correct"
-        elif identities.tag_id[j] != "":
-            key = "other_tag"
-        else:
-            why = str(reason[j]) if reason is not None else ""
-            key = f"masked:{why}" if why else "masked"
-        outcome[key] = outcome.get(key, 0) + 1
+    why = np.full(len(gt), "", dtype=object)
+    if reason is not None:
+        why[tracked] = np.asarray(reason, dtype=object)[match[tracked]].astype(str)
+    key = np.where(why != "", "masked:" + why.astype(str), "masked")
+    key = np.where(got_tag != "", "other_tag", key)
+    key = np.where(correct, "correct", np.where(match < 0, "untracked", key))
+    names, counts = np.unique(key[carrier].astype(str), return_counts=True)
     return {
         "recall": float(correct.sum() / n_carrier) if n_carrier else float("nan"),
-        "recall_ceiling": float((carrier & (match >= 0)).sum() / n_carrier) if n_carrier
-        else float("nan"),
+        "recall_ceiling": float(tracked.sum() / n_carrier) if n_carrier else float("nan"),
         "misidentification_rate": float((mis_other + mis_nobody) / n_rev) if n_rev else 0.0,
         "leak_rate": float(leaked[non].mean()) if non.any() else 0.0,
         "leak_mean_coverage": float(coverage[non].mean()) if non.any() else 0.0,
         "per_tag": per_tag,
-        "carrier_frames_by_outcome": dict(sorted(outcome.items())),
+        "carrier_frames_by_outcome": dict(zip(names.tolist(), counts.tolist(),
+                                              strict=True)),
         "counts": {
             "gt_person_frames": len(gt), "opt_in_person_frames": n_carrier,
             "correct": int(correct.sum()), "revealed_boxes": n_rev,
@@ -297,7 +293,7 @@ def evaluate_identities(identities: Identities, gt: GroundTruth,
             "non_consenting_person_frames": int(non.sum()), "leaked_person_frames":
                 int(leaked.sum()), "leaked_people": leaked_people,
             "gt_boxes_tracked": int((match >= 0).sum()),
-            "opt_in_person_frames_tracked": int((carrier & (match >= 0)).sum()),
+            "opt_in_person_frames_tracked": int(tracked.sum()),
         },
         "config": asdict(config),
     }
