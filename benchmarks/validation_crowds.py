@@ -32,6 +32,7 @@ import numpy as np
 from optincam.calibration.calibrate import calibrate_recording
 from optincam.config import RunConfig
 from optincam.evaluation.metrics import evaluate_identities
+from optincam.io.errors import InputFileError
 from optincam.io.tables import GroundTruth
 from optincam.pipeline import run_recording
 
@@ -58,7 +59,12 @@ def run_scene(args: tuple) -> list[dict]:
             t0 = time.perf_counter()
             if cal == "self":
                 cal_path = work / "calibration.json"
-                calibrate_recording(scene / "calib", cal_path)
+                try:
+                    calibrate_recording(scene / "calib", cal_path)
+                except InputFileError as e:  # a walk optincam cannot calibrate from
+                    out += [{"scene": name, "calibration": cal, "mode": m,
+                             "failed": str(e)} for m in modes]
+                    continue
             else:
                 cal_path = scene / "oracle_calibration.json"
             cal_s = time.perf_counter() - t0
@@ -112,16 +118,27 @@ def main(argv: list[str] | None = None) -> int:
         else:
             results = [run_scene(j) for j in jobs]
     rows = [r for rs in results for r in rs]
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=1))
     print(f"{'scene':<11} {'calib':<7} {'mode':<9} {'recall':>7} {'ceiling':>7} "
           f"{'mis':>7} {'revealed':>8}")
     for r in rows:
+        if "failed" in r:
+            print(f"{r['scene']:<11} {r['calibration']:<7} {r['mode']:<9} calibration "
+                  f"failed: {r['failed']}")
+            continue
         print(f"{r['scene']:<11} {r['calibration']:<7} {r['mode']:<9} {r['recall']:7.3f} "
               f"{r['ceiling']:7.3f} {r['mis']:7.2%} {r['revealed']:8d}")
     print()
     lines = []
     for cal in cals:
         for mode in modes:
-            sel = [r for r in rows if r["calibration"] == cal and r["mode"] == mode]
+            sel = [r for r in rows if r["calibration"] == cal and r["mode"] == mode
+                   and "failed" not in r]
+            n_failed = sum(1 for r in rows if r["calibration"] == cal and r["mode"] == mode
+                           and "failed" in r)
+            if not sel:
+                continue
             rec = np.array([r["recall"] for r in sel])
             mis = np.array([r["mis"] for r in sel])
             wrong = sum(r["wrong"] for r in sel)
@@ -132,13 +149,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"mean_mis_{k}: {mis.mean():.4f}", f"max_mis_{k}: {mis.max():.4f}",
                       f"worst_mis_scene_{k}: {worst}",
                       f"mis_pooled_{k}: {wrong / max(revealed, 1):.4f}",
-                      f"mean_ceiling_{k}: {np.mean([r['ceiling'] for r in sel]):.4f}"]
-    fps = [r["fps"] for r in rows if r["fps"]]
+                      f"mean_ceiling_{k}: {np.mean([r['ceiling'] for r in sel]):.4f}",
+                      f"calibration_failed_{k}: {n_failed}"]
+    fps = [r["fps"] for r in rows if r.get("fps")]
     lines.append(f"min_fps_all_stages: {min(fps):.1f}")
     lines.append(f"wall_s: {time.perf_counter() - t0:.1f}")
     print("\n".join(lines))
-    if a.json:
-        a.json.write_text(json.dumps(rows, indent=1))
     return 0
 
 

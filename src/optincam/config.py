@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from optincam.io.errors import InputFileError
+from optincam.matching.identify import IdentifyConfig
 from optincam.matching.matcher import MatchingConfig
 from optincam.uwb.tracker import UwbTrackerConfig
 from optincam.vision.appearance import AppearanceConfig
@@ -153,6 +154,10 @@ class OnlineConfig:
                              f"{self.rescue_gate_chi2}")  # >= gate_chi2: KalmanTrackerParams
 
 
+#: The matchers ``RunConfig.matcher`` names.
+MATCHERS = ("model", "paper", "rules")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything ``optincam run`` can be told, by stage."""
@@ -171,8 +176,17 @@ class RunConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     masking: MaskingConfig = field(default_factory=MaskingConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
+    #: Who decides the rows: ``model`` (the carrier model, :mod:`optincam.matching.identify`,
+    #: settings in ``identify``), ``paper`` (the paper's program, Eq. 2-5, with the
+    #: calibration's ``c_th``/``u_th``) or ``rules`` (the assignment with privacy rules,
+    #: settings in ``matching``).
+    matcher: str = "rules"
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
 
     def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got "
+                             f"{self.matcher!r}")
         # a frame is decided from the window ending delay_s after it: what it has of its
         # own past is window - delay_s, less and less as the delay nears the window
         window = float(self.online.window_s if self.online.window_s is not None

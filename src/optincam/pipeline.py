@@ -184,9 +184,22 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
 
 def make_identities(tag_tracks: TagTracks, tracklets: Tracklets, calibration: Calibration,
                     config: RunConfig, online: bool) -> Identities:
-    """Stage 3: tag tracks + tracklets -> identities (offline, or causal online)."""
+    """Stage 3: tag tracks + tracklets -> identities (offline, or causal online), by the
+    matcher ``config.matcher`` names."""
     from optincam.matching.matcher import match, match_online
 
+    if config.matcher == "model":
+        from optincam.matching.identify import identify
+        from optincam.matching.likelihood import ErrorModel
+
+        model = calibration.error_model or ErrorModel()
+        return identify(tag_tracks, tracklets, model, config.identify,
+                        lag_s=config.online.delay_s if online else None)
+    if config.matcher == "paper":
+        from optincam.matching.paper import match_paper
+
+        return match_paper(tag_tracks, tracklets, calibration.matching,
+                           online_delay_s=config.online.delay_s if online else None)
     if online:
         return match_online(tag_tracks, tracklets, calibration.matching, config.matching,
                             delay_s=config.online.delay_s, window_s=config.online.window_s)

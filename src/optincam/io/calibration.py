@@ -75,6 +75,63 @@ class MatchingParams:
 
 
 @dataclass(frozen=True)
+class ErrorModel:
+    """The tag-to-carrier residual model (:mod:`optincam.matching.likelihood`).
+    ``optincam calibrate`` fits it on the walking demonstration
+    (:func:`optincam.calibration.error_model.fit_error_model`) and writes it into
+    ``calibration.json``'s ``error_model``; these defaults are used only where a
+    calibration has none.
+
+    Attributes:
+        white_sd_m: Per-axis sd of the residual beyond the states' own covariances that
+            changes from frame to frame. Default 0.15 m: the spread of a head-width ground
+            position at 5-10 m from the camera for a +-1 px head-box jitter (f_x ~ 1000
+            px, head ~ 25 px wide).
+        offset_sd_m: Per-axis sd of the part that persists (the offsets a UWB tag keeps
+            from its carrier: multipath, body shadowing, an odd head size). Default 0.3 m:
+            the offset a real Pozyx tag kept from its carrier's track (field notes, SDU
+            2019).
+        correlation_s: The residual's correlation time: moments closer than this are not
+            independent evidence (each frame counts ``dt / correlation_s`` of one).
+            Default 2.0 s: real UWB offsets persist "for many seconds at a time" (field
+            notes); a tag filter's own memory is about 1 s.
+        outlier_share: Probability that a moment's residual is an outlier (NLoS beyond the
+            filter's model, a bad box). Default 0.05.
+        outlier_sd_m: Extra per-axis sd of an outlier's residual. Default 2.0 m: an NLoS
+            range bias of 1-3 m (the real CIR data's NLoS errors).
+    """
+
+    white_sd_m: float = 0.15
+    offset_sd_m: float = 0.3
+    correlation_s: float = 2.0
+    outlier_share: float = 0.05
+    outlier_sd_m: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("white_sd_m", "offset_sd_m", "correlation_s", "outlier_sd_m"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"error_model.{name} must be positive, got {v}")
+            object.__setattr__(self, name, v)
+        e = float(self.outlier_share)
+        if not (0.0 <= e < 1.0):
+            raise ValueError(f"error_model.outlier_share must be in [0, 1), got {e}")
+        object.__setattr__(self, "outlier_share", e)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ErrorModel:
+        """From ``calibration.json``'s ``error_model`` object (unknown keys refused)."""
+        known = {f for f in cls.__dataclass_fields__}
+        bad = sorted(set(d) - known)
+        if bad:
+            raise ValueError(f"error_model: unknown key(s) {', '.join(bad)}")
+        return cls(**{k: float(v) for k, v in d.items()})
+
+    def to_dict(self) -> dict:
+        return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
 class Calibration:
     """The system calibration.
 
@@ -88,7 +145,10 @@ class Calibration:
         ukf: UKF noise.
         nlos_model: Path of the trained NLoS detector (absolute, resolved against the
             calibration file), or None for no switching.
-        matching: Matching thresholds.
+        matching: Matching thresholds (the paper's program, ``--matcher paper``).
+        error_model: The tag-to-carrier residual model fitted on the walk (key
+            ``error_model``; None where the file has none: the matcher then takes
+            :class:`ErrorModel`'s documented defaults).
         source: The file this was read from, if any.
     """
 
@@ -100,6 +160,7 @@ class Calibration:
     ukf: UkfNoise = field(default_factory=UkfNoise)
     nlos_model: Path | None = None
     matching: MatchingParams = field(default_factory=MatchingParams)
+    error_model: ErrorModel | None = None
     source: Path | None = None
 
     def to_dict(self, relative_to: Path | None = None) -> dict:
@@ -124,6 +185,8 @@ class Calibration:
                     "velocity_var": self.ukf.velocity_var, "height_var": self.ukf.height_var},
             "nlos_model": model,
             "matching": {"c_th": self.matching.c_th, "u_th": self.matching.u_th},
+            **({"error_model": self.error_model.to_dict()}
+               if self.error_model is not None else {}),
         }
 
     def to_json(self, path: str | Path) -> Path:
@@ -188,6 +251,10 @@ class Calibration:
             m = d.get("matching") or {}
             dm = MatchingParams()
             matching = MatchingParams(c_th=m.get("c_th", dm.c_th), u_th=m.get("u_th", dm.u_th))
+            em = d.get("error_model")
+            if em is not None and not isinstance(em, dict):
+                raise ValueError("'error_model' must be an object or null")
+            error_model = ErrorModel.from_dict(em) if em is not None else None
         except (TypeError, ValueError) as e:
             raise InputFileError(source, str(e)) from None
         model = d.get("nlos_model")
@@ -203,7 +270,8 @@ class Calibration:
             tag_height_m=number("tag_height_m", defaults["tag_height_m"].default),
             head_width_m=number("head_width_m", defaults["head_width_m"].default),
             clock_offset_s=number("clock_offset_s", 0.0, positive=False),
-            ukf=ukf, nlos_model=model_path, matching=matching, source=source,
+            ukf=ukf, nlos_model=model_path, matching=matching, error_model=error_model,
+            source=source,
         )
 
     @classmethod

@@ -23,3 +23,7 @@ class InputFileError(ValueError):
         self.problem = problem
         where = f"{self.path}:{line}" if line is not None else f"{self.path}"
         super().__init__(f"{where}: {problem}")
+
+    def __reduce__(self) -> tuple:
+        """Picklable (errors cross process pools) with its path, problem and line."""
+        return (type(self), (self.path, self.problem, self.line))

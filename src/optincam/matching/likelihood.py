@@ -1,0 +1,186 @@
+"""How likely a tag's positions are if a given person track carries it.
+
+The residual between a tag's ground position and its carrier's camera ground position is
+modelled, per moment, as Gaussian with covariance
+
+    S = P_tag(t) + P_cam(t) + (white_sd_m^2 + offset_sd_m^2) I
+
+(the tag state's and the ground position's own covariances, the part that changes from
+frame to frame, and the part that persists), with probability ``outlier_share`` an
+outlier (NLoS beyond the filter's model, a detector's bad box) of ``outlier_sd_m`` more
+spread: a heavy tail, so one bad moment cannot sink a true pair.
+
+Residuals are correlated in time: a real tag keeps a ~0.3 m offset from its carrier for
+seconds, and the smoothed tag states themselves carry a filter's memory. The moments are
+therefore not independent evidence: each frame's log-likelihood is weighed by
+``min(1, dt / correlation_s)`` (a composite likelihood with the effective sample size of
+a process of that correlation time), so a steady offset held for ten seconds counts as
+``10 / correlation_s`` pieces of evidence, not one per frame.
+
+The state "in no track" has, per frame, the log density of the tag's position if its
+carrier is somewhere untracked among the people: uniform over the ground area the
+recording's people are seen to use (:func:`people_area_m2`, causal: from the rows up to
+each frame), weighed the same way. All values are log densities in 1/m^2, comparable
+across states.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from optincam.geometry.camera import CameraModel
+from optincam.io.calibration import ErrorModel
+
+__all__ = ["ErrorModel", "evidence_weights", "people_area_m2", "residual_loglik",
+           "tag_states_at", "view_area_m2"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def tag_states_at(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
+                  t_query: np.ndarray, max_gap_s: float, causal: bool
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """One tag's ground state at query times.
+
+    Offline (``causal`` False) the two outputs around each query are interpolated
+    linearly (none where they lie more than ``max_gap_s`` apart); causally the newest
+    output at or before the query is held, for at most ``max_gap_s``, its covariance
+    grown by nothing (the offsets' filter sees the age through the row's dt).
+
+    Args:
+        t_tag: (n,) sorted output times. xy_tag: (n, 2). cov_tag: (n, 2, 2).
+        t_query: (m,) query times.
+
+    Returns:
+        ``(xy, cov)``: (m, 2) and (m, 2, 2), NaN where there is no state.
+    """
+    m, n = len(t_query), len(t_tag)
+    xy = np.full((m, 2), np.nan)
+    cov = np.full((m, 2, 2), np.nan)
+    if n == 0 or m == 0:
+        return xy, cov
+    hi = np.searchsorted(t_tag, t_query, side="right")  # first output after the query
+    lo = hi - 1
+    if causal:
+        ok = (lo >= 0) & (t_query - t_tag[np.maximum(lo, 0)] <= max_gap_s)
+        xy[ok], cov[ok] = xy_tag[lo[ok]], cov_tag[lo[ok]]
+        return xy, cov
+    exact = (lo >= 0) & (t_tag[np.maximum(lo, 0)] == t_query)
+    inner = (lo >= 0) & (hi < n)
+    lo_c, hi_c = np.maximum(lo, 0), np.minimum(hi, n - 1)
+    gap = t_tag[hi_c] - t_tag[lo_c]
+    ok = exact | (inner & (gap <= max_gap_s))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(exact | (gap <= 0), 0.0, (t_query - t_tag[lo_c]) / gap)
+    w = np.clip(w, 0.0, 1.0)
+    xy_i = xy_tag[lo_c] + w[:, None] * (xy_tag[hi_c] - xy_tag[lo_c])
+    cov_i = cov_tag[lo_c] + w[:, None, None] * (cov_tag[hi_c] - cov_tag[lo_c])
+    xy[ok], cov[ok] = xy_i[ok], cov_i[ok]
+    return xy, cov
+
+
+def _inv2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse and determinant of (..., 2, 2) symmetric matrices."""
+    a, b, c = S[..., 0, 0], 0.5 * (S[..., 0, 1] + S[..., 1, 0]), S[..., 1, 1]
+    det = a * c - b * b
+    inv = np.stack([np.stack([c, -b], -1), np.stack([-b, a], -1)], -2) / det[..., None, None]
+    return inv, det
+
+
+def _gauss_loglik(v: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """log N(v; 0, S) for (..., 2) residuals and (..., 2, 2) covariances."""
+    inv, det = _inv2(S)
+    q = np.einsum("...i,...ij,...j->...", v, inv, v)
+    return -0.5 * q - 0.5 * np.log(det) - _LOG_2PI
+
+
+def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel) -> np.ndarray:
+    """Per-moment log density of residuals under the model (before weighing).
+
+    Args:
+        d: (..., 2) residuals tag - track, m. NaN: no residual.
+        cov: (..., 2, 2) the states' own covariances (tag's + ground position's).
+        model: The error model.
+
+    Returns:
+        (...) log densities, 1/m^2; NaN where ``d`` or ``cov`` is not finite.
+    """
+    S = cov + np.eye(2) * (model.white_sd_m ** 2 + model.offset_sd_m ** 2)
+    ok = np.isfinite(d).all(-1) & np.isfinite(S).all(axis=(-1, -2))
+    v = np.where(ok[..., None], d, 0.0)
+    S = np.where(ok[..., None, None], S, np.eye(2))
+    l_in = _gauss_loglik(v, S)
+    e = model.outlier_share
+    if e > 0:
+        l_out = _gauss_loglik(v, S + np.eye(2) * model.outlier_sd_m ** 2)
+        l_in = np.logaddexp(math.log1p(-e) + l_in, math.log(e) + l_out)
+    return np.where(ok, l_in, np.nan)
+
+
+def evidence_weights(t_frames: np.ndarray, correlation_s: float) -> np.ndarray:
+    """(F,) each frame's weight ``min(1, dt / correlation_s)``, dt to the frame before
+    (the first frame: the median spacing)."""
+    if len(t_frames) == 0:
+        return np.zeros(0)
+    dt = np.diff(t_frames)
+    first = float(np.median(dt)) if len(dt) else correlation_s
+    return np.minimum(1.0, np.r_[first, dt] / correlation_s)
+
+
+def people_area_m2(t_rows: np.ndarray, xy_rows: np.ndarray, t_frames: np.ndarray,
+                   causal: bool, min_area_m2: float = 4.0) -> np.ndarray:
+    """(F,) the ground area the people use, per frame: the bounding box of the tracklets'
+    ground positions (offline all of them; causally those up to the frame), at least
+    ``min_area_m2`` (4 m^2: two people abreast in a 2 m corridor)."""
+    ok = np.isfinite(xy_rows).all(1)
+    t, xy = t_rows[ok], xy_rows[ok]
+    F = len(t_frames)
+    if len(t) == 0:
+        return np.full(F, min_area_m2)
+    if not causal:
+        ext = xy.max(0) - xy.min(0)
+        return np.full(F, max(float(ext[0] * ext[1]), min_area_m2))
+    order = np.argsort(t, kind="stable")
+    t, xy = t[order], xy[order]
+    lo = np.minimum.accumulate(xy, axis=0)
+    hi = np.maximum.accumulate(xy, axis=0)
+    k = np.searchsorted(t, t_frames, side="right") - 1
+    kc = np.maximum(k, 0)
+    ext = np.where(k[:, None] >= 0, hi[kc] - lo[kc], 0.0)
+    return np.maximum(ext[:, 0] * ext[:, 1], min_area_m2)
+
+
+def view_area_m2(camera: CameraModel, max_distance_m: float | None = None) -> float:
+    """Ground area (m^2) the camera sees: the convex hull of the ground points of a grid of
+    its pixels, each at most ``max_distance_m`` from the camera's ground point.
+
+    ``max_distance_m`` default: the distance at which a 1.7 m person is 48 px tall
+    (``f_y 1.7 / 48``), about the smallest person a YOLOX-class detector finds reliably;
+    farther ground is no place a tracked person could be.
+    """
+    from scipy.spatial import ConvexHull
+
+    w, h = camera.image_size
+    if max_distance_m is None:
+        max_distance_m = float(camera.K[1, 1]) * 1.7 / 48.0
+    u, v = np.meshgrid(np.linspace(0, w - 1, 33), np.linspace(0, h - 1, 33))
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    ray = camera.pixel_to_ray(uv)
+    c = camera.centre_world_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = -c[2] / ray[:, 2]
+    hit = np.isfinite(s) & (s > 0)
+    if hit.sum() < 3:
+        return 100.0
+    p = c[None, :2] + s[hit, None] * ray[hit, :2]
+    r = np.linalg.norm(p - c[None, :2], axis=1)
+    # clip to the disc of max_distance_m: points beyond are pulled in along their ray
+    p = c[None, :2] + (p - c[None, :2]) * np.minimum(1.0, max_distance_m / np.maximum(r, 1e-9)
+                                                     )[:, None]
+    try:
+        area = float(ConvexHull(p).volume)
+    except Exception:  # degenerate (all points on a line)
+        return 100.0
+    return max(area, 1.0)
