@@ -36,6 +36,10 @@ camera known (``camera.json``), :func:`calibrate` estimates, in order:
    exceeds ``d_th``. The moments are the walker's raw per-frame head positions with the
    covariances of :func:`optincam.vision.ground.head_ground_positions`, as the matcher
    sees tracklets.
+4. **The matcher's error model** (:mod:`optincam.calibration.error_model`): the walk's
+   tag, tracked as ``optincam run`` tracks it with the calibration of steps 1-3, against
+   the walker's ground positions: the residual spread beyond the states' covariances,
+   its outliers and its correlation time (``calibration.json``'s ``error_model``).
 
 :func:`calibrate_recording` reads a recording folder, calibrates and writes
 ``calibration.json`` with ``calibration_nlos_model.json`` next to it.
@@ -63,6 +67,7 @@ from optincam.calibration.camera_track import (
     walker_heads,
     walking_headings,
 )
+from optincam.calibration.error_model import fit_error_model
 from optincam.calibration.noise import NoiseTuningConfig, NoiseTuningResult, tune_noise
 from optincam.calibration.pose import (
     PoseFit,
@@ -74,7 +79,7 @@ from optincam.calibration.pose import (
 )
 from optincam.geometry.anchor import polar_to_local
 from optincam.geometry.camera import CameraModel
-from optincam.io.calibration import Calibration, MatchingParams, UkfNoise
+from optincam.io.calibration import Calibration, ErrorModel, MatchingParams, UkfNoise
 from optincam.io.errors import InputFileError
 from optincam.io.recording import Recording, load_recording
 from optincam.uwb.tracker import UwbTrackerConfig
@@ -445,6 +450,14 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         calib = calib.with_(ukf=noise.ukf)
     timings["noise"] = time.perf_counter() - t0
 
+    # ---- step 4: the tag-to-carrier error model of the matcher, on the walk as a run
+    # would see it (its tag states and the walker's ground positions)
+    t0 = time.perf_counter()
+    error_model = walk_error_model(recording, calib, tracklets, heads, detector_nlos)
+    if error_model is not None:
+        calib = calib.with_(error_model=error_model)
+    timings["error_model"] = time.perf_counter() - t0
+
     report = CalibrationReport(
         recording=str(recording.folder), tag_id=tag, n_readings=n, n_full=int(full.sum()),
         n_head_frames=len(heads), n_matched=n_matched, labels=labels, distance_m=distance,
@@ -453,6 +466,39 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         nlos_detector=detector_nlos, nlos_note=note, nlos_model_path=model_path, noise=noise,
         seconds=time.perf_counter() - t_start, timings_s=timings)
     return calib, report
+
+
+def walk_error_model(recording: Recording, calib: Calibration, tracklets: object,
+                     heads: HeadTrack, nlos: object) -> ErrorModel | None:
+    """The matcher's error model fitted on the walk
+    (:func:`~optincam.calibration.error_model.fit_error_model`): the tag tracked as
+    ``optincam run`` tracks it (``RunConfig().uwb``, smoothed states), the walker's rows
+    (the head track's rows) with ground positions as a run makes them
+    (``RunConfig().ground``). None where the walk has too few residuals."""
+    from optincam.config import RunConfig
+    from optincam.matching.costs import ground_covariances, tag_arrays
+    from optincam.matching.identify import IdentifyConfig
+    from optincam.matching.likelihood import tag_states_at
+    from optincam.uwb import track_tags
+    from optincam.vision.ground import ground_positions
+
+    rc = RunConfig()
+    tags = track_tags(recording.uwb, calib, rc.uwb, nlos).with_state()
+    if not tags.tag_ids:
+        return None
+    rows = ground_positions(tracklets, calib.camera, calib.tag_height_m,  # type: ignore[arg-type]
+                            calib.head_width_m, rc.ground)
+    walker = set(zip(heads.frame.tolist(), heads.track_id.tolist(), strict=True))
+    sel = np.array([(int(f), int(k)) in walker for f, k in
+                    zip(rows.frame, rows.track_id, strict=True)], bool)
+    idx = np.flatnonzero(sel)
+    idx = idx[np.argsort(rows.t_s[idx], kind="stable")]
+    t, xy, cov, _ = tag_arrays(tags, tags.tag_ids[0], smoothed=True)
+    xy_t, cov_t = tag_states_at(t, xy, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
+                                causal=False)
+    d = xy_t - rows.xy_world_m[idx]
+    c = cov_t + ground_covariances(rows, IdentifyConfig().default_ground_var_m2)[idx]
+    return fit_error_model(rows.t_s[idx], d, c)
 
 
 @dataclass(frozen=True)
@@ -594,4 +640,9 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
                               nlos_model_path=nlos_model_path(out_path))
     calib.to_json(out_path)
     written = Calibration.from_json(out_path)
-    return written, report.summary() + f"\n  wrote {out_path}"
+    em = written.error_model
+    extra = (f"\n  error model (matcher): inlier sd {math.hypot(em.white_sd_m, em.offset_sd_m):.3f}"
+             f" m beyond the states' covariances, outliers {em.outlier_share:.1%} "
+             f"(+{em.outlier_sd_m:.2f} m), correlation time {em.correlation_s:.2f} s"
+             if em is not None else "\n  error model (matcher): too few residuals; defaults")
+    return written, report.summary() + extra + f"\n  wrote {out_path}"

@@ -6,11 +6,11 @@ states (as a run makes them: the UWB tracker with the calibration just fitted, i
 smoothed states) and the walker's ground positions (as a run makes them) are samples of
 exactly what :mod:`optincam.matching.likelihood` models:
 
-* ``outlier_share`` / ``outlier_sd_m``: a two-component Gaussian mixture on the residuals
-  (EM, the inlier spread and the outliers' extra spread and share);
-* ``white_sd_m`` and ``offset_sd_m``: the inliers' per-axis variance beyond the states' own
-  covariances, split by the frame-to-frame differences (half their variance is the part
-  that changes each frame; the rest persists);
+* the inliers' per-axis sd beyond the states' own covariances, ``outlier_share`` and
+  ``outlier_sd_m``: by maximum likelihood under the model itself;
+* ``white_sd_m`` and ``offset_sd_m``: that inlier variance split by the frame-to-frame
+  differences (half their variance beyond the states' covariances is the part that
+  changes each frame; the rest persists);
 * ``correlation_s``: the integrated autocorrelation time of the inlier residuals
   (``dt (1 + 2 sum_k rho_k)``, summed until the autocorrelation first drops below zero):
   ``T / correlation_s`` is their effective number of independent samples.
@@ -30,6 +30,10 @@ MIN_RESIDUALS = 100
 #: camera ground position (head-box quantisation of a pixel at 10 m is ~0.05 m); the
 #: correlation time at least one frame and at most a third of the walk.
 SD_FLOOR_M = 0.05
+#: Least outlier share written: a walk shows one person, never the occlusions, the boxes
+#: sliding onto a neighbour and the body NLoS of a crowd, so the tail is never fitted
+#: below the prior's (``ErrorModel.outlier_share``'s default, 0.05).
+MIN_OUTLIER_SHARE = 0.05
 
 
 def integrated_autocorrelation_s(t_s: np.ndarray, x: np.ndarray) -> float:
@@ -55,26 +59,27 @@ def integrated_autocorrelation_s(t_s: np.ndarray, x: np.ndarray) -> float:
     return float(np.mean(out)) if out else dt
 
 
-def _mixture(d: np.ndarray, iters: int = 50) -> tuple[np.ndarray, float, float]:
-    """Two-component isotropic mixture on (n, 2) residuals by EM: ``(inlier, share, sd)``
-    with ``inlier`` (n,) the inlier responsibilities, the outliers' share and total sd."""
-    r2 = (d ** 2).sum(1)
-    med = float(np.median(r2))
-    s_in, s_out, e = med / 2.0 / math.log(2.0) / 2.0 + 1e-6, 4.0 * med + 1e-3, 0.05
-    g = np.ones(len(d))
-    for _ in range(iters):
-        l_in = -r2 / (2 * s_in) - math.log(2 * math.pi * s_in)
-        l_out = -r2 / (2 * s_out) - math.log(2 * math.pi * s_out)
-        a, b = math.log1p(-e) + l_in, math.log(e) + l_out
-        g = 1.0 / (1.0 + np.exp(np.clip(b - a, -50, 50)))
-        e = float(np.clip(1.0 - g.mean(), 1e-3, 0.5))
-        s_in = float((g * r2).sum() / (2 * g.sum())) + 1e-9
-        s_out = max(float(((1 - g) * r2).sum() / (2 * (1 - g).sum() + 1e-9)), 2 * s_in)
-    return g, e, math.sqrt(s_out)
+def _neg_loglik(theta: np.ndarray, d: np.ndarray, cov: np.ndarray) -> float:
+    """Negative log-likelihood of residuals under the model with per-axis inlier sd
+    ``exp(theta[0])`` beyond ``cov``, outliers ``exp(theta[1])`` wider, share
+    ``sigmoid(theta[2])``."""
+    from optincam.matching.likelihood import residual_loglik
+
+    sd, extra = math.exp(theta[0]), math.exp(theta[1])
+    share = 1.0 / (1.0 + math.exp(-theta[2]))
+    m = ErrorModel(white_sd_m=sd / math.sqrt(2), offset_sd_m=sd / math.sqrt(2),
+                   outlier_share=min(share, 0.95), outlier_sd_m=extra)
+    ll, _ = residual_loglik(d, cov, m)
+    return -float(np.sum(ll))
 
 
 def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov: np.ndarray) -> ErrorModel | None:
     """Fit the error model on the walk's residuals (module docstring).
+
+    The inlier sd, the outliers' extra sd and their share maximise the model's own
+    likelihood of the residuals (Nelder-Mead on the log-parameters); the inlier variance
+    is then split into the part that changes from frame to frame (half the variance of
+    the inliers' frame-to-frame differences beyond their covariances) and the rest.
 
     Args:
         t_s: (n,) times of the walker's rows with a residual, sorted.
@@ -84,26 +89,37 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov: np.ndarray) -> ErrorMod
     Returns:
         The fitted model, or None where fewer than :data:`MIN_RESIDUALS` residuals.
     """
+    from scipy.optimize import minimize
+
+    from optincam.matching.likelihood import residual_loglik
+
     ok = np.isfinite(d).all(1) & np.isfinite(cov).all(axis=(1, 2))
     t_s, d, cov = t_s[ok], d[ok], cov[ok]
     if len(d) < MIN_RESIDUALS:
         return None
-    g, share, sd_out_total = _mixture(d - np.median(d, axis=0))
-    inl = g > 0.5
-    di = d[inl] - d[inl].mean(0)
-    total = float((di ** 2).mean())  # per axis (mean over both)
-    own = float(np.mean(cov[inl][:, [0, 1], [0, 1]]))
+    d = d - np.median(d, axis=0)  # a constant offset is the pose fit's, not the matcher's
+    theta0 = np.array([math.log(0.2), math.log(1.0), -3.0])
+    res = minimize(_neg_loglik, theta0, args=(d, cov), method="Nelder-Mead",
+                   options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 400})
+    sd = max(math.exp(res.x[0]), SD_FLOOR_M * math.sqrt(2))
+    extra = max(math.exp(res.x[1]), SD_FLOOR_M)
+    share = float(min(1.0 / (1.0 + math.exp(-res.x[2])), 0.95))
+    probe = ErrorModel(white_sd_m=sd / math.sqrt(2), offset_sd_m=sd / math.sqrt(2),
+                       outlier_share=share, outlier_sd_m=extra)
+    _, inlier = residual_loglik(d, cov, probe)
+    inl = inlier > 0.5
     diffs = np.diff(d[inl], axis=0)
-    white2 = 0.5 * float((diffs ** 2).mean()) if len(diffs) else 0.0
-    beyond = max(total - own, 0.0)
-    white2 = min(white2, beyond)
-    offset2 = max(beyond - white2, 0.0)
+    dcov = cov[inl][1:] + cov[inl][:-1]
+    white2 = 0.5 * max(float((diffs ** 2).mean() - np.mean(dcov[:, [0, 1], [0, 1]])), 0.0) \
+        if len(diffs) else 0.0
+    white2 = min(white2, sd * sd - SD_FLOOR_M ** 2)
+    offset2 = sd * sd - white2
     dur = float(t_s[-1] - t_s[0])
-    corr = integrated_autocorrelation_s(t_s[inl], di)
-    corr = float(np.clip(corr, float(np.median(np.diff(t_s))), max(dur / 3.0, 1.0)))
-    sd_in = math.sqrt(max(total, 0.0) + own)
-    return ErrorModel(white_sd_m=max(math.sqrt(white2), SD_FLOOR_M),
-                      offset_sd_m=max(math.sqrt(offset2), SD_FLOOR_M),
-                      correlation_s=corr, outlier_share=float(share),
-                      outlier_sd_m=max(math.sqrt(max(sd_out_total ** 2 - sd_in ** 2, 0.0)),
-                                       SD_FLOOR_M))
+    dt = float(np.median(np.diff(t_s)))
+    corr = integrated_autocorrelation_s(t_s[inl], d[inl])
+    corr = float(np.clip(corr, dt, max(dur / 3.0, dt)))
+    return ErrorModel(white_sd_m=max(math.sqrt(max(white2, 0.0)), SD_FLOOR_M),
+                      offset_sd_m=max(math.sqrt(max(offset2, 0.0)), SD_FLOOR_M),
+                      correlation_s=corr, outlier_share=max(share, MIN_OUTLIER_SHARE),
+                      outlier_sd_m=max(extra, ErrorModel().outlier_sd_m
+                                       if share < MIN_OUTLIER_SHARE else extra))

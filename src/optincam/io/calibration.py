@@ -99,6 +99,10 @@ class ErrorModel:
             filter's model, a bad box). Default 0.05.
         outlier_sd_m: Extra per-axis sd of an outlier's residual. Default 2.0 m: an NLoS
             range bias of 1-3 m (the real CIR data's NLoS errors).
+        velocity_sd_mps: Per-axis sd of the velocity residual (the tag's and the track's
+            velocities, each a difference of positions over 1 s). Default 0.3 m/s: the
+            difference of two positions 1 s apart, each with ~0.2 m of error that has
+            partly decorrelated over that second.
     """
 
     white_sd_m: float = 0.15
@@ -106,9 +110,11 @@ class ErrorModel:
     correlation_s: float = 2.0
     outlier_share: float = 0.05
     outlier_sd_m: float = 2.0
+    velocity_sd_mps: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("white_sd_m", "offset_sd_m", "correlation_s", "outlier_sd_m"):
+        for name in ("white_sd_m", "offset_sd_m", "correlation_s", "outlier_sd_m",
+                     "velocity_sd_mps"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"error_model.{name} must be positive, got {v}")

@@ -1,10 +1,15 @@
 """Who is shown: the carrier model's posteriors turned into one decision per row.
 
 For every tag the carrier model (:mod:`optincam.matching.model`) gives, in every frame,
-the posterior that each person track carries it. A row is revealed, with tag ``k``, iff
-its track's posterior for ``k`` is at least ``reveal_posterior`` (and, where two tags
-claim one track, ``k`` is the more probable): one rule, one knob. ``identities.csv``'s
-``confidence`` is that posterior (for a masked row, its largest over the tags).
+the posterior that each person track carries it. A row shows the carrier when its track
+carries the tag *and* the row's box is on the track's person (not one frame of a box
+that slid onto a neighbour: the row's residual is no outlier, the likelihood's inlier
+probability, untempered); the product of the two is the row's carrier posterior. A row
+is revealed, with tag ``k``, iff its carrier posterior for ``k`` is at least
+``reveal_posterior``: one rule, one knob (two tags can't both pass it on one row, as
+their posteriors over a track sum to at most 1 with the exclusion below).
+``identities.csv``'s ``confidence`` is that posterior (for a masked row, its largest
+over the tags).
 
 No track carries two tags at once: offline, each tag's emissions are weighed by the
 probability that the row's person is not another tag's carrier (one mean-field pass over
@@ -25,18 +30,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from optincam.geometry.boxes import box_iou
 from optincam.io.tables import Identities, TagTracks, Tracklets
-from optincam.matching.costs import ground_covariances, tag_arrays
+from optincam.matching.costs import finite_difference_velocity, ground_covariances, tag_arrays
 from optincam.matching.likelihood import (
     ErrorModel,
     evidence_weights,
+    none_velocity_loglik,
     people_area_m2,
     residual_loglik,
     tag_states_at,
+    velocity_loglik,
+    walking_variance,
 )
 from optincam.matching.model import CarrierModelConfig, FrameIndex, carrier_posteriors
 
-REASONS = ("", "no_calibration", "no_tag_data", "not_confident")
+ROW_CHECK = __import__("os").environ.get("ROWCHECK", "1") == "1"
+REASONS = ("", "no_calibration", "no_tag_data", "not_confident", "box_ambiguous",
+           "row_outlier")
 
 
 @dataclass(frozen=True)
@@ -55,6 +66,10 @@ class IdentifyConfig:
             covariance. Default 0.1 m^2.
         exclusive: Weigh each tag's emissions by the other tags' posteriors (module
             docstring). Default True.
+        box_overlap_iou: A row whose box overlaps another tracked person's box in the
+            same frame by more than this IoU is not attributable to one person: masked
+            (``box_ambiguous``). Default 0.45: the detector's own NMS IoU (YOLOX's
+            0.45), above which it takes two boxes for one object. None: off.
     """
 
     reveal_posterior: float = 0.99
@@ -62,6 +77,7 @@ class IdentifyConfig:
     max_tag_gap_s: float = 1.0
     default_ground_var_m2: float = 0.1
     exclusive: bool = True
+    box_overlap_iou: float | None = 0.45
 
     def __post_init__(self) -> None:
         r = float(self.reveal_posterior)
@@ -71,33 +87,56 @@ class IdentifyConfig:
             raise ValueError(f"max_tag_gap_s must be positive, got {self.max_tag_gap_s}")
 
 
+#: Half-width of the velocities' differences (s): tag and track velocities are the
+#: differences of their positions over 1 s (offline centred, online the second before).
+VELOCITY_HALF_S = 0.5
+
+
 def row_logliks(tag_tracks: TagTracks, tracklets: Tracklets, ix: FrameIndex,
                 model: ErrorModel, config: IdentifyConfig, causal: bool
-                ) -> tuple[list[str], np.ndarray, np.ndarray]:
+                ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
     """Each tag's weighed log-likelihood for every state of ``ix`` (NaN: no evidence: a
-    virtual state, no ground position, or no tag state near the time), and "in no track"'s
-    per frame (:mod:`optincam.matching.likelihood`).
+    state without a row or without a ground position, or no tag state near the time),
+    the probability that the state's row is not an outlier, and "in no track"'s weighed
+    log-likelihood per frame (:mod:`optincam.matching.likelihood`).
 
     Returns:
-        ``(tag_ids, ll, ll_none)``: K names, (K, S) and (F,) values.
+        ``(tag_ids, ll, inlier, ll_none)``: K names, (K, S), (K, S) and (K, F) values.
     """
     tag_tracks = tag_tracks.with_state()
     tag_ids = tag_tracks.tag_ids
-    K, S = len(tag_ids), len(ix.row)
+    K, S, F = len(tag_ids), len(ix.row), len(ix.t_s)
     real = ix.row >= 0
     r = ix.row[real]
     t = tracklets.t_s[r]
     xy_row = tracklets.xy_world_m[r]
     cov_row = ground_covariances(tracklets, config.default_ground_var_m2)[r]
+    v_all = finite_difference_velocity(tracklets.t_s, tracklets.xy_world_m,
+                                       tracklets.track_id, VELOCITY_HALF_S, causal)
+    v_row = v_all[r]
     w = evidence_weights(ix.t_s, model.correlation_s)
     frame_of = np.searchsorted(ix.t_s, t)
+    area = people_area_m2(tracklets.t_s, tracklets.xy_world_m, ix.t_s, causal)
+    walk = walking_variance(tracklets.t_s, v_all, ix.t_s, causal)
     ll = np.full((K, S), np.nan)
+    inlier = np.zeros((K, S))
+    ll_none = np.empty((K, F))
     for k, tid in enumerate(tag_ids):
         tt, xy, cov, _ = tag_arrays(tag_tracks, tid, smoothed=True)
+        vt = finite_difference_velocity(tt, xy, np.zeros(len(tt)), VELOCITY_HALF_S, causal)
         xy_t, cov_t = tag_states_at(tt, xy, cov, t, config.max_tag_gap_s, causal)
-        ll[k, real] = w[frame_of] * residual_loglik(xy_t - xy_row, cov_t + cov_row, model)
-    area = people_area_m2(tracklets.t_s, tracklets.xy_world_m, ix.t_s, causal)
-    return tag_ids, ll, -w * np.log(area)
+        v_t, _ = tag_states_at(tt, vt, cov, t, config.max_tag_gap_s, causal)
+        lk, ik = residual_loglik(xy_t - xy_row, cov_t + cov_row, model)
+        # co-motion: a row without its own velocity scores the tag's as "untracked" does
+        v_none_rows = none_velocity_loglik(v_t, walk[frame_of], model)
+        lv = velocity_loglik(v_t - v_row, model)
+        lv = np.where(np.isfinite(lv), lv, v_none_rows)
+        ll[k, real] = w[frame_of] * (lk + np.where(np.isfinite(lv), lv, 0.0))
+        inlier[k, real] = ik
+        v_f, _ = tag_states_at(tt, vt, cov, ix.t_s, config.max_tag_gap_s, causal)
+        lvn = none_velocity_loglik(v_f, walk, model)
+        ll_none[k] = w * (-np.log(area) + np.where(np.isfinite(lvn), lvn, 0.0))
+    return tag_ids, ll, inlier, ll_none
 
 
 def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | None,
@@ -121,9 +160,11 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
     tag_out = np.full(R, "", dtype=object)
     conf = np.zeros(R)
     if model is not None and R and len(tag_tracks.with_state()):
-        ix = FrameIndex.build(tracklets.t_s, tracklets.track_id)
-        tag_ids, ll, ll_none = row_logliks(tag_tracks, tracklets, ix, model, config,
-                                           causal=lag_s is not None)
+        iou = max_overlaps(tracklets)
+        ix = FrameIndex.build(tracklets.t_s, tracklets.track_id, tracklets.xy_world_m,
+                              config.carrier.link_window_s, iou)
+        tag_ids, ll, inlier, ll_none = row_logliks(tag_tracks, tracklets, ix, model, config,
+                                                   causal=lag_s is not None)
         post = _posteriors(ix, ll, ll_none, config, lag_s)
         real = ix.row >= 0
         p = post[:, real]  # (K, R') in ix order
@@ -133,8 +174,15 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
         best_p = p[best, np.arange(p.shape[1])]
         conf[rows] = best_p
         reveal = has & (best_p >= config.reveal_posterior)
-        # a tag in one track per frame: the threshold (>= 0.5) already allows one only
         reason[rows] = np.where(reveal, 0, np.where(has, 3, 2))
+        if ROW_CHECK:
+            outl = inlier[:, real][best, np.arange(p.shape[1])] < 0.5
+            reason[rows[reveal & outl]] = 5
+            reveal &= ~outl
+        if config.box_overlap_iou is not None:
+            amb = iou[rows] > config.box_overlap_iou
+            reason[rows[reveal & amb]] = 4
+            reveal &= ~amb
         names = np.asarray(tag_ids, dtype=object)
         tag_out[rows[reveal]] = names[best[reveal]]
     return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
@@ -142,22 +190,38 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
                       extra={"mask_reason": np.asarray(REASONS, dtype=object)[reason]})
 
 
+def max_overlaps(tracklets: Tracklets) -> np.ndarray:
+    """(R,) each row's largest box IoU with another row of the same frame (0: alone)."""
+    out = np.zeros(len(tracklets))
+    order = np.argsort(tracklets.frame, kind="stable")
+    fr = tracklets.frame[order]
+    cut = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1], True])
+    for a, b in zip(cut[:-1], cut[1:], strict=True):
+        if b - a < 2:
+            continue
+        idx = order[a:b]
+        iou = box_iou(tracklets.xyxy[idx], tracklets.xyxy[idx])
+        np.fill_diagonal(iou, 0.0)
+        out[idx] = iou.max(1)
+    return out
+
+
 def _posteriors(ix: FrameIndex, ll: np.ndarray, ll_none: np.ndarray,
                 config: IdentifyConfig, lag_s: float | None) -> np.ndarray:
     """(K, S) carrier posteriors of every tag, with the exclusion pass (module docstring)."""
     K = ll.shape[0]
     f_of = np.repeat(np.arange(len(ix.t_s)), np.diff(ix.start))
-    post = np.stack([carrier_posteriors(ix, ll[k], ll_none, config.carrier, lag_s)[0]
+    post = np.stack([carrier_posteriors(ix, ll[k], ll_none[k], config.carrier, lag_s)[0]
                      for k in range(K)]) if K else np.zeros((0, len(ix.row)))
     if not config.exclusive or K < 2:
         return post
     # the other tags' posteriors: offline the smoothed ones, online the filtered (causal)
     other = post if lag_s is None else np.stack(
-        [carrier_posteriors(ix, ll[k], ll_none, config.carrier, 0.0)[0] for k in range(K)])
+        [carrier_posteriors(ix, ll[k], ll_none[k], config.carrier, 0.0)[0] for k in range(K)])
     total = other.sum(0)
     out = np.empty_like(post)
     for k in range(K):
         free = np.clip(1.0 - (total - other[k]), 1e-6, 1.0)
-        llk = np.where(np.isfinite(ll[k]), ll[k], ll_none[f_of]) + np.log(free)
-        out[k] = carrier_posteriors(ix, llk, ll_none, config.carrier, lag_s)[0]
+        llk = np.where(np.isfinite(ll[k]), ll[k], ll_none[k][f_of]) + np.log(free)
+        out[k] = carrier_posteriors(ix, llk, ll_none[k], config.carrier, lag_s)[0]
     return out

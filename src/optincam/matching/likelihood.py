@@ -17,10 +17,17 @@ therefore not independent evidence: each frame's log-likelihood is weighed by
 a process of that correlation time), so a steady offset held for ten seconds counts as
 ``10 / correlation_s`` pieces of evidence, not one per frame.
 
-The state "in no track" has, per frame, the log density of the tag's position if its
-carrier is somewhere untracked among the people: uniform over the ground area the
-recording's people are seen to use (:func:`people_area_m2`, causal: from the rows up to
-each frame), weighed the same way. All values are log densities in 1/m^2, comparable
+Co-motion is evidence too: the tag's velocity (a difference of its positions over 1 s)
+against the track's (the same difference of its ground positions), Gaussian with
+``velocity_sd_mps`` per axis and the same outlier share (an outlier's velocity residual
+is as wide as a walking speed, ``OUTLIER_VELOCITY_SD_MPS``).
+
+The state "in no track" has, per frame, the log density of the tag's position and
+velocity if its carrier is somewhere untracked among the people: the position uniform
+over the ground area the recording's people are seen to use (:func:`people_area_m2`),
+the velocity one of a person's (zero-mean, the spread of the recording's own track
+velocities, :func:`walking_variance`), both causal (from the rows up to each frame) and
+weighed the same way. All values are log densities (1/m^2 and 1/(m/s)^2), comparable
 across states.
 """
 
@@ -33,10 +40,17 @@ import numpy as np
 from optincam.geometry.camera import CameraModel
 from optincam.io.calibration import ErrorModel
 
-__all__ = ["ErrorModel", "evidence_weights", "people_area_m2", "residual_loglik",
-           "tag_states_at", "view_area_m2"]
+__all__ = ["ErrorModel", "evidence_weights", "none_velocity_loglik", "people_area_m2",
+           "residual_loglik", "tag_states_at", "velocity_loglik", "view_area_m2",
+           "walking_variance"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+#: Per-axis sd of an outlier's velocity residual: a walking speed (1.4 m/s, see
+#: ``CarrierModelConfig.walk_speed_mps``): an outlier's velocity says nothing.
+OUTLIER_VELOCITY_SD_MPS = 1.4
+#: Least per-axis variance of people's velocities ((m/s)^2): a crowd that barely moves
+#: still sways and shuffles by ~0.3 m/s.
+MIN_WALK_VAR = 0.3 ** 2
 
 
 def tag_states_at(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
@@ -96,8 +110,10 @@ def _gauss_loglik(v: np.ndarray, S: np.ndarray) -> np.ndarray:
     return -0.5 * q - 0.5 * np.log(det) - _LOG_2PI
 
 
-def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel) -> np.ndarray:
-    """Per-moment log density of residuals under the model (before weighing).
+def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-moment log density of residuals under the model (before weighing), and the
+    probability that each moment is not an outlier.
 
     Args:
         d: (..., 2) residuals tag - track, m. NaN: no residual.
@@ -105,7 +121,8 @@ def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel) -> np.nda
         model: The error model.
 
     Returns:
-        (...) log densities, 1/m^2; NaN where ``d`` or ``cov`` is not finite.
+        ``(ll, inlier)``: (...) log densities, 1/m^2, NaN where ``d`` or ``cov`` is not
+        finite; (...) inlier probabilities, the prior ``1 - outlier_share`` there.
     """
     S = cov + np.eye(2) * (model.white_sd_m ** 2 + model.offset_sd_m ** 2)
     ok = np.isfinite(d).all(-1) & np.isfinite(S).all(axis=(-1, -2))
@@ -113,10 +130,56 @@ def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel) -> np.nda
     S = np.where(ok[..., None, None], S, np.eye(2))
     l_in = _gauss_loglik(v, S)
     e = model.outlier_share
+    ll, inlier = l_in, np.ones(l_in.shape)
     if e > 0:
-        l_out = _gauss_loglik(v, S + np.eye(2) * model.outlier_sd_m ** 2)
-        l_in = np.logaddexp(math.log1p(-e) + l_in, math.log(e) + l_out)
+        a = math.log1p(-e) + l_in
+        ll = np.logaddexp(a, math.log(e) + _gauss_loglik(v, S + np.eye(2)
+                                                         * model.outlier_sd_m ** 2))
+        inlier = np.exp(a - ll)
+    return np.where(ok, ll, np.nan), np.where(ok, inlier, 1.0 - e)
+
+
+def velocity_loglik(dv: np.ndarray, model: ErrorModel) -> np.ndarray:
+    """Per-moment log density of (..., 2) velocity residuals (NaN: none -> 0, no
+    evidence either way)."""
+    ok = np.isfinite(dv).all(-1)
+    v = np.where(ok[..., None], dv, 0.0)
+    q = (v ** 2).sum(-1)
+    var = model.velocity_sd_mps ** 2
+    l_in = -0.5 * q / var - math.log(var) - _LOG_2PI
+    e = model.outlier_share
+    if e > 0:
+        vo = var + OUTLIER_VELOCITY_SD_MPS ** 2
+        l_in = np.logaddexp(math.log1p(-e) + l_in,
+                            math.log(e) - 0.5 * q / vo - math.log(vo) - _LOG_2PI)
     return np.where(ok, l_in, np.nan)
+
+
+def walking_variance(t_rows: np.ndarray, v_rows: np.ndarray, t_frames: np.ndarray,
+                     causal: bool) -> np.ndarray:
+    """(F,) per-axis variance of people's velocities, from the tracks' own velocities
+    (offline all of them; causally those up to each frame), at least ``MIN_WALK_VAR``."""
+    ok = np.isfinite(v_rows).all(1)
+    t, v2 = t_rows[ok], (v_rows[ok] ** 2).mean(1)
+    F = len(t_frames)
+    if len(t) == 0:
+        return np.full(F, MIN_WALK_VAR)
+    if not causal:
+        return np.full(F, max(float(v2.mean()), MIN_WALK_VAR))
+    order = np.argsort(t, kind="stable")
+    t, v2 = t[order], v2[order]
+    cum = np.cumsum(v2) / np.arange(1, len(v2) + 1)
+    k = np.searchsorted(t, t_frames, side="right") - 1
+    return np.maximum(np.where(k >= 0, cum[np.maximum(k, 0)], MIN_WALK_VAR), MIN_WALK_VAR)
+
+
+def none_velocity_loglik(v_tag: np.ndarray, walk_var: np.ndarray, model: ErrorModel
+                         ) -> np.ndarray:
+    """Log density of the tag's (..., 2) velocity if its carrier is untracked: a person's
+    velocity (``walk_var`` per axis) plus the velocity error (NaN velocity -> NaN)."""
+    var = walk_var + model.velocity_sd_mps ** 2
+    q = (v_tag ** 2).sum(-1)
+    return -0.5 * q / var - np.log(var) - _LOG_2PI
 
 
 def evidence_weights(t_frames: np.ndarray, correlation_s: float) -> np.ndarray:

@@ -1,0 +1,306 @@
+"""The carrier-model matcher: the HMM against brute force, causality of the online form,
+the correlated-offset regression of the real-world failure, exclusivity, the reveal
+rule, the paper baseline."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from optincam.io.calibration import ErrorModel, MatchingParams
+from optincam.io.tables import TagTracks, Tracklets
+from optincam.matching.identify import IdentifyConfig, identify, max_overlaps
+from optincam.matching.likelihood import (
+    evidence_weights,
+    people_area_m2,
+    residual_loglik,
+    tag_states_at,
+)
+from optincam.matching.model import (
+    CarrierModelConfig,
+    FrameIndex,
+    _backward,
+    _forward,
+    _step,
+    carrier_posteriors,
+)
+from optincam.matching.paper import match_paper
+
+# ------------------------------------------------------------------ helpers
+
+
+def _tags(t: np.ndarray, xy: np.ndarray, tag: str = "a", sd: float = 0.12) -> TagTracks:
+    n = len(t)
+    return TagTracks(t_s=t, tag_id=np.full(n, tag), xyz_world_m=np.column_stack([xy, np.ones(n)]),
+                     cov_xy_m2=np.tile(np.eye(2) * sd ** 2, (n, 1, 1)), nlos=np.zeros(n, int))
+
+
+def _tracklets(tracks: dict[int, tuple[np.ndarray, np.ndarray]], dt: float = 0.1
+               ) -> Tracklets:
+    """tracks: id -> (frame indices, (n, 2) ground positions); boxes apart (no overlap)."""
+    fr, tid, xy = [], [], []
+    for k, (f, p) in tracks.items():
+        fr.append(f)
+        tid.append(np.full(len(f), k))
+        xy.append(p)
+    fr, tid, xy = np.concatenate(fr), np.concatenate(tid), np.concatenate(xy)
+    x0 = tid * 100.0
+    boxes = np.column_stack([x0, np.zeros(len(fr)), x0 + 50, np.full(len(fr), 150.0)])
+    return Tracklets(frame=fr, t_s=fr * dt, track_id=tid, xyxy=boxes, score=np.ones(len(fr)),
+                     xy_world_m=xy, ground_cov_m2=np.tile(np.eye(2) * 0.1 ** 2, (len(fr), 1, 1)))
+
+
+def _ou(n: int, dt: float, sd: float, tau: float, rng: np.random.Generator) -> np.ndarray:
+    a = np.exp(-dt / tau)
+    out = np.zeros((n, 2))
+    out[0] = rng.normal(0, sd, 2)
+    for i in range(1, n):
+        out[i] = a * out[i - 1] + rng.normal(0, sd * np.sqrt(1 - a * a), 2)
+    return out
+
+
+# ------------------------------------------------------------------ the HMM itself
+
+
+def _small_index(cfg: CarrierModelConfig) -> FrameIndex:
+    rows = [(f * 0.5, 1, (f * 0.5, 0.0)) for f in range(0, 4)]
+    rows += [(f * 0.5, 2, (5.0, 0.0)) for f in range(2, 7)]
+    rows += [(f * 0.5, 3, (2.0 + (f - 5) * 0.3, 0.2)) for f in range(5, 8)]
+    t = np.array([r[0] for r in rows])
+    tr = np.array([r[1] for r in rows])
+    xy = np.array([r[2] for r in rows], float)
+    return FrameIndex.build(t, tr, xy, cfg.link_window_s)
+
+
+def _brute(ix, T, E, p0, upto):
+    n = np.diff(ix.start)
+    marg = [np.zeros(n[f] + 1) for f in range(len(ix.t_s))]
+    for path in itertools.product(*[range(n[f] + 1) for f in range(upto + 1)]):
+        w = p0[path[0]] * E[0][path[0]]
+        for f in range(1, upto + 1):
+            w *= T[f - 1][path[f - 1], path[f]] * E[f][path[f]]
+        for f in range(upto + 1):
+            marg[f][path[f]] += w
+    return [m / m.sum() if m.sum() > 0 else m for m in marg]
+
+
+def test_transitions_conserve_mass_and_backward_is_their_transpose():
+    cfg = CarrierModelConfig(leave_rate_per_s=0.3, enter_rate_per_s=0.2, link_window_s=1.6)
+    ix = _small_index(cfg)
+    assert ix.pending.any(), "track 1 must have pending states (the link case)"
+    n = np.diff(ix.start)
+    rng = np.random.default_rng(0)
+    for f in range(len(ix.t_s) - 1):
+        s = _step(ix, f, cfg)
+        M = np.stack([_forward(np.eye(n[f] + 1)[i], s, n[f + 1]) for i in range(n[f] + 1)])
+        np.testing.assert_allclose(M.sum(1), 1.0)
+        assert (M >= -1e-12).all()
+        v = rng.random(n[f + 1] + 1)
+        np.testing.assert_allclose(_backward(v, s, n[f]), M @ v)
+
+
+@pytest.mark.parametrize("lag", [None, 0.0, 1.0])
+def test_posteriors_equal_brute_force_enumeration(lag):
+    cfg = CarrierModelConfig(leave_rate_per_s=0.3, enter_rate_per_s=0.2, link_window_s=1.6)
+    ix = _small_index(cfg)
+    F, n = len(ix.t_s), np.diff(ix.start)
+    rng = np.random.default_rng(1)
+    T = []
+    for f in range(F - 1):
+        s = _step(ix, f, cfg)
+        T.append(np.stack([_forward(np.eye(n[f] + 1)[i], s, n[f + 1])
+                           for i in range(n[f] + 1)]))
+    ll, lln = rng.normal(0, 1, len(ix.row)), rng.normal(0, 1, F)
+    ll[ix.pending] = np.nan  # pending states score as untracked
+    E = [np.exp(np.r_[np.where(np.isfinite(ll[ix.rows(f)]), ll[ix.rows(f)], lln[f]), lln[f]])
+         for f in range(F)]
+    p0 = np.r_[np.where(ix.pending[ix.rows(0)], 0, cfg.enter_new), 1.0]
+    p0 = p0 / p0.sum()
+    post, pn = carrier_posteriors(ix, ll, lln, cfg, lag)
+    for f in range(F):
+        upto = F - 1 if lag is None else \
+            int(np.searchsorted(ix.t_s, ix.t_s[f] + lag + 1e-9, side="right") - 1)
+        np.testing.assert_allclose(np.r_[post[ix.rows(f)], pn[f]],
+                                   _brute(ix, T, E, p0, upto)[f], atol=1e-10)
+
+
+def test_a_link_carries_the_carrier_across_a_tracker_cut():
+    """Track 1 ends; track 2 begins 1 s later where 1 ended; the tag says nothing in the
+    gap and little after it: the link alone should favour track 2 over a far newcomer."""
+    cfg = CarrierModelConfig()
+    f1, f2, f3 = np.arange(0, 30), np.arange(40, 60), np.arange(40, 60)
+    tr = _tracklets({1: (f1, np.column_stack([f1 * 0.1, np.zeros(30)])),
+                     2: (f2, np.column_stack([4.0 + (f2 - 40) * 0.1, np.zeros(20)])),
+                     3: (f3, np.column_stack([4.0 + (f3 - 40) * 0.1, np.full(20, 6.0)]))})
+    ix = FrameIndex.build(tr.t_s, tr.track_id, tr.xy_world_m, cfg.link_window_s)
+    ll = np.full(len(ix.row), np.nan)
+    ll[(ix.track == 1) & ~ix.pending] = 2.0  # evidence for track 1 only
+    post, _ = carrier_posteriors(ix, ll, np.zeros(len(ix.t_s)), cfg, None)
+    first2 = np.flatnonzero((ix.track == 2) & ix.born)[0]
+    first3 = np.flatnonzero((ix.track == 3) & ix.born)[0]
+    assert post[first2] > 5 * post[first3]
+    no_link = CarrierModelConfig(link_window_s=0.0)
+    ix0 = FrameIndex.build(tr.t_s, tr.track_id, tr.xy_world_m, 0.0)
+    ll0 = np.full(len(ix0.row), np.nan)
+    ll0[ix0.track == 1] = 2.0
+    post0, _ = carrier_posteriors(ix0, ll0, np.zeros(len(ix0.t_s)), no_link, None)
+    assert post[first2] > post0[np.flatnonzero((ix0.track == 2) & ix0.born)[0]] + 0.2
+
+
+# ------------------------------------------------------------------ likelihood pieces
+
+
+def test_outlier_residual_keeps_a_bounded_cost_and_a_low_inlier_probability():
+    m = ErrorModel(outlier_share=0.05, outlier_sd_m=2.0)
+    d = np.array([[0.1, 0.0], [3.0, 0.0], [10.0, 0.0]])
+    ll, inl = residual_loglik(d, np.tile(np.eye(2) * 0.01, (3, 1, 1)), m)
+    assert inl[0] > 0.99 and inl[1] < 0.01
+    gauss_only, _ = residual_loglik(d, np.tile(np.eye(2) * 0.01, (3, 1, 1)),
+                                    ErrorModel(outlier_share=0.0))
+    assert ll[2] > gauss_only[2] + 100  # heavy tail: a gross error cannot sink a pair
+    ll_nan, inl_nan = residual_loglik(np.full((1, 2), np.nan), np.eye(2)[None], m)
+    assert np.isnan(ll_nan[0]) and inl_nan[0] == pytest.approx(0.95)
+
+
+def test_evidence_weights_count_one_piece_per_correlation_time():
+    t = np.arange(0, 10, 0.1)
+    w = evidence_weights(t, 2.0)
+    assert w.sum() == pytest.approx(10 / 2.0, rel=0.02)
+    assert evidence_weights(np.arange(0, 10, 3.0), 2.0).max() == 1.0
+
+
+def test_causal_tag_states_never_look_ahead():
+    t = np.array([0.0, 1.0, 2.0])
+    xy = np.array([[0.0, 0], [1, 0], [2, 0]])
+    cov = np.tile(np.eye(2), (3, 1, 1))
+    q = np.array([0.5, 1.5, 2.5, 4.0])
+    off, _ = tag_states_at(t, xy, cov, q, 1.0, causal=False)
+    on, _ = tag_states_at(t, xy, cov, q, 1.0, causal=True)
+    np.testing.assert_allclose(off[:2, 0], [0.5, 1.5])
+    assert np.isnan(off[2:]).all()
+    np.testing.assert_allclose(on[:3, 0], [0.0, 1.0, 2.0])
+    assert np.isnan(on[3]).all()
+
+
+def test_people_area_is_causal_and_floored():
+    t = np.array([0.0, 1.0, 2.0])
+    xy = np.array([[0.0, 0.0], [1.0, 1.0], [10.0, 5.0]])
+    a_on = people_area_m2(t, xy, t, causal=True)
+    a_off = people_area_m2(t, xy, t, causal=False)
+    np.testing.assert_allclose(a_on, [4.0, 4.0, 50.0])
+    np.testing.assert_allclose(a_off, 50.0)
+
+
+# ------------------------------------------------------------------ decisions
+
+
+def test_correlated_offset_carrier_shown_bystander_never():
+    """The real-world failure (issue): the tag's error a 0.3 m offset correlated over
+    10 s plus white noise, the filter's covariance 0.12 m; a bystander 3 m away."""
+    rng = np.random.default_rng(7)
+    dt, n = 0.1, 600
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 20, n), np.full(n, 5.0)])
+    tag = car + _ou(n, dt, 0.3, 10.0, rng) + rng.normal(0, 0.05, (n, 2))
+    tags = _tags(f * dt, tag, sd=0.12)
+    tr = _tracklets({1: (f, car), 2: (f, car + [0.0, 3.0])})
+    for lag in (None, 1.0):
+        ids = identify(tags, tr, ErrorModel(), IdentifyConfig(), lag)
+        shown = ids.tag_id == "a"
+        assert shown[tr.track_id == 1].mean() >= 0.95, lag
+        assert not shown[tr.track_id == 2].any(), lag
+
+
+def test_online_decisions_never_change_when_the_input_is_truncated():
+    rng = np.random.default_rng(3)
+    dt, n = 0.1, 300
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 10, n), np.full(n, 5.0)])
+    other = np.column_stack([np.linspace(10, 0, n), np.full(n, 5.5)])
+    tag = car + _ou(n, dt, 0.3, 5.0, rng) + rng.normal(0, 0.1, (n, 2))
+    tags = _tags(f * dt, tag)
+    tr = _tracklets({1: (f[:120], car[:120]), 2: (f[130:], car[130:]), 3: (f, other)})
+    lag = 1.0
+    full = identify(tags, tr, ErrorModel(), IdentifyConfig(), lag)
+    for cut_s in (8.0, 15.0, 22.0):
+        keep = tr.t_s <= cut_s + 1e-9
+        part = identify(tags.select(tags.t_s <= cut_s + 1e-9), tr.select(keep),
+                        ErrorModel(), IdentifyConfig(), lag)
+        early = part.t_s <= cut_s - lag - 1e-9
+        np.testing.assert_array_equal(part.tag_id[early], full.tag_id[keep][early])
+        np.testing.assert_allclose(part.confidence[early], full.confidence[keep][early])
+
+
+def test_one_track_never_carries_two_tags_and_a_tag_one_track_per_frame():
+    rng = np.random.default_rng(5)
+    dt, n = 0.1, 300
+    f = np.arange(n)
+    p1 = np.column_stack([np.linspace(0, 10, n), np.full(n, 5.0)])
+    p2 = p1 + [0.0, 0.6]  # walking together
+    tags = _tags(np.r_[f, f] * dt, np.r_[p1 + rng.normal(0, 0.2, (n, 2)),
+                                        p2 + rng.normal(0, 0.2, (n, 2))])
+    tags = TagTracks(t_s=tags.t_s, tag_id=np.r_[np.full(n, "a"), np.full(n, "b")],
+                     xyz_world_m=tags.xyz_world_m, cov_xy_m2=tags.cov_xy_m2, nlos=tags.nlos)
+    tr = _tracklets({1: (f, p1), 2: (f, p2)})
+    ids = identify(tags, tr, ErrorModel(), IdentifyConfig(), None)
+    for fr in np.unique(ids.frame):
+        sel = ids.frame == fr
+        shown = ids.tag_id[sel][ids.tag_id[sel] != ""]
+        assert len(shown) == len(set(shown))
+    assert (ids.tag_id[tr.track_id == 1] != "b").all()
+    assert (ids.tag_id[tr.track_id == 2] != "a").all()
+
+
+def test_reveal_rule_is_the_posterior_threshold_and_confidence_is_the_posterior():
+    rng = np.random.default_rng(2)
+    n = 200
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 8, n), np.zeros(n)])
+    tags = _tags(f * 0.1, car + rng.normal(0, 0.2, (n, 2)))
+    tr = _tracklets({1: (f, car), 2: (f, car + [0.0, 1.0])})
+    for thr in (0.6, 0.9, 0.999):
+        ids = identify(tags, tr, ErrorModel(), IdentifyConfig(reveal_posterior=thr), None)
+        shown = ids.tag_id != ""
+        assert (ids.confidence[shown] >= thr).all()
+        reason = ids.extra["mask_reason"]
+        assert (ids.confidence[~shown & (reason == "not_confident")] < thr).all()
+        assert set(reason[shown]) <= {""}
+
+
+def test_no_calibration_and_no_tag_data_mask_everyone_with_their_reason():
+    n = 50
+    f = np.arange(n)
+    tr = _tracklets({1: (f, np.zeros((n, 2)))})
+    ids = identify(_tags(f * 0.1, np.zeros((n, 2))), tr, None, IdentifyConfig(), None)
+    assert (ids.tag_id == "").all() and set(ids.extra["mask_reason"]) == {"no_calibration"}
+    late = _tags(np.array([100.0, 100.1]), np.zeros((2, 2)))  # the tag never near the rows
+    ids = identify(late, tr, ErrorModel(), IdentifyConfig(), None)
+    assert (ids.tag_id == "").all() and set(ids.extra["mask_reason"]) == {"no_tag_data"}
+
+
+def test_box_overlaps_are_per_frame():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [50, 0, 60, 10], [0, 0, 10, 10.0]])
+    tr = Tracklets(frame=np.array([0, 0, 0, 1]), t_s=np.array([0, 0, 0, 0.1]),
+                   track_id=np.array([1, 2, 3, 1]), xyxy=boxes, score=np.ones(4),
+                   xy_world_m=np.zeros((4, 2)))
+    iou = max_overlaps(tr)
+    np.testing.assert_allclose(iou, [9 / 11, 9 / 11, 0.0, 0.0])
+
+
+def test_paper_baseline_assigns_the_near_tracklet_and_respects_c_th():
+    rng = np.random.default_rng(4)
+    n = 100
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 5, n), np.zeros(n)])
+    tags = _tags(f * 0.1, car + rng.normal(0, 0.05, (n, 2)), sd=0.2)
+    tr = _tracklets({1: (f, car), 2: (f, car + [0.0, 3.0])})
+    ids = match_paper(tags, tr, MatchingParams(c_th=1.5, u_th=1.5))
+    assert (ids.tag_id[tr.track_id == 1] == "a").all()
+    assert (ids.tag_id[tr.track_id == 2] == "").all()
+    strict = match_paper(tags, tr, MatchingParams(c_th=1e-3, u_th=1.5))
+    assert (strict.tag_id == "").all()
+    online = match_paper(tags, tr, MatchingParams(), online_delay_s=0.0)
+    assert (online.tag_id[tr.track_id == 2] == "").all()
+    assert (online.tag_id[tr.track_id == 1] == "a").mean() > 0.9
