@@ -76,6 +76,7 @@ from typing import TypeVar
 
 import numpy as np
 
+from optincam.calibration.calibrate import walk_error_model
 from optincam.calibration.camera_track import (
     interpolate_rows,
     smooth_track,
@@ -88,7 +89,7 @@ from optincam.config import RunConfig
 from optincam.evaluation.metrics import EvaluationConfig, evaluate_identities
 from optincam.io.calibration import Calibration
 from optincam.io.tables import GroundTruth
-from optincam.pipeline import run_recording
+from optincam.pipeline import load_nlos_detector, run_recording
 from optincam.sim import SceneConfig, simulate, simulate_calibration_walk
 from optincam.uwb.nlos import LightGbmNlosDetector
 from optincam.uwb.tracker import UwbTrackerConfig
@@ -166,26 +167,65 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
     return cal, info
 
 
+def randomised_settings(seed: int) -> dict:
+    """The simulator settings ``--randomise`` draws for a scene (from their own generator,
+    seeded by the scene's seed: the scene's own draws are unchanged): how easily bodies
+    block the UWB path (NLoS share ~20-70 % in crowds), a correlated offset of the tag
+    measurements (0-0.4 m per axis, 3-20 s), and how often the detector misses people
+    (the person tracker's cut rate)."""
+    r = np.random.default_rng([seed, 7])
+    return {"block_chord_m": float(r.uniform(0.01, 0.2)),
+            "offset_sd_m": float(r.uniform(0.0, 0.4)),
+            "offset_tau_s": float(r.uniform(3.0, 20.0)),
+            "max_recall": float(r.uniform(0.85, 0.98)),
+            "spell_strength": float(r.uniform(0.5, 0.9))}
+
+
+def scene_config(n_people: int, n_tags: int, seconds: float, fps: float,
+                 settings: dict | None = None) -> SceneConfig:
+    """The scene's configuration, with :func:`randomised_settings` applied if given."""
+    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds, fps=fps,
+                      dt_s=min(SceneConfig.dt_s, 0.5 / fps))
+    if settings:
+        cfg = replace(cfg, uwb=replace(cfg.uwb, block_chord_m=settings["block_chord_m"],
+                                       offset_sd_m=settings["offset_sd_m"],
+                                       offset_tau_s=settings["offset_tau_s"]),
+                      detector=replace(cfg.detector, max_recall=settings["max_recall"],
+                                       spell_strength=settings["spell_strength"]))
+    return cfg
+
+
 def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir: Path,
                   budget: int = 240, fps: float = 10.0, video: bool = False,
-                  c_th: float | None = None) -> tuple[np.random.Generator, dict]:
+                  c_th: float | None = None, randomise: bool = False
+                  ) -> tuple[np.random.Generator, dict]:
     """Simulate a scene (``rec_dir``, with ``video.mp4`` only if ``video``) and its walk,
     and write its ``calibration.json`` (:func:`true_geometry_calibration`; with ``c_th``,
-    that matching cost threshold instead of the default). The video takes no random
-    draws: the scene is the same either way.
+    that matching cost threshold instead of the default; the matcher's error model fitted
+    on the walk, :func:`~optincam.calibration.calibrate.walk_error_model`). The video
+    takes no random draws: the scene is the same either way. With ``randomise`` the
+    simulator's settings are drawn per scene (:func:`randomised_settings`).
 
     Returns:
         ``(rng, info)``: the scene's generator, after these draws, and the calibration
         info.
     """
     rng = np.random.default_rng(seed)
-    cfg = SceneConfig(n_people=n_people, n_tags=n_tags, duration_s=seconds, fps=fps,
-                      dt_s=min(SceneConfig.dt_s, 0.5 / fps))
+    settings = randomised_settings(seed) if randomise else None
+    cfg = scene_config(n_people, n_tags, seconds, fps, settings)
     scene = simulate(cfg, rng)
     walk = simulate_calibration_walk(cfg, rng, 20.0, layout=scene.layout)
     scene.write(rec_dir, video=video)
     calib, info = true_geometry_calibration(walk, scene.calibration, rng,
                                             rec_dir / "nlos_model.json", budget)
+    if settings:
+        info["settings"] = settings
+    # the matcher's error model, fitted on the walk as optincam calibrate does
+    walk_tracks = track_people(walk.detections, walk.frames, config=PersonTrackerConfig())
+    em = walk_error_model(walk, calib, walk_tracks, walker_heads(walk_tracks, 5),
+                          load_nlos_detector(calib))
+    if em is not None:
+        calib = calib.with_(error_model=em)
     if c_th is not None:
         calib = calib.with_(matching=replace(calib.matching, c_th=float(c_th)))
     calib.to_json(rec_dir / "calibration.json")
@@ -211,11 +251,13 @@ def _mean_fraction(fractions: dict[str, float | None]) -> float | None:
 def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
              delays: tuple[float, ...] = DELAYS, budget: int = 240,
              config_path: str | None = None, fps: float = 10.0,
-             video: bool = False, c_th: float | None = None) -> dict[str, dict]:
+             video: bool = False, c_th: float | None = None,
+             randomise: bool = False) -> dict[str, dict]:
     """Simulate one scene and its walk, calibrate, run offline and online at each delay
     (with ``video``, the runs use the clothes' colour: ``RunConfig.appearance``)."""
     rec = work / f"rec_{n_people}_{n_tags}_{seed}"
-    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps, video, c_th)
+    _, info = prepare_scene(n_people, n_tags, seed, seconds, rec, budget, fps, video, c_th,
+                            randomise)
     gt = GroundTruth.from_csv(rec / "gt.csv")
     out: dict[str, dict] = {"calibration": info}
     base = RunConfig.from_json(config_path) if config_path else RunConfig()
@@ -240,10 +282,10 @@ def run_case(n_people: int, n_tags: int, seed: int, seconds: float, work: Path,
 
 
 def _job(args: tuple) -> tuple[tuple[int, int], dict]:
-    n, k, seed, seconds, tmp, budget, config_path, fps, video, c_th = args
+    n, k, seed, seconds, tmp, budget, config_path, fps, video, c_th, randomise = args
     with tempfile.TemporaryDirectory(dir=tmp) as work:
         return (n, k), run_case(n, k, seed, seconds, Path(work), DELAYS, budget, config_path,
-                                fps, video, c_th)
+                                fps, video, c_th, randomise)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -266,13 +308,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--c-th", type=float, default=None,
                    help="matching cost threshold written into every scene's calibration "
                         "(default: MatchingParams' 1.5, the paper's)")
+    p.add_argument("--randomise", action="store_true",
+                   help="draw the simulator's NLoS, tag-offset and detector settings per "
+                        "scene (randomised_settings)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     table: dict[tuple[int, int], dict[str, list[dict]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = str(Path(args.config).resolve()) if args.config else None
         jobs = [(n, k, 1000 + 97 * n + 13 * k + s, args.seconds, tmp, args.budget, cfg,
-                 args.fps, args.video, args.c_th) for n, k in CASES
+                 args.fps, args.video, args.c_th, args.randomise) for n, k in CASES
                 for s in range(args.seeds)]
         results = run_jobs(_job, jobs, args.workers)
     for (n, k), r in results:
@@ -345,6 +390,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.mean([mean(mode, 'recall_box', n, k) for n, k in CASES]):.4f}")
         print(f"max_mis_{label}_person_boxes_only: "
               f"{max(mean(mode, 'mis_box', n, k) for n, k in CASES):.4f}")
+    # the worst scene (not case mean) of every mode: its wrong-person share
+    for mode in ["offline"] + [f"online_{d:g}" for d in DELAYS]:
+        per = [(v["mis"], v["recall"]) for c in CASES for v in table[c][mode]]
+        print(f"worst_scene_mis_{mode}: {max(m for m, _ in per):.4f}")
+        print(f"worst_scene_recall_{mode}: {min(r for _, r in per):.4f}")
     for d in DELAYS:
         r = np.mean([mean(f"online_{d:g}", "recall", n, k) for n, k in CASES])
         m = np.mean([mean(f"online_{d:g}", "mis", n, k) for n, k in CASES])

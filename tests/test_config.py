@@ -13,7 +13,7 @@ from optincam.io.errors import InputFileError
 def test_round_trip_of_defaults():
     d = to_dict(RunConfig())
     assert set(d) == {"uwb", "person_tracking", "appearance", "ground", "matching", "masking",
-                      "online"}
+                      "online", "matcher", "identify"}
     assert from_dict(RunConfig, json.loads(json.dumps(d))) == RunConfig()
 
 

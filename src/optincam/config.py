@@ -180,7 +180,7 @@ class RunConfig:
     #: settings in ``identify``), ``paper`` (the paper's program, Eq. 2-5, with the
     #: calibration's ``c_th``/``u_th``) or ``rules`` (the assignment with privacy rules,
     #: settings in ``matching``).
-    matcher: str = "rules"
+    matcher: str = "model"
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
 
     def __post_init__(self) -> None:

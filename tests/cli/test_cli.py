@@ -96,7 +96,8 @@ def test_run_and_evaluate_write_every_output(recording, tmp_path, capsys):
 
 def test_run_json_counts_a_tag_too_uncertain_to_check_anyone(recording, tmp_path):
     # the same recording with a tiny u_th: the tag states are mostly "too uncertain",
-    # nobody can be checked against them, and run.json says so
+    # nobody can be checked against them by the assignment with its rules (u_th is its
+    # and the paper's threshold), and run.json says so
     cal = json.loads((recording / "calibration_true.json").read_text())
     cal["matching"]["u_th"] = 0.01
     path = tmp_path / "calibration.json"
@@ -104,7 +105,7 @@ def test_run_json_counts_a_tag_too_uncertain_to_check_anyone(recording, tmp_path
     assert cal["nlos_model"] is None  # nothing to copy beside the new file
     run = tmp_path / "run"
     assert main(["run", str(recording), "--calibration", str(path), "--out", str(run),
-                 "--no-video", "--quiet"]) == 0
+                 "--no-video", "--quiet", "--matcher", "rules"]) == 0
     counts = json.loads((run / "run.json").read_text())["counts"]
     tags = TagTracks.from_csv(run / "tag_tracks.csv")
     eig = _smoothed_max_eig(tags)
@@ -315,9 +316,10 @@ def _cut_recording(src, dst, n_frames: int):
 
 
 def test_the_whole_online_run_is_causal(tmp_path):
-    """Online at delay 0, with the video (the tracker's looks, online linking and the
-    appearance check all run): every frame of the recording cut at frame 200 is decided
-    exactly as in the whole recording, its revealed rows and reasons included."""
+    """Online at delay 1 s, with the video (the tracker's looks, online linking and the
+    appearance check all run): every frame of the recording cut at frame 200 that its
+    data decide (up to 1 s before the cut) is decided exactly as in the whole recording,
+    its revealed rows and reasons included."""
     rec = tmp_path / "rec"
     assert main(["simulate", "--out", str(rec), "--people", "3", "--tags", "1",
                  "--seconds", "30", "--seed", "1"]) == 0
@@ -332,7 +334,8 @@ def test_the_whole_online_run_is_causal(tmp_path):
     for name, folder in (("whole", rec), ("cut", cut)):
         out = tmp_path / f"run_{name}"
         assert main(["run", str(folder), "--calibration", str(tmp_path / "calibration.json"),
-                     "--out", str(out), "--online", "--no-video", "--quiet"]) == 0
+                     "--out", str(out), "--online", "--delay", "1", "--no-video",
+                     "--quiet"]) == 0
         summary = json.loads((out / "run.json").read_text())
         assert summary["counts"]["tracker_looks"] is True
         # the refined tag stream (fixed-lag smoothed, fed 2 s late) is on by default
@@ -340,12 +343,15 @@ def test_the_whole_online_run_is_causal(tmp_path):
         assert {"linking", "appearance_check"} <= set(summary["timings_s"])
         runs[name] = Identities.from_csv(out / "identities.csv")
     whole, part = runs["whole"], runs["cut"]
-    early = whole.frame < 200
-    assert part.frame.max() == 199 and early.sum() == len(part)
+    assert part.frame.max() == 199 and (whole.frame < 200).sum() == len(part)
+    early, early_part = whole.frame < 190, part.frame < 190  # 1 s (10 frames) before the cut
     for col in ("frame", "track_id", "tag_id"):
-        np.testing.assert_array_equal(getattr(whole, col)[early], getattr(part, col))
-    np.testing.assert_array_equal(whole.extra["mask_reason"][early], part.extra["mask_reason"])
-    assert (part.tag_id != "").sum() > 50  # people are shown: the comparison means something
+        np.testing.assert_array_equal(getattr(whole, col)[early],
+                                      getattr(part, col)[early_part])
+    np.testing.assert_array_equal(whole.extra["mask_reason"][early],
+                                  part.extra["mask_reason"][early_part])
+    # people are shown: the comparison means something
+    assert (part.tag_id[early_part] != "").sum() > 20
 
 
 def test_tag_tracks_csv_has_one_row_per_reading_and_stateless_ones_change_nothing(

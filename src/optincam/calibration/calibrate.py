@@ -476,8 +476,12 @@ def walk_error_model(recording: Recording, calib: Calibration, tracklets: object
     (the head track's rows) with ground positions as a run makes them
     (``RunConfig().ground``). None where the walk has too few residuals."""
     from optincam.config import RunConfig
-    from optincam.matching.costs import ground_covariances, tag_arrays
-    from optincam.matching.identify import IdentifyConfig
+    from optincam.matching.costs import (
+        finite_difference_velocity,
+        ground_covariances,
+        tag_arrays,
+    )
+    from optincam.matching.identify import VELOCITY_HALF_S, IdentifyConfig
     from optincam.matching.likelihood import tag_states_at
     from optincam.uwb import track_tags
     from optincam.vision.ground import ground_positions
@@ -497,8 +501,13 @@ def walk_error_model(recording: Recording, calib: Calibration, tracklets: object
     xy_t, cov_t = tag_states_at(t, xy, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
                                 causal=False)
     d = xy_t - rows.xy_world_m[idx]
-    c = cov_t + ground_covariances(rows, IdentifyConfig().default_ground_var_m2)[idx]
-    return fit_error_model(rows.t_s[idx], d, c)
+    cam = ground_covariances(rows, IdentifyConfig().default_ground_var_m2)[idx]
+    half = VELOCITY_HALF_S
+    v_rows = finite_difference_velocity(rows.t_s, rows.xy_world_m, rows.track_id, half)[idx]
+    v_tag = finite_difference_velocity(t, xy, np.zeros(len(t)), half)
+    v_t, _ = tag_states_at(t, v_tag, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
+                           causal=False)
+    return fit_error_model(rows.t_s[idx], d, cov_t, cam, v_t - v_rows)
 
 
 @dataclass(frozen=True)
@@ -643,6 +652,8 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
     em = written.error_model
     extra = (f"\n  error model (matcher): inlier sd {math.hypot(em.white_sd_m, em.offset_sd_m):.3f}"
              f" m beyond the states' covariances, outliers {em.outlier_share:.1%} "
-             f"(+{em.outlier_sd_m:.2f} m), correlation time {em.correlation_s:.2f} s"
+             f"(+{em.outlier_sd_m:.2f} m), correlation time {em.correlation_s:.2f} s, "
+             f"velocity sd {em.velocity_sd_mps:.2f} m/s, tag covariance x"
+             f"{em.tag_cov_scale:.2f}"
              if em is not None else "\n  error model (matcher): too few residuals; defaults")
     return written, report.summary() + extra + f"\n  wrote {out_path}"

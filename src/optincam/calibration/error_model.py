@@ -6,11 +6,14 @@ states (as a run makes them: the UWB tracker with the calibration just fitted, i
 smoothed states) and the walker's ground positions (as a run makes them) are samples of
 exactly what :mod:`optincam.matching.likelihood` models:
 
-* the inliers' per-axis sd beyond the states' own covariances, ``outlier_share`` and
-  ``outlier_sd_m``: by maximum likelihood under the model itself;
+* the inliers' per-axis sd beyond the states' own covariances, ``outlier_share``,
+  ``outlier_sd_m`` and ``tag_cov_scale`` (how far the tag filter's covariance over- or
+  understates its error): by maximum likelihood under the model itself;
 * ``white_sd_m`` and ``offset_sd_m``: that inlier variance split by the frame-to-frame
   differences (half their variance beyond the states' covariances is the part that
   changes each frame; the rest persists);
+* ``velocity_sd_mps``: the robust spread of the velocity residuals (tag against walker,
+  each a difference of positions over 1 s, as the matcher makes them);
 * ``correlation_s``: the integrated autocorrelation time of the inlier residuals
   (``dt (1 + 2 sum_k rho_k)``, summed until the autocorrelation first drops below zero):
   ``T / correlation_s`` is their effective number of independent samples.
@@ -46,7 +49,7 @@ def integrated_autocorrelation_s(t_s: np.ndarray, x: np.ndarray) -> float:
     out = []
     for c in range(x.shape[1]):
         v = x[:, c] - x[:, c].mean()
-        var = float(v @ v) / len(v)
+        var = float(v @ v) / len(v) if len(v) else 0.0
         if var <= 0:
             continue
         s = 0.0
@@ -59,55 +62,79 @@ def integrated_autocorrelation_s(t_s: np.ndarray, x: np.ndarray) -> float:
     return float(np.mean(out)) if out else dt
 
 
-def _neg_loglik(theta: np.ndarray, d: np.ndarray, cov: np.ndarray) -> float:
-    """Negative log-likelihood of residuals under the model with per-axis inlier sd
-    ``exp(theta[0])`` beyond ``cov``, outliers ``exp(theta[1])`` wider, share
-    ``sigmoid(theta[2])``."""
+def _model(theta: np.ndarray, **kw: float) -> ErrorModel:
+    """The model of the log-parameters ``theta``: per-axis inlier sd beyond the
+    covariances ``exp(theta[0])``, the outliers' extra sd ``exp(theta[1])``, their share
+    ``0.5 sigmoid(theta[2])`` (outliers are the minority), the tag covariance's scale
+    ``exp(theta[3])``."""
+    sd = math.exp(theta[0])
+    return ErrorModel(white_sd_m=sd / math.sqrt(2), offset_sd_m=sd / math.sqrt(2),
+                      outlier_sd_m=math.exp(theta[1]),
+                      outlier_share=0.5 / (1.0 + math.exp(-theta[2])),
+                      tag_cov_scale=math.exp(theta[3]), **kw)
+
+
+def _neg_loglik(theta: np.ndarray, d: np.ndarray, cov_tag: np.ndarray, cov_cam: np.ndarray
+                ) -> float:
+    """Negative log-likelihood of the residuals under :func:`_model` of ``theta``."""
     from optincam.matching.likelihood import residual_loglik
 
-    sd, extra = math.exp(theta[0]), math.exp(theta[1])
-    share = 1.0 / (1.0 + math.exp(-theta[2]))
-    m = ErrorModel(white_sd_m=sd / math.sqrt(2), offset_sd_m=sd / math.sqrt(2),
-                   outlier_share=min(share, 0.95), outlier_sd_m=extra)
-    ll, _ = residual_loglik(d, cov, m)
+    if not np.all(np.abs(theta) < 12):
+        return 1e12
+    ll, _ = residual_loglik(d, cov_tag, cov_cam, _model(theta))
     return -float(np.sum(ll))
 
 
-def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov: np.ndarray) -> ErrorModel | None:
+def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov_tag: np.ndarray,
+                    cov_cam: np.ndarray, dv: np.ndarray | None = None) -> ErrorModel | None:
     """Fit the error model on the walk's residuals (module docstring).
 
-    The inlier sd, the outliers' extra sd and their share maximise the model's own
-    likelihood of the residuals (Nelder-Mead on the log-parameters); the inlier variance
-    is then split into the part that changes from frame to frame (half the variance of
-    the inliers' frame-to-frame differences beyond their covariances) and the rest.
+    The inlier sd, the outliers' extra sd and share and the scale of the tag filter's
+    covariance maximise the model's own likelihood of the residuals (Nelder-Mead on the
+    log-parameters); the inlier variance is then split into the part that changes from
+    frame to frame (half the variance of the inliers' frame-to-frame differences beyond
+    their covariances) and the rest.
 
     Args:
         t_s: (n,) times of the walker's rows with a residual, sorted.
         d: (n, 2) residuals tag - walker, m.
-        cov: (n, 2, 2) the states' own covariances (tag's + ground position's).
+        cov_tag: (n, 2, 2) the tag states' covariances.
+        cov_cam: (n, 2, 2) the walker's ground positions' covariances.
+        dv: (n, 2) velocity residuals tag - walker (m/s; NaN where none): their robust
+            per-axis variance (``median |dv|^2 / (2 ln 2)``, the median of a 2-D
+            Gaussian's squared norm being ``2 ln 2 sigma^2``) beyond what the positions'
+            covariances explain (:func:`~optincam.matching.likelihood.velocity_variance`)
+            gives ``velocity_sd_mps``; None: the default.
 
     Returns:
         The fitted model, or None where fewer than :data:`MIN_RESIDUALS` residuals.
     """
     from scipy.optimize import minimize
 
-    from optincam.matching.likelihood import residual_loglik
+    from optincam.matching.identify import VELOCITY_HALF_S
+    from optincam.matching.likelihood import residual_loglik, velocity_variance
 
-    ok = np.isfinite(d).all(1) & np.isfinite(cov).all(axis=(1, 2))
-    t_s, d, cov = t_s[ok], d[ok], cov[ok]
-    if len(d) < MIN_RESIDUALS:
+    ok = np.isfinite(d).all(1) & np.isfinite(cov_tag).all(axis=(1, 2)) \
+        & np.isfinite(cov_cam).all(axis=(1, 2))
+    if ok.sum() < MIN_RESIDUALS:
         return None
+    if dv is not None:
+        dv = dv[ok]
+    t_s, d, cov_tag, cov_cam = t_s[ok], d[ok], cov_tag[ok], cov_cam[ok]
     d = d - np.median(d, axis=0)  # a constant offset is the pose fit's, not the matcher's
-    theta0 = np.array([math.log(0.2), math.log(1.0), -3.0])
-    res = minimize(_neg_loglik, theta0, args=(d, cov), method="Nelder-Mead",
-                   options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 400})
-    sd = max(math.exp(res.x[0]), SD_FLOOR_M * math.sqrt(2))
-    extra = max(math.exp(res.x[1]), SD_FLOOR_M)
-    share = float(min(1.0 / (1.0 + math.exp(-res.x[2])), 0.95))
-    probe = ErrorModel(white_sd_m=sd / math.sqrt(2), offset_sd_m=sd / math.sqrt(2),
-                       outlier_share=share, outlier_sd_m=extra)
-    _, inlier = residual_loglik(d, cov, probe)
+    theta0 = np.array([math.log(0.2), math.log(1.0), -2.0, 0.0])
+    res = minimize(_neg_loglik, theta0, args=(d, cov_tag, cov_cam), method="Nelder-Mead",
+                   options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 800})
+    theta = res.x.copy()
+    theta[0] = max(theta[0], math.log(SD_FLOOR_M * math.sqrt(2)))
+    theta[1] = max(theta[1], math.log(SD_FLOOR_M))
+    probe = _model(theta)
+    sd = math.hypot(probe.white_sd_m, probe.offset_sd_m)
+    _, inlier = residual_loglik(d, cov_tag, cov_cam, probe)
     inl = inlier > 0.5
+    if inl.sum() < MIN_RESIDUALS // 2:  # no clear inlier majority: take them all
+        inl = np.ones(len(d), bool)
+    cov = probe.tag_cov_scale * cov_tag + cov_cam
     diffs = np.diff(d[inl], axis=0)
     dcov = cov[inl][1:] + cov[inl][:-1]
     white2 = 0.5 * max(float((diffs ** 2).mean() - np.mean(dcov[:, [0, 1], [0, 1]])), 0.0) \
@@ -118,8 +145,25 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov: np.ndarray) -> ErrorMod
     dt = float(np.median(np.diff(t_s)))
     corr = integrated_autocorrelation_s(t_s[inl], d[inl])
     corr = float(np.clip(corr, dt, max(dur / 3.0, dt)))
+    vel_sd = ErrorModel().velocity_sd_mps
+    if dv is not None:
+        okv = np.isfinite(dv).all(1)
+        if okv.sum() >= MIN_RESIDUALS:
+            probe_v = ErrorModel(correlation_s=corr, velocity_sd_mps=SD_FLOOR_M,
+                                 tag_cov_scale=probe.tag_cov_scale)
+            vt, vc = velocity_variance(_axis_var(cov_tag[okv]), _axis_var(cov_cam[okv]),
+                                       probe_v, VELOCITY_HALF_S)
+            seen = float(np.median((dv[okv] ** 2).sum(1))) / (2.0 * math.log(2.0))
+            explained = float(np.median(vt + vc)) - SD_FLOOR_M ** 2
+            vel_sd = max(math.sqrt(max(seen - explained, 0.0)), SD_FLOOR_M)
+    share = probe.outlier_share
     return ErrorModel(white_sd_m=max(math.sqrt(max(white2, 0.0)), SD_FLOOR_M),
                       offset_sd_m=max(math.sqrt(max(offset2, 0.0)), SD_FLOOR_M),
                       correlation_s=corr, outlier_share=max(share, MIN_OUTLIER_SHARE),
-                      outlier_sd_m=max(extra, ErrorModel().outlier_sd_m
-                                       if share < MIN_OUTLIER_SHARE else extra))
+                      outlier_sd_m=max(probe.outlier_sd_m, ErrorModel().outlier_sd_m
+                                       if share < MIN_OUTLIER_SHARE else probe.outlier_sd_m),
+                      velocity_sd_mps=vel_sd, tag_cov_scale=probe.tag_cov_scale)
+
+
+def _axis_var(cov: np.ndarray) -> np.ndarray:
+    return 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])

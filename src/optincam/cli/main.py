@@ -56,6 +56,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise ValueError("--delay applies to --online runs (offline decides from the "
                              "whole recording)")
         config = replace(config, online=replace(config.online, delay_s=args.delay))
+    if args.matcher is not None:
+        config = replace(config, matcher=args.matcher)
     if args.debug_video:
         config = replace(config, masking=replace(config.masking, debug_video=True))
     result = run_recording(args.recording, args.calibration, args.out, online=args.online,
@@ -140,6 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--detector", help="ONNX detector to run on the video "
                                       "(instead of detections.csv)")
     r.add_argument("--config", help="run configuration JSON (see optincam.config)")
+    r.add_argument("--matcher", choices=("model", "paper", "rules"), default=None,
+                   help="who decides the rows: model (the carrier model, default), paper "
+                        "(the paper's program, Eq. 2-5, with the calibration's c_th/u_th) "
+                        "or rules (the assignment with privacy rules)")
     r.add_argument("--debug-video", action="store_true", help="also write debug.mp4")
     r.add_argument("--no-video", action="store_true", help="skip masked.mp4")
     r.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -100,9 +100,14 @@ class ErrorModel:
         outlier_sd_m: Extra per-axis sd of an outlier's residual. Default 2.0 m: an NLoS
             range bias of 1-3 m (the real CIR data's NLoS errors).
         velocity_sd_mps: Per-axis sd of the velocity residual (the tag's and the track's
-            velocities, each a difference of positions over 1 s). Default 0.3 m/s: the
-            difference of two positions 1 s apart, each with ~0.2 m of error that has
-            partly decorrelated over that second.
+            velocities, each a difference of positions over 1 s) beyond what the
+            positions' covariances explain. Default 0.3 m/s: the difference of two
+            positions 1 s apart, each with ~0.2 m of error that has partly decorrelated
+            over that second.
+        tag_cov_scale: The tag filter's ground covariance is multiplied by this in the
+            residual's covariance: how much the filter over- (> 1) or understates (< 1)
+            its own error, measured on the walk. Default 1.0: the filter taken at its
+            word.
     """
 
     white_sd_m: float = 0.15
@@ -111,10 +116,11 @@ class ErrorModel:
     outlier_share: float = 0.05
     outlier_sd_m: float = 2.0
     velocity_sd_mps: float = 0.3
+    tag_cov_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("white_sd_m", "offset_sd_m", "correlation_s", "outlier_sd_m",
-                     "velocity_sd_mps"):
+                     "velocity_sd_mps", "tag_cov_scale"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"error_model.{name} must be positive, got {v}")

@@ -1,15 +1,18 @@
 """Who is shown: the carrier model's posteriors turned into one decision per row.
 
 For every tag the carrier model (:mod:`optincam.matching.model`) gives, in every frame,
-the posterior that each person track carries it. A row shows the carrier when its track
-carries the tag *and* the row's box is on the track's person (not one frame of a box
-that slid onto a neighbour: the row's residual is no outlier, the likelihood's inlier
-probability, untempered); the product of the two is the row's carrier posterior. A row
-is revealed, with tag ``k``, iff its carrier posterior for ``k`` is at least
-``reveal_posterior``: one rule, one knob (two tags can't both pass it on one row, as
-their posteriors over a track sum to at most 1 with the exclusion below).
-``identities.csv``'s ``confidence`` is that posterior (for a masked row, its largest
-over the tags).
+the posterior that each person track carries it. A row is revealed, with tag ``k``, iff
+``k`` is its most probable tag and that posterior is at least ``reveal_posterior``: one
+rule, one knob. ``identities.csv``'s ``confidence`` is that posterior and
+``likely_tag_id`` that tag (for a masked row too).
+
+Two checks on the row itself, not on its track, can still mask it: its box overlaps
+another tracked person's box by more than the detector's NMS IoU (``box_ambiguous``:
+the box is not one person's), or its residual is more likely an outlier than not
+(``row_outlier``: this frame's box slid onto someone else, or the tag's state is grossly
+off). ``mask_reason`` says why a row is masked: ``no_calibration``, ``no_tag_data`` (no
+tag has a state near the row's time), ``not_confident``, ``box_ambiguous``,
+``row_outlier``.
 
 No track carries two tags at once: offline, each tag's emissions are weighed by the
 probability that the row's person is not another tag's carrier (one mean-field pass over
@@ -18,9 +21,8 @@ A tag is in one track at a time by construction (one hidden state per tag).
 
 Offline the posteriors are the whole recording's (forward-backward); online with delay
 ``d`` each frame's are the fixed-lag smoother's over the data up to ``t + d``, the tag
-states being the tag filter's fixed-lag smoothed ones over the same lag: the same
-functions, truncated. ``mask_reason`` says why a row is masked: ``no_calibration``,
-``no_tag_data`` (no tag has a state near the row's time), ``not_confident``.
+states being the tag filter's fixed-lag smoothed ones over the same lag and the track
+velocities backward differences: the same functions, truncated.
 """
 
 from __future__ import annotations
@@ -41,11 +43,16 @@ from optincam.matching.likelihood import (
     residual_loglik,
     tag_states_at,
     velocity_loglik,
+    velocity_variance,
     walking_variance,
 )
-from optincam.matching.model import CarrierModelConfig, FrameIndex, carrier_posteriors
+from optincam.matching.model import (
+    CarrierModelConfig,
+    FrameIndex,
+    carrier_posteriors,
+    transition_steps,
+)
 
-ROW_CHECK = __import__("os").environ.get("ROWCHECK", "1") == "1"
 REASONS = ("", "no_calibration", "no_tag_data", "not_confident", "box_ambiguous",
            "row_outlier")
 
@@ -126,17 +133,25 @@ def row_logliks(tag_tracks: TagTracks, tracklets: Tracklets, ix: FrameIndex,
         vt = finite_difference_velocity(tt, xy, np.zeros(len(tt)), VELOCITY_HALF_S, causal)
         xy_t, cov_t = tag_states_at(tt, xy, cov, t, config.max_tag_gap_s, causal)
         v_t, _ = tag_states_at(tt, vt, cov, t, config.max_tag_gap_s, causal)
-        lk, ik = residual_loglik(xy_t - xy_row, cov_t + cov_row, model)
+        lk, ik = residual_loglik(xy_t - xy_row, cov_t, cov_row, model)
         # co-motion: a row without its own velocity scores the tag's as "untracked" does
-        v_none_rows = none_velocity_loglik(v_t, walk[frame_of], model)
-        lv = velocity_loglik(v_t - v_row, model)
+        var_tv, var_cv = velocity_variance(_axis_var(cov_t), _axis_var(cov_row), model,
+                                           VELOCITY_HALF_S)
+        v_none_rows = none_velocity_loglik(v_t, walk[frame_of], var_tv)
+        lv = velocity_loglik(v_t - v_row, var_tv + var_cv, model)
         lv = np.where(np.isfinite(lv), lv, v_none_rows)
         ll[k, real] = w[frame_of] * (lk + np.where(np.isfinite(lv), lv, 0.0))
         inlier[k, real] = ik
-        v_f, _ = tag_states_at(tt, vt, cov, ix.t_s, config.max_tag_gap_s, causal)
-        lvn = none_velocity_loglik(v_f, walk, model)
+        v_f, cov_f = tag_states_at(tt, vt, cov, ix.t_s, config.max_tag_gap_s, causal)
+        var_fv, _ = velocity_variance(_axis_var(cov_f), 0.0, model, VELOCITY_HALF_S)
+        lvn = none_velocity_loglik(v_f, walk, var_fv)
         ll_none[k] = w * (-np.log(area) + np.where(np.isfinite(lvn), lvn, 0.0))
     return tag_ids, ll, inlier, ll_none
+
+
+def _axis_var(cov: np.ndarray) -> np.ndarray:
+    """(...,) mean per-axis variance of (..., 2, 2) covariances."""
+    return 0.5 * (cov[..., 0, 0] + cov[..., 1, 1])
 
 
 def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | None,
@@ -153,16 +168,19 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
         lag_s: See above.
 
     Returns:
-        One identity row per tracklet row, in the same order, with ``mask_reason``.
+        One identity row per tracklet row, in the same order, with ``mask_reason`` and
+        ``likely_tag_id`` (the tag whose carrier posterior ``confidence`` is, revealed or
+        not; empty where no tag has data).
     """
     R = len(tracklets)
     reason = np.full(R, 1 if model is None else 2, np.int64)
     tag_out = np.full(R, "", dtype=object)
+    likely = np.full(R, "", dtype=object)
     conf = np.zeros(R)
     if model is not None and R and len(tag_tracks.with_state()):
-        iou = max_overlaps(tracklets)
+        iou, pairs = box_pairs(tracklets)
         ix = FrameIndex.build(tracklets.t_s, tracklets.track_id, tracklets.xy_world_m,
-                              config.carrier.link_window_s, iou)
+                              config.carrier.link_window_s, pairs)
         tag_ids, ll, inlier, ll_none = row_logliks(tag_tracks, tracklets, ix, model, config,
                                                    causal=lag_s is not None)
         post = _posteriors(ix, ll, ll_none, config, lag_s)
@@ -175,24 +193,29 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
         conf[rows] = best_p
         reveal = has & (best_p >= config.reveal_posterior)
         reason[rows] = np.where(reveal, 0, np.where(has, 3, 2))
-        if ROW_CHECK:
-            outl = inlier[:, real][best, np.arange(p.shape[1])] < 0.5
-            reason[rows[reveal & outl]] = 5
-            reveal &= ~outl
+        # a row whose residual is more likely an outlier than not (its box on someone
+        # else this frame, or a gross tag error): no evidence that it shows the carrier
+        outl = inlier[:, real][best, np.arange(p.shape[1])] < 0.5
+        reason[rows[reveal & outl]] = 5
+        reveal &= ~outl
         if config.box_overlap_iou is not None:
             amb = iou[rows] > config.box_overlap_iou
             reason[rows[reveal & amb]] = 4
             reveal &= ~amb
         names = np.asarray(tag_ids, dtype=object)
         tag_out[rows[reveal]] = names[best[reveal]]
+        likely[rows[has]] = names[best[has]]
     return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
                       xyxy=tracklets.xyxy, tag_id=tag_out.astype(str), confidence=conf,
-                      extra={"mask_reason": np.asarray(REASONS, dtype=object)[reason]})
+                      extra={"mask_reason": np.asarray(REASONS, dtype=object)[reason],
+                             "likely_tag_id": likely.astype(str)})
 
 
-def max_overlaps(tracklets: Tracklets) -> np.ndarray:
-    """(R,) each row's largest box IoU with another row of the same frame (0: alone)."""
+def box_pairs(tracklets: Tracklets) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's largest box IoU with another row of the same frame (R,) (0: alone), and
+    the overlapping pairs (P, 3): ``row_a, row_b, iou``, both orders."""
     out = np.zeros(len(tracklets))
+    pairs = []
     order = np.argsort(tracklets.frame, kind="stable")
     fr = tracklets.frame[order]
     cut = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1], True])
@@ -203,25 +226,35 @@ def max_overlaps(tracklets: Tracklets) -> np.ndarray:
         iou = box_iou(tracklets.xyxy[idx], tracklets.xyxy[idx])
         np.fill_diagonal(iou, 0.0)
         out[idx] = iou.max(1)
-    return out
+        ia, ib = np.nonzero(iou > 0)
+        if len(ia):
+            pairs.append(np.column_stack([idx[ia], idx[ib], iou[ia, ib]]))
+    return out, (np.concatenate(pairs) if pairs else np.zeros((0, 3)))
 
 
 def _posteriors(ix: FrameIndex, ll: np.ndarray, ll_none: np.ndarray,
                 config: IdentifyConfig, lag_s: float | None) -> np.ndarray:
     """(K, S) carrier posteriors of every tag, with the exclusion pass (module docstring)."""
     K = ll.shape[0]
+    if K == 0:
+        return np.zeros((0, len(ix.row)))
+    steps = transition_steps(ix, config.carrier)
+
+    def run(k: int, llk: np.ndarray, lag: float | None) -> np.ndarray:
+        return carrier_posteriors(ix, llk, ll_none[k], config.carrier, lag, steps)[0]
+
+    exclusive = config.exclusive and K > 1
+    # the other tags' posteriors for the exclusion: offline the smoothed ones, online the
+    # filtered (causal) ones
+    first_lag = lag_s if lag_s is None or not exclusive else 0.0
+    first = np.stack([run(k, ll[k], first_lag) for k in range(K)])
+    if not exclusive:
+        return first
     f_of = np.repeat(np.arange(len(ix.t_s)), np.diff(ix.start))
-    post = np.stack([carrier_posteriors(ix, ll[k], ll_none[k], config.carrier, lag_s)[0]
-                     for k in range(K)]) if K else np.zeros((0, len(ix.row)))
-    if not config.exclusive or K < 2:
-        return post
-    # the other tags' posteriors: offline the smoothed ones, online the filtered (causal)
-    other = post if lag_s is None else np.stack(
-        [carrier_posteriors(ix, ll[k], ll_none[k], config.carrier, 0.0)[0] for k in range(K)])
-    total = other.sum(0)
-    out = np.empty_like(post)
+    total = first.sum(0)
+    out = np.empty_like(first)
     for k in range(K):
-        free = np.clip(1.0 - (total - other[k]), 1e-6, 1.0)
+        free = np.clip(1.0 - (total - first[k]), 1e-6, 1.0)
         llk = np.where(np.isfinite(ll[k]), ll[k], ll_none[k][f_of]) + np.log(free)
-        out[k] = carrier_posteriors(ix, llk, ll_none[k], config.carrier, lag_s)[0]
+        out[k] = run(k, llk, lag_s)
     return out

@@ -3,12 +3,12 @@
 The residual between a tag's ground position and its carrier's camera ground position is
 modelled, per moment, as Gaussian with covariance
 
-    S = P_tag(t) + P_cam(t) + (white_sd_m^2 + offset_sd_m^2) I
+    S = tag_cov_scale P_tag(t) + P_cam(t) + (white_sd_m^2 + offset_sd_m^2) I
 
-(the tag state's and the ground position's own covariances, the part that changes from
-frame to frame, and the part that persists), with probability ``outlier_share`` an
-outlier (NLoS beyond the filter's model, a detector's bad box) of ``outlier_sd_m`` more
-spread: a heavy tail, so one bad moment cannot sink a true pair.
+(the tag state's covariance as the walk showed it to be, the ground position's own, the
+part that changes from frame to frame, and the part that persists), with probability
+``outlier_share`` an outlier (NLoS beyond the filter's model, a detector's bad box) of
+``outlier_sd_m`` more spread: a heavy tail, so one bad moment cannot sink a true pair.
 
 Residuals are correlated in time: a real tag keeps a ~0.3 m offset from its carrier for
 seconds, and the smoothed tag states themselves carry a filter's memory. The moments are
@@ -18,9 +18,10 @@ a process of that correlation time), so a steady offset held for ten seconds cou
 ``10 / correlation_s`` pieces of evidence, not one per frame.
 
 Co-motion is evidence too: the tag's velocity (a difference of its positions over 1 s)
-against the track's (the same difference of its ground positions), Gaussian with
-``velocity_sd_mps`` per axis and the same outlier share (an outlier's velocity residual
-is as wide as a walking speed, ``OUTLIER_VELOCITY_SD_MPS``).
+against the track's (the same difference of its ground positions), Gaussian with the
+variances those differences inherit from the positions' covariances
+(:func:`velocity_variance`) plus ``velocity_sd_mps^2``, and the same outlier share (an
+outlier's velocity residual is as wide as a walking speed, ``OUTLIER_VELOCITY_SD_MPS``).
 
 The state "in no track" has, per frame, the log density of the tag's position and
 velocity if its carrier is somewhere untracked among the people: the position uniform
@@ -41,8 +42,8 @@ from optincam.geometry.camera import CameraModel
 from optincam.io.calibration import ErrorModel
 
 __all__ = ["ErrorModel", "evidence_weights", "none_velocity_loglik", "people_area_m2",
-           "residual_loglik", "tag_states_at", "velocity_loglik", "view_area_m2",
-           "walking_variance"]
+           "residual_loglik", "tag_states_at", "velocity_loglik", "velocity_variance",
+           "view_area_m2", "walking_variance"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 #: Per-axis sd of an outlier's velocity residual: a walking speed (1.4 m/s, see
@@ -110,21 +111,23 @@ def _gauss_loglik(v: np.ndarray, S: np.ndarray) -> np.ndarray:
     return -0.5 * q - 0.5 * np.log(det) - _LOG_2PI
 
 
-def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def residual_loglik(d: np.ndarray, cov_tag: np.ndarray, cov_cam: np.ndarray,
+                    model: ErrorModel) -> tuple[np.ndarray, np.ndarray]:
     """Per-moment log density of residuals under the model (before weighing), and the
     probability that each moment is not an outlier.
 
     Args:
         d: (..., 2) residuals tag - track, m. NaN: no residual.
-        cov: (..., 2, 2) the states' own covariances (tag's + ground position's).
+        cov_tag: (..., 2, 2) the tag state's covariance (scaled by ``tag_cov_scale``).
+        cov_cam: (..., 2, 2) the ground position's covariance.
         model: The error model.
 
     Returns:
         ``(ll, inlier)``: (...) log densities, 1/m^2, NaN where ``d`` or ``cov`` is not
         finite; (...) inlier probabilities, the prior ``1 - outlier_share`` there.
     """
-    S = cov + np.eye(2) * (model.white_sd_m ** 2 + model.offset_sd_m ** 2)
+    S = model.tag_cov_scale * cov_tag + cov_cam + np.eye(2) * (model.white_sd_m ** 2
+                                                               + model.offset_sd_m ** 2)
     ok = np.isfinite(d).all(-1) & np.isfinite(S).all(axis=(-1, -2))
     v = np.where(ok[..., None], d, 0.0)
     S = np.where(ok[..., None, None], S, np.eye(2))
@@ -139,19 +142,37 @@ def residual_loglik(d: np.ndarray, cov: np.ndarray, model: ErrorModel
     return np.where(ok, ll, np.nan), np.where(ok, inlier, 1.0 - e)
 
 
-def velocity_loglik(dv: np.ndarray, model: ErrorModel) -> np.ndarray:
-    """Per-moment log density of (..., 2) velocity residuals (NaN: none -> 0, no
-    evidence either way)."""
-    ok = np.isfinite(dv).all(-1)
+def velocity_variance(var_tag_m2: np.ndarray, var_cam_m2: np.ndarray, model: ErrorModel,
+                      half_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis variances of the tag's and of a track's velocity errors ((m/s)^2), each a
+    difference of positions ``2 half_s`` apart: the tag's position errors (per-axis
+    variance ``var_tag_m2``) decorrelate over ``model.correlation_s``, so the difference
+    has ``2 var (1 - exp(-2 half_s / correlation_s)) / (2 half_s)^2``; a ground
+    position's (``var_cam_m2``) are white, ``2 var / (2 half_s)^2``. The tag's includes
+    ``velocity_sd_mps^2``, the part the walk showed beyond these.
+
+    Returns:
+        ``(var_tag_v, var_cam_v)``, shaped as the inputs.
+    """
+    w = 2.0 * half_s
+    k_tag = 2.0 * (1.0 - math.exp(-w / model.correlation_s)) / w ** 2
+    return (model.velocity_sd_mps ** 2 + k_tag * model.tag_cov_scale * np.asarray(var_tag_m2),
+            2.0 * np.asarray(var_cam_m2) / w ** 2)
+
+
+def velocity_loglik(dv: np.ndarray, var: np.ndarray, model: ErrorModel) -> np.ndarray:
+    """Per-moment log density of (..., 2) velocity residuals with per-axis variance
+    ``var`` (...), heavy-tailed as the positions' (NaN residual: NaN)."""
+    ok = np.isfinite(dv).all(-1) & np.isfinite(var)
     v = np.where(ok[..., None], dv, 0.0)
+    var = np.where(ok, var, 1.0)
     q = (v ** 2).sum(-1)
-    var = model.velocity_sd_mps ** 2
-    l_in = -0.5 * q / var - math.log(var) - _LOG_2PI
+    l_in = -0.5 * q / var - np.log(var) - _LOG_2PI
     e = model.outlier_share
     if e > 0:
         vo = var + OUTLIER_VELOCITY_SD_MPS ** 2
         l_in = np.logaddexp(math.log1p(-e) + l_in,
-                            math.log(e) - 0.5 * q / vo - math.log(vo) - _LOG_2PI)
+                            math.log(e) - 0.5 * q / vo - np.log(vo) - _LOG_2PI)
     return np.where(ok, l_in, np.nan)
 
 
@@ -173,11 +194,12 @@ def walking_variance(t_rows: np.ndarray, v_rows: np.ndarray, t_frames: np.ndarra
     return np.maximum(np.where(k >= 0, cum[np.maximum(k, 0)], MIN_WALK_VAR), MIN_WALK_VAR)
 
 
-def none_velocity_loglik(v_tag: np.ndarray, walk_var: np.ndarray, model: ErrorModel
+def none_velocity_loglik(v_tag: np.ndarray, walk_var: np.ndarray, var_tag_v: np.ndarray
                          ) -> np.ndarray:
     """Log density of the tag's (..., 2) velocity if its carrier is untracked: a person's
-    velocity (``walk_var`` per axis) plus the velocity error (NaN velocity -> NaN)."""
-    var = walk_var + model.velocity_sd_mps ** 2
+    velocity (``walk_var`` per axis) plus the tag velocity's error (``var_tag_v``, from
+    :func:`velocity_variance`; NaN velocity -> NaN)."""
+    var = walk_var + var_tag_v
     q = (v_tag ** 2).sum(-1)
     return -0.5 * q / var - np.log(var) - _LOG_2PI
 

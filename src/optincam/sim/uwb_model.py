@@ -71,6 +71,11 @@ class UwbSimParams:
             first path a little (features only; the reading stays LoS).
         tx_power_sigma_db: Spread of the per-tag transmit-power offsets.
         fading_sigma_db: Multipath fading of the first-path power.
+        offset_sd_m: Per-axis sd of a slowly varying ground-plane offset of each tag's
+            measured position (an Ornstein-Uhlenbeck process per tag: multipath and a
+            worn tag's position on the body, the ~0.3 m a real tag keeps off its carrier
+            for seconds). Default 0: none (and no random draws for it).
+        offset_tau_s: Its correlation time. Default 10 s.
     """
 
     rate_hz: float = 5.0
@@ -97,6 +102,8 @@ class UwbSimParams:
     graze_margin_m: float = 0.08
     tx_power_sigma_db: float = 1.0
     fading_sigma_db: float = 2.0
+    offset_sd_m: float = 0.0
+    offset_tau_s: float = 10.0
 
 
 def true_ukf_noise(p: UwbSimParams) -> UkfNoise:
@@ -231,6 +238,24 @@ class UwbSimResult:
     chord_m: np.ndarray
 
 
+def _tag_offsets(t: np.ndarray, k: np.ndarray, p: UwbSimParams, rng: np.random.Generator
+                 ) -> np.ndarray:
+    """(n, 3) per-reading offsets (x, y; z = 0): an Ornstein-Uhlenbeck process per tag
+    over its reading times (``offset_sd_m`` per axis, ``offset_tau_s``)."""
+    out = np.zeros((len(t), 3))
+    for tag in np.unique(k):
+        idx = np.flatnonzero(k == tag)
+        idx = idx[np.argsort(t[idx], kind="stable")]
+        z = rng.standard_normal((len(idx), 2))
+        a = np.exp(-np.diff(t[idx], prepend=t[idx[0]]) / p.offset_tau_s)
+        b = np.zeros(2)
+        for j, i in enumerate(idx):
+            b = a[j] * b + p.offset_sd_m * np.sqrt(1.0 - a[j] ** 2) * z[j] if j else \
+                p.offset_sd_m * z[j]
+            out[i, :2] = b
+    return out
+
+
 def simulate_uwb(anchor: AnchorPose, crowd: CrowdTrajectory, bodies: Bodies,
                  carriers: np.ndarray, tag_ids: list[str], duration_s: float,
                  clock_offset_s: float, p: UwbSimParams, rng: np.random.Generator,
@@ -269,7 +294,11 @@ def simulate_uwb(anchor: AnchorPose, crowd: CrowdTrajectory, bodies: Bodies,
     graze = ~nlos & (near > p.block_chord_m)
 
     polar = anchor.world_to_polar(tag_xyz)
-    r, az, el = polar[:, 0], polar[:, 1], polar[:, 2]
+    if p.offset_sd_m > 0:  # the measurements see the tag off by a correlated offset
+        polar_meas = anchor.world_to_polar(tag_xyz + _tag_offsets(t, k, p, rng))
+    else:
+        polar_meas = polar
+    r, az, el = polar_meas[:, 0], polar_meas[:, 1], polar_meas[:, 2]
     fov_a, fov_e = math.radians(p.fov_azimuth_deg), math.radians(p.fov_elevation_deg)
     excess = np.maximum(np.abs(az) - fov_a, 0.0) + np.maximum(np.abs(el) - fov_e, 0.0)
     growth = 1.0 + p.fov_growth_per_10deg * np.degrees(excess) / 10.0
