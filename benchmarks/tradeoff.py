@@ -63,18 +63,19 @@ def _score(ids: Identities, gt: GroundTruth) -> tuple[int, int, int, int]:
 def scene_sweep(args: tuple) -> dict:
     """All sweeps of one scene: ``{method: {setting: (correct, carriers, revealed,
     wrong)}}``."""
-    kind, name, tmp, calibration = args
+    kind, name, tmp, calibration, data = args
+    data = Path(data)
     with tempfile.TemporaryDirectory(dir=tmp) as work:
         work = Path(work)
         if kind == "validation":
-            rec = DATA / name / "eval"
-            cal_path = DATA / name / "oracle_calibration.json"
+            rec = data / name / "eval"
+            cal_path = data / name / "oracle_calibration.json"
             if calibration == "self":
                 from optincam.calibration.calibrate import calibrate_recording
 
                 cal_path = work / "calibration.json"
                 try:
-                    calibrate_recording(DATA / name / "calib", cal_path)
+                    calibrate_recording(data / name / "calib", cal_path)
                 except ValueError as e:
                     return {"scene": name, "failed": str(e)}
         else:
@@ -156,6 +157,7 @@ def plot(tables: dict[str, dict], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=DATA)
     p.add_argument("--sim", type=int, default=6, help="simulated scenes (default 6)")
     p.add_argument("--calibration", choices=("oracle", "self"), default="oracle")
     p.add_argument("--workers", type=int, default=2)
@@ -163,12 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
     jobs = []
-    if DATA.is_dir():
-        jobs += [("validation", n.name, None, a.calibration) for n in sorted(DATA.iterdir())
+    if a.data.is_dir():
+        jobs += [("validation", n.name, a.calibration) for n in sorted(a.data.iterdir())
                  if (n / "eval").is_dir()]
-    jobs += [("sim", f"sim_{5000 + s}", None, None) for s in range(a.sim)]
+    jobs += [("sim", f"sim_{5000 + s}", None) for s in range(a.sim)]
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(k, n, tmp, c) for k, n, _, c in jobs]
+        jobs = [(k, n, tmp, c, str(a.data)) for k, n, c in jobs]
         if a.workers > 1:
             from multiprocessing import get_context
 
