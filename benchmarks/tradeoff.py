@@ -145,6 +145,7 @@ def plot(tables: dict[str, dict], path: Path) -> None:
                                 textcoords="offset points")
         ax.axvline(1.0, color="grey", ls="--", lw=0.8)
         ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xlim(left=0.0)
         ax.set_xlabel("wrong person among revealed boxes (%)")
         ax.set_ylabel("recall (carrier boxes shown with their tag)")
         ax.set_title(title)
@@ -163,7 +164,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--png", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--replot", type=Path, default=None,
+                   help="only redraw --png from a --json file written earlier")
     a = p.parse_args(argv)
+    if a.replot:
+        saved = json.loads(a.replot.read_text())["tables"]
+        tables = {t: {m: {float(k): v for k, v in vals.items()} for m, vals in tab.items()}
+                  for t, tab in saved.items()}
+        plot(tables, a.png or Path("tradeoff.png"))
+        return 0
     jobs = []
     if a.data.is_dir():
         jobs += [("validation", n.name, a.calibration) for n in sorted(a.data.iterdir())

@@ -113,7 +113,7 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
                      f"{_fmt(ev['ground_positions']['median_m'])} m |")
     counts = s["counts"]
     lines += ["", "Why rows were masked (`run.json`'s `masked_rows_by_reason`; "
-              "`identities.csv`'s `mask_reason`, defined in `optincam.matching.matcher` and, "
+              "`identities.csv`'s `mask_reason`, defined in `optincam.matching.identify` and, "
               "for `appearance_changed`, `optincam.vision.appearance`):",
               "", "| reason | rows |", "| --- | --- |"]
     lines += [f"| {k} | {v} |" for k, v in counts["masked_rows_by_reason"].items()]
@@ -121,10 +121,16 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
               "`carrier_frames_by_outcome`: shown with their tag, in no track, masked and "
               "why, or shown with another tag):", "", "| outcome | frames |", "| --- | --- |"]
     lines += [f"| {k} | {v} |" for k, v in ident["carrier_frames_by_outcome"].items()]
-    lines += ["", "Share of each tag's states too uncertain to check anyone against "
-              "(covariance above `u_th`; `tag_states_uncertain_fraction`): " + ", ".join(
-                  f"{k} {_fmt(v, True)}" for k, v in
-                  counts["tag_states_uncertain_fraction"].items()) + "."]
+    em = calib.error_model
+    if em is not None:
+        lines += ["", f"The matcher's error model, fitted on the walk (`calibration.json`'s "
+                  f"`error_model`): residual sd {em.white_sd_m:.3f} m (changing) and "
+                  f"{em.offset_sd_m:.3f} m (persisting) beyond the states' covariances, the "
+                  f"tag filter's covariance x{em.tag_cov_scale:.2f}, outliers "
+                  f"{em.outlier_share:.1%} (+{em.outlier_sd_m:.2f} m), velocity sd "
+                  f"{em.velocity_sd_mps:.2f} m/s, correlation time {em.correlation_s:.2f} s; "
+                  "a row is shown when its carrier posterior is at least "
+                  f"{s['config']['identify']['reveal_posterior']}."]
     lines += ["", "Time per stage (s):", "",
               "| stage | s |", "| --- | --- |"]
     lines += [f"| {k} | {v:.3f} |" for k, v in s["timings_s"].items()]
