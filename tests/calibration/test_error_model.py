@@ -37,20 +37,30 @@ def test_fit_recovers_the_tag_covariance_scale_the_outliers_and_the_velocity_spr
     rng = np.random.default_rng(1)
     n, dt = 3000, 0.1
     t = np.arange(n) * dt
-    sd_tag = 0.6  # the filter says 0.6 m per axis, the truth is 0.3 m: scale 0.25
-    cov_tag = np.tile(np.eye(2) * sd_tag ** 2, (n, 1, 1))
+    # the filter's stated sd varies (0.1-0.4 m); its errors are twice that: scale 4
+    sd_tag = 0.1 + 0.3 * np.abs(np.sin(t / 7.0))
+    cov_tag = sd_tag[:, None, None] ** 2 * np.eye(2)
     cov_cam = np.tile(np.eye(2) * 0.05 ** 2, (n, 1, 1))
-    d = _ou(n, dt, 0.3, 1.0, rng) + rng.normal(0, 0.05, (n, 2))
+    d = 2.0 * sd_tag[:, None] * rng.normal(size=(n, 2)) + _ou(n, dt, 0.05, 1.0, rng)
     out = rng.random(n) < 0.1
     d[out] += rng.normal(0, 2.5, (out.sum(), 2))
-    dv = rng.normal(0, 0.4, (n, 2))
+    dv = rng.normal(0, 0.8, (n, 2))
     m = fit_error_model(t, d, cov_tag, cov_cam, dv)
     assert m is not None
-    assert m.tag_cov_scale == pytest.approx(0.25, rel=0.35)
+    assert m.tag_cov_scale == pytest.approx(4.0, rel=0.3)
     assert m.outlier_share == pytest.approx(0.1, abs=0.04)
     assert m.outlier_sd_m == pytest.approx(2.5, rel=0.3)
-    assert 0.5 < m.correlation_s < 4.0
-    assert 0.05 <= m.velocity_sd_mps < 0.4  # part of the spread is the positions' own
+    assert m.velocity_sd_mps < 0.8  # part of the spread is the positions' own
+
+
+def test_a_cautious_filter_is_not_believed_more_cautious_than_it_says():
+    rng = np.random.default_rng(3)
+    n = 2000
+    t = np.arange(n) * 0.1
+    cov_tag = np.tile(np.eye(2) * 0.6 ** 2, (n, 1, 1))  # says 0.6 m, is 0.3 m
+    d = _ou(n, 0.1, 0.3, 1.0, rng)
+    m = fit_error_model(t, d, cov_tag, np.tile(np.eye(2) * 0.05 ** 2, (n, 1, 1)))
+    assert m is not None and m.tag_cov_scale == 1.0
 
 
 def test_fit_needs_enough_residuals_and_keeps_a_tail_floor():

@@ -8,7 +8,9 @@ exactly what :mod:`optincam.matching.likelihood` models:
 
 * the inliers' per-axis sd beyond the states' own covariances, ``outlier_share``,
   ``outlier_sd_m`` and ``tag_cov_scale`` (how far the tag filter's covariance over- or
-  understates its error): by maximum likelihood under the model itself;
+  understates its error): by maximum likelihood under the model itself, the scale kept at
+  1 or more and the share at ``MIN_OUTLIER_SHARE`` or more (the walk cannot show a
+  crowd's NLoS and occlusions);
 * ``white_sd_m`` and ``offset_sd_m``: that inlier variance split by the frame-to-frame
   differences (half their variance beyond the states' covariances is the part that
   changes each frame; the rest persists);
@@ -37,6 +39,14 @@ SD_FLOOR_M = 0.05
 #: sliding onto a neighbour and the body NLoS of a crowd, so the tail is never fitted
 #: below the prior's (``ErrorModel.outlier_share``'s default, 0.05).
 MIN_OUTLIER_SHARE = 0.05
+#: Least scale of the tag filter's covariance written: a walk may show the filter to be
+#: over-confident (scale > 1), but not that it is over-cautious in a crowd: the walk has
+#: one body near the tag, a crowd's NLoS makes the filter's errors larger than the walk's
+#: (the demo's walk fits 0.1, its crowd's tag error is 1.2 m RMSE: docs/RESULTS.md).
+MIN_TAG_COV_SCALE = 1.0
+#: Most extra sd of an outlier's residual (m): a UWB reading cannot be off by more than
+#: the room it is read in (~5 m at the ranges a single anchor serves).
+MAX_OUTLIER_SD_M = 5.0
 
 
 def integrated_autocorrelation_s(t_s: np.ndarray, x: np.ndarray) -> float:
@@ -122,10 +132,16 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov_tag: np.ndarray,
         dv = dv[ok]
     t_s, d, cov_tag, cov_cam = t_s[ok], d[ok], cov_tag[ok], cov_cam[ok]
     d = d - np.median(d, axis=0)  # a constant offset is the pose fit's, not the matcher's
-    theta0 = np.array([math.log(0.2), math.log(1.0), -2.0, 0.0])
-    res = minimize(_neg_loglik, theta0, args=(d, cov_tag, cov_cam), method="Nelder-Mead",
-                   options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 800})
-    theta = res.x.copy()
+    # a few starts over the covariance scale (the likelihood has several local optima
+    # where an extra sd and the scale trade places)
+    best = None
+    for log_scale in (-1.5, 0.0, 1.5):
+        theta0 = np.array([math.log(0.1), math.log(1.5), -1.0, log_scale])
+        res = minimize(_neg_loglik, theta0, args=(d, cov_tag, cov_cam), method="Nelder-Mead",
+                       options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 800})
+        if best is None or res.fun < best.fun:
+            best = res
+    theta = best.x.copy()
     theta[0] = max(theta[0], math.log(SD_FLOOR_M * math.sqrt(2)))
     theta[1] = max(theta[1], math.log(SD_FLOOR_M))
     probe = _model(theta)
@@ -160,9 +176,11 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov_tag: np.ndarray,
     return ErrorModel(white_sd_m=max(math.sqrt(max(white2, 0.0)), SD_FLOOR_M),
                       offset_sd_m=max(math.sqrt(max(offset2, 0.0)), SD_FLOOR_M),
                       correlation_s=corr, outlier_share=max(share, MIN_OUTLIER_SHARE),
-                      outlier_sd_m=max(probe.outlier_sd_m, ErrorModel().outlier_sd_m
-                                       if share < MIN_OUTLIER_SHARE else probe.outlier_sd_m),
-                      velocity_sd_mps=vel_sd, tag_cov_scale=probe.tag_cov_scale)
+                      outlier_sd_m=min(max(probe.outlier_sd_m, ErrorModel().outlier_sd_m
+                                           if share < MIN_OUTLIER_SHARE
+                                           else probe.outlier_sd_m), MAX_OUTLIER_SD_M),
+                      velocity_sd_mps=vel_sd,
+                      tag_cov_scale=max(probe.tag_cov_scale, MIN_TAG_COV_SCALE))
 
 
 def _axis_var(cov: np.ndarray) -> np.ndarray:
