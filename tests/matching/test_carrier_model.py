@@ -123,8 +123,9 @@ def test_posteriors_equal_brute_force_enumeration(lag):
     ll[ix.pending] = np.nan  # pending states score as untracked
     E = [np.exp(np.r_[np.where(np.isfinite(ll[ix.rows(f)]), ll[ix.rows(f)], lln[f]), lln[f]])
          for f in range(F)]
-    p0 = np.r_[np.where(ix.pending[ix.rows(0)], 0, cfg.enter_new), 1.0]
-    p0 = p0 / p0.sum()
+    first = np.where(ix.pending[ix.rows(0)], 0, cfg.enter_new)
+    first = first * min(1.0, (1 - cfg.min_stay_none) / max(first.sum(), 1e-12))
+    p0 = np.r_[first, 1.0 - first.sum()]
     post, pn = carrier_posteriors(ix, ll, lln, cfg, lag)
     for f in range(F):
         upto = F - 1 if lag is None else \
@@ -346,3 +347,93 @@ def test_paper_baseline_assigns_the_near_tracklet_and_respects_c_th():
     online = match_paper(tags, tr, MatchingParams(), online_delay_s=0.0)
     assert (online.tag_id[tr.track_id == 2] == "").all()
     assert (online.tag_id[tr.track_id == 1] == "a").mean() > 0.9
+
+
+# ------------------------------------------------------------------ review regressions
+
+
+def _cat(*ts: TagTracks) -> TagTracks:
+    return TagTracks(t_s=np.concatenate([t.t_s for t in ts]),
+                     tag_id=np.concatenate([t.tag_id for t in ts]),
+                     xyz_world_m=np.concatenate([t.xyz_world_m for t in ts]),
+                     cov_xy_m2=np.concatenate([t.cov_xy_m2 for t in ts]),
+                     nlos=np.concatenate([t.nlos for t in ts]))
+
+
+def test_a_tag_without_data_neither_hides_a_carrier_nor_changes_earlier_decisions():
+    rng = np.random.default_rng(7)
+    n = 300
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 10, n), np.full(n, 5.0)])
+    a = _tags(f * 0.1, car + rng.normal(0, 0.1, (n, 2)), "a")
+    far = _tags(np.array([100.0]), np.zeros((1, 2)), "b")
+    tr = _tracklets({1: (f, car), 2: (f, car + [0.0, 3.0])})
+    alone = identify(a, tr, ErrorModel(), IdentifyConfig(), None)
+    both = identify(_cat(a, far), tr, ErrorModel(), IdentifyConfig(), None)
+    np.testing.assert_array_equal(alone.tag_id, both.tag_id)
+    assert (alone.tag_id[tr.track_id == 1] == "a").mean() > 0.95
+    # a tag that appears only at 20 s changes no online decision before it
+    late = _tags(f[200:] * 0.1, car[200:] + [0.0, 3.0], "b")
+    full = identify(_cat(a, late), tr, ErrorModel(), IdentifyConfig(), 1.0)
+    early = tr.t_s <= 9.0
+    cut = identify(a.select(a.t_s <= 10.0), tr.select(tr.t_s <= 10.0), ErrorModel(),
+                   IdentifyConfig(), 1.0)
+    np.testing.assert_array_equal(full.tag_id[early], cut.tag_id[early[tr.t_s <= 10.0]])
+
+
+def test_duplicate_rows_of_one_track_are_masked_not_fatal():
+    n = 40
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 4, n), np.zeros(n)])
+    tr = _tracklets({1: (f, car), 2: (f, car + [0.0, 2.0])})
+    dup = tr.select(np.r_[np.arange(len(tr)), [5]])  # row 5 again: a second row in frame 5
+    ids = identify(_tags(f * 0.1, car), dup, ErrorModel(), IdentifyConfig(), None)
+    pair = np.flatnonzero((dup.track_id == 1) & (dup.frame == 5))
+    assert sorted(ids.extra["mask_reason"][pair]) == ["box_ambiguous", "duplicate_row"]
+    assert (ids.tag_id[pair] == "").all()  # two identical boxes: neither is shown
+    assert (ids.tag_id[dup.frame > 20][:5] != "").any()  # the rest still decides
+
+
+def test_uneven_frame_spacing_keeps_online_decisions_causal():
+    rng = np.random.default_rng(3)
+    t = np.r_[np.arange(30) * 0.1, 3.0 + np.arange(1, 8) * 1.0]  # 0.1 s, then 1 s apart
+    f = np.arange(len(t))
+    car = np.column_stack([t, np.zeros(len(t))])
+    tags = _tags(t, car + rng.normal(0, 0.1, (len(t), 2)))
+    tr = _tracklets({1: (f, car), 2: (f, car + [0.0, 1.0])})
+    tr = Tracklets(frame=tr.frame, t_s=t[tr.frame], track_id=tr.track_id, xyxy=tr.xyxy,
+                   score=tr.score, xy_world_m=tr.xy_world_m, ground_cov_m2=tr.ground_cov_m2)
+    full = identify(tags, tr, ErrorModel(), IdentifyConfig(), 0.5)
+    keep = tr.t_s <= 2.5
+    part = identify(tags.select(tags.t_s <= 2.5), tr.select(keep), ErrorModel(),
+                    IdentifyConfig(), 0.5)
+    early = part.t_s <= 2.0
+    np.testing.assert_allclose(part.confidence[early], full.confidence[keep][early])
+
+
+def test_zero_rates_give_no_nan():
+    cfg = IdentifyConfig(carrier=CarrierModelConfig(leave_rate_per_s=0.0,
+                                                    enter_rate_per_s=0.0))
+    n = 100
+    f = np.arange(n)
+    car = np.column_stack([np.linspace(0, 5, n), np.zeros(n)])
+    xy = car.copy()
+    xy[50] = [50.0, 50.0]  # one absurd ground position
+    tr = _tracklets({1: (f, xy)})
+    for lag in (None, 0.0):
+        ids = identify(_tags(f * 0.1, car), tr, ErrorModel(), cfg, lag)
+        assert np.isfinite(ids.confidence).all()
+
+
+def test_online_paper_names_the_tags_of_its_own_solve():
+    """Tag b is on track 1 from the start, tag a (sorting first) appears only at 5 s."""
+    n = 100
+    f = np.arange(n)
+    p1 = np.column_stack([np.linspace(0, 5, n), np.zeros(n)])
+    p2 = p1 + [0.0, 4.0]
+    b = _tags(f * 0.1, p1, "b", sd=0.2)
+    a = _tags(f[50:] * 0.1, p2[50:], "a", sd=0.2)
+    tr = _tracklets({1: (f, p1), 2: (f, p2)})
+    ids = match_paper(_cat(a, b), tr, MatchingParams(), online_delay_s=0.0)
+    assert set(ids.tag_id[tr.track_id == 1]) <= {"b", ""}
+    assert (ids.tag_id[tr.track_id == 1] == "b").mean() > 0.8

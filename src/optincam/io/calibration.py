@@ -105,9 +105,9 @@ class ErrorModel:
             positions 1 s apart, each with ~0.2 m of error that has partly decorrelated
             over that second.
         tag_cov_scale: The tag filter's ground covariance is multiplied by this in the
-            residual's covariance: how much the filter over- (> 1) or understates (< 1)
-            its own error, measured on the walk. Default 1.0: the filter taken at its
-            word.
+            residual's covariance: above 1 where the filter understates its own error, as
+            measured on the walk (never below 1: a walk cannot show that the filter
+            overstates a crowd's). Default 1.0: the filter taken at its word.
     """
 
     white_sd_m: float = 0.15

@@ -10,13 +10,15 @@ Two checks on the row itself, not on its track, can still mask it: its box overl
 another tracked person's box by more than the detector's NMS IoU (``box_ambiguous``:
 the box is not one person's), or its residual is more likely an outlier than not
 (``row_outlier``: this frame's box slid onto someone else, or the tag's state is grossly
-off). ``mask_reason`` says why a row is masked: ``no_calibration``, ``no_tag_data`` (no
-tag has a state near the row's time), ``not_confident``, ``box_ambiguous``,
-``row_outlier``.
+off). ``mask_reason`` says why a row is masked: ``no_calibration``, ``no_tag_data`` (its
+most probable tag has no state near the row's time, or the row has no ground position),
+``not_confident``, ``box_ambiguous``, ``row_outlier``, ``duplicate_row`` (a second row of
+one track in one frame: the first is the track's state).
 
 No track carries two tags at once: offline, each tag's emissions are weighed by the
 probability that the row's person is not another tag's carrier (one mean-field pass over
-the other tags' posteriors); online, by the other tags' filtered (causal) posteriors.
+the other tags' posteriors, where those tags have data, weighed per frame as the
+evidence is); online, by the other tags' filtered (causal) posteriors.
 A tag is in one track at a time by construction (one hidden state per tag).
 
 Offline the posteriors are the whole recording's (forward-backward); online with delay
@@ -54,7 +56,7 @@ from optincam.matching.model import (
 )
 
 REASONS = ("", "no_calibration", "no_tag_data", "not_confident", "box_ambiguous",
-           "row_outlier")
+           "row_outlier", "duplicate_row")
 
 
 @dataclass(frozen=True)
@@ -183,13 +185,14 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
                               config.carrier.link_window_s, pairs)
         tag_ids, ll, inlier, ll_none = row_logliks(tag_tracks, tracklets, ix, model, config,
                                                    causal=lag_s is not None)
-        post = _posteriors(ix, ll, ll_none, config, lag_s)
+        w = evidence_weights(ix.t_s, model.correlation_s)
+        post = _posteriors(ix, ll, ll_none, w, config, lag_s)
         real = ix.row >= 0
         p = post[:, real]  # (K, R') in ix order
         rows = ix.row[real]
-        has = np.isfinite(ll[:, real]).any(0)
         best = np.argmax(p, axis=0)
         best_p = p[best, np.arange(p.shape[1])]
+        has = np.isfinite(ll[:, real][best, np.arange(p.shape[1])])  # the best tag's data
         conf[rows] = best_p
         reveal = has & (best_p >= config.reveal_posterior)
         reason[rows] = np.where(reveal, 0, np.where(has, 3, 2))
@@ -205,6 +208,9 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
         names = np.asarray(tag_ids, dtype=object)
         tag_out[rows[reveal]] = names[best[reveal]]
         likely[rows[has]] = names[best[has]]
+        dup = np.ones(R, bool)
+        dup[rows] = False  # a second row of one track in one frame: no state of its own
+        reason[dup] = 6
     return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
                       xyxy=tracklets.xyxy, tag_id=tag_out.astype(str), confidence=conf,
                       extra={"mask_reason": np.asarray(REASONS, dtype=object)[reason],
@@ -216,8 +222,8 @@ def box_pairs(tracklets: Tracklets) -> tuple[np.ndarray, np.ndarray]:
     the overlapping pairs (P, 3): ``row_a, row_b, iou``, both orders."""
     out = np.zeros(len(tracklets))
     pairs = []
-    order = np.argsort(tracklets.frame, kind="stable")
-    fr = tracklets.frame[order]
+    order = np.argsort(tracklets.t_s, kind="stable")  # frames as the carrier model's: by time
+    fr = tracklets.t_s[order]
     cut = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1], True])
     for a, b in zip(cut[:-1], cut[1:], strict=True):
         if b - a < 2:
@@ -232,9 +238,12 @@ def box_pairs(tracklets: Tracklets) -> tuple[np.ndarray, np.ndarray]:
     return out, (np.concatenate(pairs) if pairs else np.zeros((0, 3)))
 
 
-def _posteriors(ix: FrameIndex, ll: np.ndarray, ll_none: np.ndarray,
+def _posteriors(ix: FrameIndex, ll: np.ndarray, ll_none: np.ndarray, w: np.ndarray,
                 config: IdentifyConfig, lag_s: float | None) -> np.ndarray:
-    """(K, S) carrier posteriors of every tag, with the exclusion pass (module docstring)."""
+    """(K, S) carrier posteriors of every tag, with the exclusion pass (module docstring):
+    each tag's emission at a state gains ``w log(1 - sum of the other tags' posteriors
+    there)``, the other tags counted only where they have evidence (``w``: the frames'
+    evidence weights, as the emissions are weighed)."""
     K = ll.shape[0]
     if K == 0:
         return np.zeros((0, len(ix.row)))
@@ -251,10 +260,11 @@ def _posteriors(ix: FrameIndex, ll: np.ndarray, ll_none: np.ndarray,
     if not exclusive:
         return first
     f_of = np.repeat(np.arange(len(ix.t_s)), np.diff(ix.start))
-    total = first.sum(0)
+    informed = np.where(np.isfinite(ll), first, 0.0)  # a tag without data excludes nobody
+    total = informed.sum(0)
     out = np.empty_like(first)
     for k in range(K):
-        free = np.clip(1.0 - (total - first[k]), 1e-6, 1.0)
-        llk = np.where(np.isfinite(ll[k]), ll[k], ll_none[k][f_of]) + np.log(free)
+        free = np.clip(1.0 - (total - informed[k]), 1e-6, 1.0)
+        llk = np.where(np.isfinite(ll[k]), ll[k], ll_none[k][f_of]) + w[f_of] * np.log(free)
         out[k] = run(k, llk, lag_s)
     return out

@@ -128,7 +128,10 @@ def residual_loglik(d: np.ndarray, cov_tag: np.ndarray, cov_cam: np.ndarray,
     """
     S = model.tag_cov_scale * cov_tag + cov_cam + np.eye(2) * (model.white_sd_m ** 2
                                                                + model.offset_sd_m ** 2)
-    ok = np.isfinite(d).all(-1) & np.isfinite(S).all(axis=(-1, -2))
+    with np.errstate(invalid="ignore"):
+        pd = (S[..., 0, 0] > 0) & (S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+                                   > 0)  # a covariance that is not positive definite: none
+    ok = np.isfinite(d).all(-1) & np.isfinite(S).all(axis=(-1, -2)) & pd
     v = np.where(ok[..., None], d, 0.0)
     S = np.where(ok[..., None, None], S, np.eye(2))
     l_in = _gauss_loglik(v, S)
@@ -206,12 +209,10 @@ def none_velocity_loglik(v_tag: np.ndarray, walk_var: np.ndarray, var_tag_v: np.
 
 def evidence_weights(t_frames: np.ndarray, correlation_s: float) -> np.ndarray:
     """(F,) each frame's weight ``min(1, dt / correlation_s)``, dt to the frame before
-    (the first frame: the median spacing)."""
+    (the first frame: 0, no spacing known yet; causal)."""
     if len(t_frames) == 0:
         return np.zeros(0)
-    dt = np.diff(t_frames)
-    first = float(np.median(dt)) if len(dt) else correlation_s
-    return np.minimum(1.0, np.r_[first, dt] / correlation_s)
+    return np.minimum(1.0, np.r_[0.0, np.diff(t_frames)] / correlation_s)
 
 
 def people_area_m2(t_rows: np.ndarray, xy_rows: np.ndarray, t_frames: np.ndarray,

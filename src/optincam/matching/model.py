@@ -118,7 +118,7 @@ class FrameIndex:
         born: (S,) the state is its track's first.
         last_xy: (S, 2) the track's newest ground position up to this frame (NaN: none).
         last_t: (S,) the time of the track's newest row up to this frame.
-        start_xy: (S,) for born states, their row's ground position (NaN otherwise).
+        start_xy: (S, 2) for born states, their row's ground position (NaN otherwise).
         pair_a: (P,) state indices of overlapping pairs of seen states in one frame (both
             orders), ``pair_b`` the other state and ``pair_iou`` their boxes' IoU.
     """
@@ -200,6 +200,8 @@ class FrameIndex:
             pa = state_of[pairs[:, 0].astype(np.int64)]
             pb = state_of[pairs[:, 1].astype(np.int64)]
             pi = pairs[:, 2].astype(float)
+            keep = (pa >= 0) & (pb >= 0)  # a row that is no state (a duplicate) pairs with none
+            pa, pb, pi = pa[keep], pb[keep], pi[keep]
             o = np.argsort(pb, kind="stable")  # by the frame of the pair
             pa, pb, pi = pa[o], pb[o], pi[o]
         return cls(t_s, start, row, k_all, row < 0, born, last_xy, last_t, start_xy,
@@ -368,12 +370,16 @@ def carrier_posteriors(ix: FrameIndex, ll_states: np.ndarray, ll_none: np.ndarra
         ll = np.r_[np.where(np.isfinite(ll_states[s]), ll_states[s], ll_none[f]), ll_none[f]]
         emis.append(np.exp(ll - ll.max()))
     steps = transition_steps(ix, cfg) if steps is None else steps
-    prior = np.r_[np.where(ix.pending[ix.rows(0)], 0.0, cfg.enter_new), 1.0]
+    first = np.where(ix.pending[ix.rows(0)], 0.0, cfg.enter_new)
+    cap = 1.0 - cfg.min_stay_none  # as in the transitions: "in no track" keeps its share
+    if first.sum() > cap:
+        first = first * cap / first.sum()
+    prior = np.r_[first, 1.0 - first.sum()]
     alphas = []
     for f in range(F):
         if f > 0:
             prior = _forward(alphas[-1], steps[f - 1], n[f])
-        a = prior * emis[f]
+        a = prior * emis[f] + 1e-300  # never all zero (rates of 0 and a bad moment)
         alphas.append(a / a.sum())
     if lag_s is None:
         beta = np.ones(n[-1] + 1)
@@ -382,14 +388,14 @@ def carrier_posteriors(ix: FrameIndex, ll_states: np.ndarray, ll_none: np.ndarra
             g /= g.sum()
             post[ix.rows(f)], post_none[f] = g[:-1], g[-1]
             if f > 0:
-                beta = _backward(beta * emis[f], steps[f - 1], n[f - 1])
+                beta = _backward(beta * emis[f], steps[f - 1], n[f - 1]) + 1e-300
                 beta /= beta.max()
         return post, post_none
     last = np.searchsorted(ix.t_s, ix.t_s + lag_s + 1e-9, side="right") - 1
     for f in range(F):
         beta = np.ones(n[last[f]] + 1)
         for h in range(last[f], f, -1):
-            beta = _backward(beta * emis[h], steps[h - 1], n[h - 1])
+            beta = _backward(beta * emis[h], steps[h - 1], n[h - 1]) + 1e-300
             beta /= beta.max()
         g = alphas[f] * beta
         g /= g.sum()

@@ -9,9 +9,10 @@ Every row of an assigned tracklet is revealed with its tag, with ``confidence``
 ``1 / (1 + c_ij)``; the rest are masked (``mask_reason`` ``unassigned``).
 
 The paper's program is offline (it needs every tracklet whole); ``online_delay_s``
-re-solves it, for every second of video, over the tracklets' rows up to that second
-plus the delay and reveals that second's rows only (causal, the paper's program on a
-growing window).
+re-solves it, for every second of video, over the tracklets' rows up to the end of that
+second plus the delay and reveals that second's rows only: the paper's program on a
+growing window, each row decided with a look-ahead of the delay plus at most
+``ONLINE_STEP_S`` (not strictly causal at the delay).
 """
 
 from __future__ import annotations
@@ -29,16 +30,17 @@ ONLINE_STEP_S = 1.0
 
 def _solve(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams
            ) -> tuple[np.ndarray, np.ndarray]:
-    """(R,) tag index per row (-1: none) and (R,) confidence, from the whole input."""
+    """(R,) tag name per row ("": none) and (R,) confidence, from the whole input."""
     R = len(tracklets)
     if R == 0 or len(tag_tracks) == 0:
-        return np.full(R, -1), np.zeros(R)
+        return np.full(R, "", dtype=object), np.zeros(R)
     pc = compute_costs(tag_tracks, tracklets, params.u_th, min_common=1)
     asg = solve_assignment(pc.gated(params.c_th), pc.start_s, pc.end_s, params.c_th)
     row_tag = asg.tag_of[pc.row_track]
     cost = pc.cost[np.maximum(row_tag, 0), pc.row_track]
     conf = np.where(row_tag >= 0, 1.0 / (1.0 + cost), 0.0)
-    return row_tag, conf
+    names = np.asarray(pc.tag_ids + [""], dtype=object)[row_tag]
+    return names, conf
 
 
 def match_paper(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingParams | None,
@@ -56,13 +58,12 @@ def match_paper(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPar
     """
     tag_tracks = tag_tracks.with_state()
     R = len(tracklets)
-    tag_ids = np.asarray(tag_tracks.tag_ids + [""], dtype=object)
     if params is None:
-        row_tag, conf = np.full(R, -1), np.zeros(R)
+        names, conf = np.full(R, "", dtype=object), np.zeros(R)
     elif online_delay_s is None:
-        row_tag, conf = _solve(tag_tracks, tracklets, params)
+        names, conf = _solve(tag_tracks, tracklets, params)
     else:
-        row_tag, conf = np.full(R, -1), np.zeros(R)
+        names, conf = np.full(R, "", dtype=object), np.zeros(R)
         t = tracklets.t_s
         if R:
             t0 = float(t.min())
@@ -71,12 +72,13 @@ def match_paper(tag_tracks: TagTracks, tracklets: Tracklets, params: MatchingPar
                 until = t0 + (s + 1) * ONLINE_STEP_S + online_delay_s
                 keep_r = t < until
                 keep_t = tag_tracks.t_s < until
-                sub_rt, sub_c = _solve(tag_tracks.select(keep_t), tracklets.select(keep_r), params)
+                sub_names, sub_c = _solve(tag_tracks.select(keep_t), tracklets.select(keep_r),
+                                          params)
                 mine = step[keep_r] == s
                 idx = np.flatnonzero(keep_r)[mine]
-                row_tag[idx], conf[idx] = sub_rt[mine], sub_c[mine]
-    names = tag_ids[row_tag].astype(str)
-    reason = np.where(row_tag >= 0, "", "no_calibration" if params is None else "unassigned")
+                names[idx], conf[idx] = sub_names[mine], sub_c[mine]
+    names = names.astype(str)
+    reason = np.where(names != "", "", "no_calibration" if params is None else "unassigned")
     return Identities(frame=tracklets.frame, t_s=tracklets.t_s, track_id=tracklets.track_id,
                       xyxy=tracklets.xyxy, tag_id=names, confidence=conf,
                       extra={"mask_reason": reason.astype(object)})
