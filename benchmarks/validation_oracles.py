@@ -10,7 +10,9 @@ the carrier model then decides from
 * ``true_tag_ground``: also every tracklet row's true ground position (the ground-truth
   person its box matches at IoU 0.5; none where it matches nobody);
 
-offline and online at delays 0 and 1 s, with the model's default error model. What is
+offline and online at delays 0 and 1 s (the online columns decide with that lag on the
+offline run's tracklets and smoothed tag states: the inputs are the same in every column),
+with the model's default error model. What is
 left in ``true_tag_ground`` is the model's own and the person tracker's share (track cuts,
 identity swaps, boxes on someone else).
 
