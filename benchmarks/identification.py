@@ -89,7 +89,7 @@ from optincam.config import RunConfig
 from optincam.evaluation.metrics import EvaluationConfig, evaluate_identities
 from optincam.io.calibration import Calibration
 from optincam.io.tables import GroundTruth
-from optincam.pipeline import load_nlos_detector, run_recording
+from optincam.pipeline import run_recording
 from optincam.sim import SceneConfig, simulate, simulate_calibration_walk
 from optincam.uwb.nlos import LightGbmNlosDetector
 from optincam.uwb.tracker import UwbTrackerConfig
@@ -105,7 +105,9 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
                               nlos_path: Path, budget: int = 240,
                               pose: PoseFitConfig | None = None
                               ) -> tuple[Calibration, dict]:
-    """The paper's NLoS labels, detector and R tuning on a walk, geometry held at the truth.
+    """The paper's NLoS labels, detector and R tuning on a walk, geometry held at the truth,
+    and the matcher's error model fitted on the walk
+    (:func:`~optincam.calibration.calibrate.walk_error_model`).
 
     Args:
         walk: The calibration walk (a simulated :class:`~optincam.sim.Scene`).
@@ -160,6 +162,10 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
     if detector is not None:
         detector.save(nlos_path)
         cal = cal.with_(nlos_model=Path(nlos_path).resolve())
+    # the matcher's error model, fitted on the walk as optincam calibrate does
+    em = walk_error_model(walk, cal, tracklets, heads, detector)
+    if em is not None:
+        cal = cal.with_(error_model=em)
     info.update(R_los_sd=np.sqrt(res.ukf.R_los).round(4).tolist(),
                 R_nlos_sd=np.sqrt(res.ukf.R_nlos).round(4).tolist(),
                 violation_fraction=round(float(res.violation_fraction), 3),
@@ -201,8 +207,7 @@ def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir
                   ) -> tuple[np.random.Generator, dict]:
     """Simulate a scene (``rec_dir``, with ``video.mp4`` only if ``video``) and its walk,
     and write its ``calibration.json`` (:func:`true_geometry_calibration`; with ``c_th``,
-    that matching cost threshold instead of the default; the matcher's error model fitted
-    on the walk, :func:`~optincam.calibration.calibrate.walk_error_model`). The video
+    that matching cost threshold instead of the default). The video
     takes no random draws: the scene is the same either way. With ``randomise`` the
     simulator's settings are drawn per scene (:func:`randomised_settings`).
 
@@ -220,12 +225,6 @@ def prepare_scene(n_people: int, n_tags: int, seed: int, seconds: float, rec_dir
                                             rec_dir / "nlos_model.json", budget)
     if settings:
         info["settings"] = settings
-    # the matcher's error model, fitted on the walk as optincam calibrate does
-    walk_tracks = track_people(walk.detections, walk.frames, config=PersonTrackerConfig())
-    em = walk_error_model(walk, calib, walk_tracks, walker_heads(walk_tracks, 5),
-                          load_nlos_detector(calib))
-    if em is not None:
-        calib = calib.with_(error_model=em)
     if c_th is not None:
         calib = calib.with_(matching=replace(calib.matching, c_th=float(c_th)))
     calib.to_json(rec_dir / "calibration.json")

@@ -42,7 +42,8 @@ MIN_OUTLIER_SHARE = 0.05
 #: Least scale of the tag filter's covariance written: a walk may show the filter to be
 #: over-confident (scale > 1), but not that it is over-cautious in a crowd: the walk has
 #: one body near the tag, a crowd's NLoS makes the filter's errors larger than the walk's
-#: (the demo's walk fits 0.1, its crowd's tag error is 1.2 m RMSE: docs/RESULTS.md).
+#: (`make demo`'s walk would fit well below 1 while its crowd's tag track RMSE, in its
+#: REPORT.md, is about 1.2 m).
 MIN_TAG_COV_SCALE = 1.0
 #: Most extra sd of an outlier's residual (m): a UWB reading cannot be off by more than
 #: the room it is read in (~5 m at the ranges a single anchor serves).
@@ -122,7 +123,7 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov_tag: np.ndarray,
     from scipy.optimize import minimize
 
     from optincam.matching.identify import VELOCITY_HALF_S
-    from optincam.matching.likelihood import residual_loglik, velocity_variance
+    from optincam.matching.likelihood import axis_variance, residual_loglik, velocity_variance
 
     ok = np.isfinite(d).all(1) & np.isfinite(cov_tag).all(axis=(1, 2)) \
         & np.isfinite(cov_cam).all(axis=(1, 2))
@@ -167,7 +168,7 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov_tag: np.ndarray,
         if okv.sum() >= MIN_RESIDUALS:
             probe_v = ErrorModel(correlation_s=corr, velocity_sd_mps=SD_FLOOR_M,
                                  tag_cov_scale=probe.tag_cov_scale)
-            vt, vc = velocity_variance(_axis_var(cov_tag[okv]), _axis_var(cov_cam[okv]),
+            vt, vc = velocity_variance(axis_variance(cov_tag[okv]), axis_variance(cov_cam[okv]),
                                        probe_v, VELOCITY_HALF_S)
             seen = float(np.median((dv[okv] ** 2).sum(1))) / (2.0 * math.log(2.0))
             explained = float(np.median(vt + vc)) - SD_FLOOR_M ** 2
@@ -182,6 +183,3 @@ def fit_error_model(t_s: np.ndarray, d: np.ndarray, cov_tag: np.ndarray,
                       velocity_sd_mps=vel_sd,
                       tag_cov_scale=max(probe.tag_cov_scale, MIN_TAG_COV_SCALE))
 
-
-def _axis_var(cov: np.ndarray) -> np.ndarray:
-    return 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])

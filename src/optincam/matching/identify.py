@@ -39,6 +39,7 @@ from optincam.io.tables import Identities, TagTracks, Tracklets
 from optincam.matching.costs import finite_difference_velocity, ground_covariances, tag_arrays
 from optincam.matching.likelihood import (
     ErrorModel,
+    axis_variance,
     evidence_weights,
     none_velocity_loglik,
     people_area_m2,
@@ -103,14 +104,15 @@ VELOCITY_HALF_S = 0.5
 
 def row_logliks(tag_tracks: TagTracks, tracklets: Tracklets, ix: FrameIndex,
                 model: ErrorModel, config: IdentifyConfig, causal: bool
-                ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each tag's weighed log-likelihood for every state of ``ix`` (NaN: no evidence: a
     state without a row or without a ground position, or no tag state near the time),
     the probability that the state's row is not an outlier, and "in no track"'s weighed
     log-likelihood per frame (:mod:`optincam.matching.likelihood`).
 
     Returns:
-        ``(tag_ids, ll, inlier, ll_none)``: K names, (K, S), (K, S) and (K, F) values.
+        ``(tag_ids, ll, inlier, ll_none, w)``: K names, (K, S), (K, S) and (K, F) values,
+        and the (F,) frames' evidence weights they are weighed by.
     """
     tag_tracks = tag_tracks.with_state()
     tag_ids = tag_tracks.tag_ids
@@ -137,7 +139,7 @@ def row_logliks(tag_tracks: TagTracks, tracklets: Tracklets, ix: FrameIndex,
         v_t, _ = tag_states_at(tt, vt, cov, t, config.max_tag_gap_s, causal)
         lk, ik = residual_loglik(xy_t - xy_row, cov_t, cov_row, model)
         # co-motion: a row without its own velocity scores the tag's as "untracked" does
-        var_tv, var_cv = velocity_variance(_axis_var(cov_t), _axis_var(cov_row), model,
+        var_tv, var_cv = velocity_variance(axis_variance(cov_t), axis_variance(cov_row), model,
                                            VELOCITY_HALF_S)
         v_none_rows = none_velocity_loglik(v_t, walk[frame_of], var_tv)
         lv = velocity_loglik(v_t - v_row, var_tv + var_cv, model)
@@ -145,15 +147,10 @@ def row_logliks(tag_tracks: TagTracks, tracklets: Tracklets, ix: FrameIndex,
         ll[k, real] = w[frame_of] * (lk + np.where(np.isfinite(lv), lv, 0.0))
         inlier[k, real] = ik
         v_f, cov_f = tag_states_at(tt, vt, cov, ix.t_s, config.max_tag_gap_s, causal)
-        var_fv, _ = velocity_variance(_axis_var(cov_f), 0.0, model, VELOCITY_HALF_S)
+        var_fv, _ = velocity_variance(axis_variance(cov_f), 0.0, model, VELOCITY_HALF_S)
         lvn = none_velocity_loglik(v_f, walk, var_fv)
         ll_none[k] = w * (-np.log(area) + np.where(np.isfinite(lvn), lvn, 0.0))
-    return tag_ids, ll, inlier, ll_none
-
-
-def _axis_var(cov: np.ndarray) -> np.ndarray:
-    """(...,) mean per-axis variance of (..., 2, 2) covariances."""
-    return 0.5 * (cov[..., 0, 0] + cov[..., 1, 1])
+    return tag_ids, ll, inlier, ll_none, w
 
 
 def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | None,
@@ -183,9 +180,8 @@ def identify(tag_tracks: TagTracks, tracklets: Tracklets, model: ErrorModel | No
         iou, pairs = box_pairs(tracklets)
         ix = FrameIndex.build(tracklets.t_s, tracklets.track_id, tracklets.xy_world_m,
                               config.carrier.link_window_s, pairs)
-        tag_ids, ll, inlier, ll_none = row_logliks(tag_tracks, tracklets, ix, model, config,
-                                                   causal=lag_s is not None)
-        w = evidence_weights(ix.t_s, model.correlation_s)
+        tag_ids, ll, inlier, ll_none, w = row_logliks(tag_tracks, tracklets, ix, model,
+                                                      config, causal=lag_s is not None)
         post = _posteriors(ix, ll, ll_none, w, config, lag_s)
         real = ix.row >= 0
         p = post[:, real]  # (K, R') in ix order

@@ -38,12 +38,12 @@ import math
 
 import numpy as np
 
-from optincam.geometry.camera import CameraModel
 from optincam.io.calibration import ErrorModel
+from optincam.matching.costs import interpolate_states
 
-__all__ = ["ErrorModel", "evidence_weights", "none_velocity_loglik", "people_area_m2",
-           "residual_loglik", "tag_states_at", "velocity_loglik", "velocity_variance",
-           "view_area_m2", "walking_variance"]
+__all__ = ["ErrorModel", "axis_variance", "evidence_weights", "none_velocity_loglik",
+           "people_area_m2", "residual_loglik", "tag_states_at", "velocity_loglik",
+           "velocity_variance", "walking_variance"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 #: Per-axis sd of an outlier's velocity residual: a walking speed (1.4 m/s, see
@@ -60,7 +60,8 @@ def tag_states_at(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
     """One tag's ground state at query times.
 
     Offline (``causal`` False) the two outputs around each query are interpolated
-    linearly (none where they lie more than ``max_gap_s`` apart); causally the newest
+    linearly (:func:`~optincam.matching.costs.interpolate_states`: none where they lie
+    more than ``max_gap_s`` apart); causally the newest
     output at or before the query is held, for at most ``max_gap_s``, its covariance
     grown by nothing (the offsets' filter sees the age through the row's dt).
 
@@ -76,24 +77,19 @@ def tag_states_at(t_tag: np.ndarray, xy_tag: np.ndarray, cov_tag: np.ndarray,
     cov = np.full((m, 2, 2), np.nan)
     if n == 0 or m == 0:
         return xy, cov
-    hi = np.searchsorted(t_tag, t_query, side="right")  # first output after the query
-    lo = hi - 1
-    if causal:
-        ok = (lo >= 0) & (t_query - t_tag[np.maximum(lo, 0)] <= max_gap_s)
-        xy[ok], cov[ok] = xy_tag[lo[ok]], cov_tag[lo[ok]]
+    if not causal:
+        xy_i, cov_i, ok = interpolate_states(t_tag, xy_tag, cov_tag, t_query, max_gap_s)
+        xy[ok], cov[ok] = xy_i[ok], cov_i[ok]
         return xy, cov
-    exact = (lo >= 0) & (t_tag[np.maximum(lo, 0)] == t_query)
-    inner = (lo >= 0) & (hi < n)
-    lo_c, hi_c = np.maximum(lo, 0), np.minimum(hi, n - 1)
-    gap = t_tag[hi_c] - t_tag[lo_c]
-    ok = exact | (inner & (gap <= max_gap_s))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        w = np.where(exact | (gap <= 0), 0.0, (t_query - t_tag[lo_c]) / gap)
-    w = np.clip(w, 0.0, 1.0)
-    xy_i = xy_tag[lo_c] + w[:, None] * (xy_tag[hi_c] - xy_tag[lo_c])
-    cov_i = cov_tag[lo_c] + w[:, None, None] * (cov_tag[hi_c] - cov_tag[lo_c])
-    xy[ok], cov[ok] = xy_i[ok], cov_i[ok]
+    lo = np.searchsorted(t_tag, t_query, side="right") - 1  # the newest output at or before
+    ok = (lo >= 0) & (t_query - t_tag[np.maximum(lo, 0)] <= max_gap_s)
+    xy[ok], cov[ok] = xy_tag[lo[ok]], cov_tag[lo[ok]]
     return xy, cov
+
+
+def axis_variance(cov: np.ndarray) -> np.ndarray:
+    """(...,) mean per-axis variance of (..., 2, 2) covariances."""
+    return 0.5 * (cov[..., 0, 0] + cov[..., 1, 1])
 
 
 def _inv2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -236,37 +232,3 @@ def people_area_m2(t_rows: np.ndarray, xy_rows: np.ndarray, t_frames: np.ndarray
     kc = np.maximum(k, 0)
     ext = np.where(k[:, None] >= 0, hi[kc] - lo[kc], 0.0)
     return np.maximum(ext[:, 0] * ext[:, 1], min_area_m2)
-
-
-def view_area_m2(camera: CameraModel, max_distance_m: float | None = None) -> float:
-    """Ground area (m^2) the camera sees: the convex hull of the ground points of a grid of
-    its pixels, each at most ``max_distance_m`` from the camera's ground point.
-
-    ``max_distance_m`` default: the distance at which a 1.7 m person is 48 px tall
-    (``f_y 1.7 / 48``), about the smallest person a YOLOX-class detector finds reliably;
-    farther ground is no place a tracked person could be.
-    """
-    from scipy.spatial import ConvexHull
-
-    w, h = camera.image_size
-    if max_distance_m is None:
-        max_distance_m = float(camera.K[1, 1]) * 1.7 / 48.0
-    u, v = np.meshgrid(np.linspace(0, w - 1, 33), np.linspace(0, h - 1, 33))
-    uv = np.column_stack([u.ravel(), v.ravel()])
-    ray = camera.pixel_to_ray(uv)
-    c = camera.centre_world_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = -c[2] / ray[:, 2]
-    hit = np.isfinite(s) & (s > 0)
-    if hit.sum() < 3:
-        return 100.0
-    p = c[None, :2] + s[hit, None] * ray[hit, :2]
-    r = np.linalg.norm(p - c[None, :2], axis=1)
-    # clip to the disc of max_distance_m: points beyond are pulled in along their ray
-    p = c[None, :2] + (p - c[None, :2]) * np.minimum(1.0, max_distance_m / np.maximum(r, 1e-9)
-                                                     )[:, None]
-    try:
-        area = float(ConvexHull(p).volume)
-    except Exception:  # degenerate (all points on a line)
-        return 100.0
-    return max(area, 1.0)

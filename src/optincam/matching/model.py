@@ -58,8 +58,8 @@ class CarrierModelConfig:
             emissions decide.
         enter_rate_per_s: Rate at which an untracked carrier turns out to be the person of
             an existing track, per track. Default 1e-4 /s: as ``leave_rate_per_s``.
-        link_window_s: How long an ended track stays pending. Default 2.0 s: twice the
-            person tracker's ``lost_track_s`` (1 s): a person it lost for longer than it
+        link_window_s: How long a track stays (lost) after its newest row. Default 2.0 s:
+            twice the person tracker's ``lost_track_s`` (1 s): a person it lost for longer than it
             keeps a track is re-tracked as a new one, typically within a second more.
         link_share: The probability that a pending carrier is re-tracked by a new track
             where the kernel is 1. Default 0.9: a lost carrier who reappears where they
@@ -70,7 +70,9 @@ class CarrierModelConfig:
             typical walking speed of pedestrians (1.2-1.5 m/s, e.g. the Highway
             Capacity Manual's 1.2 m/s design speed and measured means of ~1.4 m/s).
         min_stay_none: Least probability that "in no track" stays so over one frame (caps
-            the entries when many tracks begin at once). Default 0.5.
+            the entries when many tracks begin at once). Default 0.5: a numerical guard,
+            not a measured value (it binds only where two or more tracks begin in one
+            frame).
     """
 
     leave_rate_per_s: float = 1e-4
@@ -179,11 +181,10 @@ class FrameIndex:
         o = np.lexsort((k_all, f_all))
         f_all, k_all, row = f_all[o], k_all[o], row[o]
         last_row, last_xy_row = last_row[o], last_xy_row[o]
-        first = {}
-        for f, k in zip(f_all.tolist(), k_all.tolist(), strict=True):
-            first.setdefault(k, f)
-        born = np.array([first[k] == f for f, k in zip(f_all.tolist(), k_all.tolist(),
-                                                       strict=True)], bool)
+        tracks, k_of = np.unique(k_all, return_inverse=True)
+        first = np.full(len(tracks), F, np.int64)
+        np.minimum.at(first, k_of, f_all)
+        born = f_all == first[k_of]
         start = np.searchsorted(f_all, np.arange(F + 1)).astype(np.int64)
         last_xy = np.where(last_xy_row[:, None] >= 0, xy_rows[np.maximum(last_xy_row, 0)],
                            np.nan)
@@ -283,7 +284,7 @@ def _step(ix: FrameIndex, f: int, cfg: CarrierModelConfig) -> _Step:
     swap_p = 1.0 - np.exp(-cfg.occlusion_rate_per_s * ix.pair_iou[lo:hi][keep] * dt)
     out_sw = np.zeros(len(tn))
     np.add.at(out_sw, swap_src, swap_p)
-    over = out_sw > 0.5  # at most half a carrier's mass swaps in one frame
+    over = out_sw > 0.5  # at most half a carrier's mass swaps in one frame (a guard)
     scale = np.where(over, 0.5 / np.maximum(out_sw, 1e-12), 1.0)
     swap_p = swap_p * scale[swap_src]
     out_sw = np.minimum(out_sw, 0.5)
