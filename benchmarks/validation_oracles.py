@@ -14,7 +14,8 @@ offline and online at delays 0 and 1 s (the online columns decide with that lag 
 offline run's tracklets and smoothed tag states: the inputs are the same in every column),
 with the model's default error model. What is
 left in ``true_tag_ground`` is the model's own and the person tracker's share (track cuts,
-identity swaps, boxes on someone else).
+identity swaps, boxes on someone else). It also prints the run's tag tracks' ground-plane
+RMSE against the truth, filtered and smoothed, per scene and their range.
 
     .venv/bin/python benchmarks/validation_oracles.py [--scenes v01_p8t1,...]
 
@@ -32,10 +33,15 @@ from pathlib import Path
 import numpy as np
 
 from optincam.config import RunConfig
-from optincam.evaluation.metrics import evaluate_identities, match_boxes_per_frame
+from optincam.evaluation.metrics import (
+    evaluate_identities,
+    evaluate_tag_tracks,
+    match_boxes_per_frame,
+)
 from optincam.io.calibration import ErrorModel
 from optincam.io.csvio import Column, read_csv_columns
 from optincam.io.tables import GroundTruth, TagTracks
+from optincam.matching.costs import tag_states
 from optincam.matching.identify import identify
 from optincam.pipeline import run_recording
 
@@ -68,6 +74,13 @@ def scene_oracles(scene: Path, work: Path) -> dict:
                       ground_cov_m2=np.tile(np.eye(2) * 0.05 ** 2, (len(tr), 1, 1)))
     tags = true_tags(scene / "eval" / "tag_truth.csv")
     out = {}
+    # the run's tag tracks against the truth: filtered, and smoothed (what the model uses)
+    xy_s, _ = tag_states(res.tag_tracks, True)
+    smooth = replace(res.tag_tracks, xyz_world_m=np.column_stack(
+        [xy_s, res.tag_tracks.xyz_world_m[:, 2]]))
+    for name, tt in (("filtered", res.tag_tracks), ("smoothed", smooth)):
+        out[f"tag_rmse_{name}_m"] = evaluate_tag_tracks(tt, tags.t_s, tags.tag_id,
+                                                        tags.xyz_world_m)["rmse_m"]
     for name, tt, rows in (("run", res.tag_tracks, tr), ("true_tag", tags, tr),
                            ("true_tag_ground", tags, tr_true)):
         for mode, lag in LAGS.items():
@@ -75,6 +88,11 @@ def scene_oracles(scene: Path, work: Path) -> dict:
                                               lag), gt, tracklets=rows)
             out[f"{name}_{mode}"] = (ev["recall"], ev["misidentification_rate"])
     return out
+
+
+def _fmt(key: str, v: object) -> str:
+    return f"{key} {v:.2f} m" if key.startswith("tag_rmse") else \
+        f"{key} {v[0]:.2f}/{v[1]:.1%}"  # type: ignore[index]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,8 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for n in names:
             results[n] = scene_oracles(a.data / n, Path(tmp) / n)
-            print(n, " ".join(f"{k} {r:.2f}/{w:.1%}" for k, (r, w) in results[n].items()))
-    for key in next(iter(results.values())):
+            print(n, " ".join(_fmt(k, v) for k, v in results[n].items()))
+    for key in ("tag_rmse_filtered_m", "tag_rmse_smoothed_m"):
+        v = [results[n][key] for n in names]
+        print(f"min_{key}: {min(v):.3f}")
+        print(f"max_{key}: {max(v):.3f}")
+    for key in [k for k in next(iter(results.values())) if not k.startswith("tag_rmse")]:
         rec = [results[n][key][0] for n in names]
         mis = [results[n][key][1] for n in names]
         print(f"mean_recall_{key}: {np.mean(rec):.4f}")
