@@ -19,9 +19,19 @@ Part 2 (``--recall``, needs ``optincam.pipeline`` and ``optincam.evaluation``): 
 12-person, 60 s scene in the same layout, run once with the true calibration and once with
 the estimated one; prints the identification recall of both.
 
+Part 3 (``--crowds``): every scene of ``../shared/data/validation_crowds`` (walks from
+a generator that is not optincam's), calibrated from ``SCENE/calib`` as ``optincam
+calibrate`` does, against the scene's ``oracle_calibration.json``: anchor position and
+ground-plane errors, the anchor's yaw / pitch / roll errors and the angle of the whole
+rotation error, tag height, head width (against the crowd's mean in the oracle and against
+the walker's own in ``truth.json``), clock offset, inlier share, the camera cue the
+readings chose, seconds; then the mean and the worst scene. A scene whose walk is refused
+prints its error.
+
 Usage::
 
     python benchmarks/calibration.py [--seeds 0 1 2 3 4] [--walk 20] [--recall]
+    python benchmarks/calibration.py --crowds [--workers 2] [--no-tune]
 """
 
 from __future__ import annotations
@@ -98,14 +108,82 @@ def run_seed(seed: int, walk_s: float, work: Path, recall: bool) -> dict[str, fl
     return row
 
 
+CROWDS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "validation_crowds"
+
+
+def crowd_scene(args: tuple[str, bool]) -> dict[str, object]:
+    """Calibrate one validation scene's walk; its errors against the oracle."""
+    from optincam.calibration.calibrate import CalibrationConfig
+    from optincam.io.errors import InputFileError
+
+    name, tune = args
+    scene = CROWDS / name
+    oracle = Calibration.from_json(scene / "oracle_calibration.json")
+    walker = json.loads((scene / "truth.json").read_text())["calib_person"]
+    t0 = time.perf_counter()
+    try:
+        est, rep = calibrate(load_recording(scene / "calib"),
+                             config=CalibrationConfig(tune_noise=tune),
+                             rng=np.random.default_rng(0))
+    except InputFileError as e:
+        return {"scene": name, "error": str(e).split("calibration recording: ")[-1]}
+    d = est.anchor.position_m - oracle.anchor.position_m
+    r_rel = est.anchor.rotation.T @ oracle.anchor.rotation
+    ypr = np.degrees(yaw_pitch_roll(est.anchor.rotation) - yaw_pitch_roll(oracle.anchor.rotation))
+    ypr = (ypr + 180) % 360 - 180
+    return {
+        "scene": name, "anchor_pos_err_m": float(np.linalg.norm(d)),
+        "anchor_xy_err_m": float(np.linalg.norm(d[:2])),
+        "yaw_err_deg": float(abs(ypr[0])), "pitch_err_deg": float(abs(ypr[1])),
+        "roll_err_deg": float(abs(ypr[2])),
+        "rotation_err_deg": float(np.degrees(np.arccos(np.clip((np.trace(r_rel) - 1) / 2,
+                                                               -1, 1)))),
+        "tag_height_err_m": float(abs(est.tag_height_m - oracle.tag_height_m)),
+        "head_width_err_m": float(abs(est.head_width_m - oracle.head_width_m)),
+        "head_width_err_walker_m": float(abs(est.head_width_m - walker["head_w"])),
+        "clock_offset_err_s": float(abs(est.clock_offset_s - oracle.clock_offset_s)),
+        "inlier_share": rep.n_inliers / max(rep.n_matched, 1),
+        "cue": "feet" if rep.camera_cue.startswith("feet") else "heads",
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def crowds_main(workers: int, tune: bool, json_path: str | None) -> None:
+    """Part 3: the validation crowds' walks."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    names = sorted(p.name for p in CROWDS.iterdir() if (p / "calib").is_dir())
+    with ProcessPoolExecutor(workers) as ex:
+        rows = list(ex.map(crowd_scene, [(n, tune) for n in names]))
+    for r in rows:
+        print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                       for k, v in r.items()), flush=True)
+    ok = [r for r in rows if "error" not in r]
+    keys = [k for k in ok[0] if k not in ("scene", "cue")] if ok else []
+    print(f"refused: {len(rows) - len(ok)} of {len(rows)}")
+    for k in keys:
+        vals = [float(r[k]) for r in ok]  # type: ignore[arg-type]
+        worst = min(vals) if k == "inlier_share" else max(vals)
+        print(f"crowds_{k}_mean: {np.mean(vals):.3f}")
+        print(f"crowds_{k}_worst: {worst:.3f}")
+    if json_path:
+        Path(json_path).write_text(json.dumps(rows, indent=1))
+
+
 def main() -> None:
     """Command line entry point."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--crowds", action="store_true", help="part 3: validation_crowds walks")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-tune", action="store_true", help="skip the R tuning (faster)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--walk", type=float, default=20.0, help="walk length, seconds")
     ap.add_argument("--recall", action="store_true", help="also run the pipeline")
     ap.add_argument("--json", help="write the rows to this file")
     args = ap.parse_args()
+    if args.crowds:
+        crowds_main(args.workers, not args.no_tune, args.json)
+        return
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:

@@ -77,14 +77,29 @@ def test_head_width_depth_recovers_synthetic_heads() -> None:
 
 
 def test_foot_point_ray_hits_the_ground_point() -> None:
+    exact = GroundConfig(foot_to_centre_m=0.0)
     for dist in [(0, 0, 0, 0, 0), (-0.2, 0.05, 0.001, -0.001, 0.0)]:
         cam = camera(dist)
         xy = people(40, seed=1)
-        tl = ground_positions(tracklets(person_boxes(cam, xy)), cam)
+        tl = ground_positions(tracklets(person_boxes(cam, xy)), cam, config=exact)
         assert (tl.ground_method == "foot").all()
         np.testing.assert_allclose(tl.xy_world_m, xy, atol=1e-5)
-        xy2, _ = foot_ground_positions(cam, person_boxes(cam, xy))
+        xy2, _ = foot_ground_positions(cam, person_boxes(cam, xy), exact)
         np.testing.assert_allclose(xy2, xy, atol=1e-5)
+
+
+def test_foot_point_moves_to_the_body_axis_away_from_the_camera() -> None:
+    # the box bottom is the footprint's nearest point: the axis is foot_to_centre_m behind
+    cam = camera()
+    xy = people(40, seed=2)
+    got, _ = foot_ground_positions(cam, person_boxes(cam, xy), GroundConfig())
+    step = got - xy
+    away = xy - cam.centre_world_m[:2]
+    away /= np.linalg.norm(away, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.linalg.norm(step, axis=1), GroundConfig().foot_to_centre_m,
+                               atol=1e-5)
+    np.testing.assert_allclose(np.sum(step * away, 1), GroundConfig().foot_to_centre_m,
+                               atol=1e-5)
 
 
 def test_clipped_feet_and_synthetic_boxes_give_no_foot_point() -> None:

@@ -3,14 +3,21 @@
 A calibration recording shows one person carrying one tag, walking alone in view. With the
 camera known (``camera.json``), :func:`calibrate` estimates, in order:
 
-1. **Anchor pose, tag height, head width** (Eq. 8, :mod:`optincam.calibration.pose`):
-   the walker's head track (person tracker on the detections, per frame the longest
-   tracklet's head; more than ``max_crowded_fraction`` of frames with two heads is an
-   error) gives camera head points at unit head width (depth from the undistorted box
-   width, corrected for the off-axis angle), smoothed over time (robust local-linear,
-   ``smooth_half_window_s``) and interpolated to the UWB reading times
-   (``t_uwb + clock_offset_s``; bracketing frames at most ``max_interp_gap_s`` apart);
-   every full polar reading gives the tag in the anchor frame. RANSAC over closed-form
+1. **Anchor pose, tag height, head width, clock offset** (Eq. 8,
+   :mod:`optincam.calibration.pose`): the walker's track (person tracker on the
+   detections, per frame the longest tracklet; more than ``max_crowded_fraction`` of
+   frames with two tracked people is an error) gives camera points
+   (:func:`~optincam.calibration.camera_track.walker_points`): where the walk shows the
+   feet (``min_feet_share`` of its frames), metric ground points from the box bottoms,
+   the head width then measured from the frames with head and feet; otherwise the paper's
+   head points at unit head width (depth from the undistorted box width, corrected for the
+   off-axis angle), the head width then a parameter of the fit. Head-width depth is
+   several times noisier than the foot point and its errors grow with the distance, which
+   the fit turned into anchor yaw errors of 3-6 degrees on walks of another generator.
+   The points are smoothed over time (robust local-linear, ``smooth_half_window_s``) and
+   interpolated to the UWB reading times (``t_uwb + clock_offset_s``; bracketing frames at
+   most ``max_interp_gap_s`` apart); every full polar reading gives the tag in the anchor
+   frame. RANSAC over closed-form
    hypotheses, then robust least squares on the inliers; a second fit adds the tag's
    offset from the head in the body frame (walking directions from the head track), and a
    last one whitens the residuals by both sensors' covariances (Deming-style, against the
@@ -18,10 +25,14 @@ camera known (``camera.json``), :func:`calibrate` estimates, in order:
    distance. The anchor height and the tag height are not separately observable (only
    their difference): the tag height is held at ``tag_height_m`` unless
    ``anchor_height_m`` is given (then that is held and the tag height estimated).
-   Optionally a grid of clock offsets is tried (``clock_offset_grid_s``, e.g. -0.5 to
-   0.5 s): the offset whose first RANSAC fit has the most inliers (then the smallest mean
-   inlier distance) wins. Range-only readings are not used in the fit (the UKF of step 3
-   uses them).
+   The clock offset is searched: a coarse grid (``clock_offset_grid_s``, default -2 to 2 s
+   by 0.2 s), the offset whose RANSAC fit has the most inliers (then the smallest mean
+   inlier distance) winning, then a fine fit (``fine_clock_offset``) minimising the robust
+   refinement cost over the offset within one coarse step, so that a lag is not absorbed
+   into the pose. Range-only readings are not used in the fit (the UKF of step 3 uses
+   them). Degenerate walks are errors, not calibrations that look valid: the walker
+   barely moving, or walking a line (the rotation about it is then not determined), both
+   measured against the fit's own inlier residuals.
 2. **NLoS labels and detector** (Sec. IV-B): readings the fit calls outliers (the final
    fit's: Mahalanobis distance above ``weighted.mahalanobis_threshold``, or with the
    weighted refinement off, 3-D distance above the RANSAC threshold) are labelled NLoS
@@ -58,13 +69,15 @@ import numpy as np
 from optincam.calibration.camera_track import (
     HeadTrack,
     SmoothedTrack,
+    WalkerPoints,
     camera_noise,
     crowded_fraction,
     interpolate_rows,
     smooth_track,
     unit_covariances,
     unit_head_points,
-    walker_heads,
+    walker_points,
+    walker_rows,
     walking_headings,
 )
 from optincam.calibration.error_model import fit_error_model
@@ -82,6 +95,7 @@ from optincam.geometry.camera import CameraModel
 from optincam.io.calibration import Calibration, ErrorModel, MatchingParams, UkfNoise
 from optincam.io.errors import InputFileError
 from optincam.io.recording import Recording, load_recording
+from optincam.io.tables import Tracklets
 from optincam.uwb.tracker import UwbTrackerConfig
 from optincam.vision.ground import GroundConfig
 from optincam.vision.tracking import PersonTrackerConfig
@@ -115,8 +129,25 @@ class CalibrationConfig:
             ``anchor_height_m`` is given, then the starting value of its estimate.
         anchor_height_m: Measured anchor height (fixes the height gauge; the tag height is
             then estimated), or None (default) to estimate the anchor height.
-        clock_offset_grid_s: Clock offsets ``t_camera - t_uwb`` to try (default ``(0.0,)``:
-            none estimated; e.g. ``tuple(np.arange(-0.5, 0.51, 0.1))`` for a small grid).
+        clock_offset_grid_s: Coarse grid of clock offsets ``t_camera - t_uwb`` to try
+            (default -2 to 2 s by 0.2 s: devices that are not synchronised, or a host that
+            stamps readings on arrival, are off by up to a second or two; ``(0.0,)`` with
+            ``fine_clock_offset`` False holds a known synchronisation).
+        fine_clock_offset: Refine the best coarse offset within one grid step (default
+            True): a 1-D search of the robust refinement cost, on a grid of
+            ``fine_clock_step_s`` and a parabola through its minimum.
+        fine_clock_step_s: Step of that search (default 0.02 s: a walker moves 3 cm in it).
+        max_rotation_sd_deg: Largest standard deviation of the anchor's yaw that the walk
+            may leave (default 5 degrees, predicted from its spread, its readings'
+            horizontal error and their number): at 5 degrees a person 6 m from the anchor
+            is put 0.5 m off, more than a person's width. Walks standing still or too
+            short are refused with that figure.
+        max_tilt_sd_deg: The same for the anchor's tilt about the walk's major axis
+            (default 10 degrees: a tilt moves ground positions only at second order, but
+            the tag's predicted height 3 m off the walk's line by 0.5 m, the standard
+            deviation of the UKF's height prior). Walks along a line are refused.
+        min_feet_share: Smallest share of the walker's frames with the feet in view for
+            metric foot points (default 0.3; fewer: the paper's head points).
         max_interp_gap_s: Camera frames bracketing a reading time may be at most this far
             apart (default 0.5 s).
         smooth_half_window_s: Half window of the robust local-linear smoothing of the head
@@ -140,8 +171,8 @@ class CalibrationConfig:
         weighted: Settings of that refinement.
         min_track_rows: Tracklets with fewer head rows are ignored (default 5).
         min_readings: Fewest full readings matched to the camera track (default 20).
-        max_crowded_fraction: Largest fraction of head frames with two or more tracked
-            heads (default 0.2; more means the recording is not a walk alone: error).
+        max_crowded_fraction: Largest fraction of frames with two or more tracked
+            people (default 0.2; more means the recording is not a walk alone: error).
         min_inlier_fraction: Smallest fraction of matched readings the pose fit must
             explain (default 0.3; fewer: no consistent fit, error).
         min_nlos_class_size: Fewest readings of each class to train a detector (default 5).
@@ -161,7 +192,12 @@ class CalibrationConfig:
     noise: NoiseTuningConfig = field(default_factory=NoiseTuningConfig)
     tag_height_m: float = 1.0
     anchor_height_m: float | None = None
-    clock_offset_grid_s: tuple[float, ...] = (0.0,)
+    clock_offset_grid_s: tuple[float, ...] = tuple(round(-2.0 + 0.2 * k, 1) for k in range(21))
+    fine_clock_offset: bool = True
+    fine_clock_step_s: float = 0.02
+    min_feet_share: float = 0.3
+    max_rotation_sd_deg: float = 5.0
+    max_tilt_sd_deg: float = 10.0
     max_interp_gap_s: float = 0.5
     smooth_half_window_s: float = 0.5
     estimate_tag_offset: bool = True
@@ -188,7 +224,10 @@ class CalibrationConfig:
         if not self.clock_offset_grid_s:
             raise ValueError("clock_offset_grid_s must not be empty")
         object.__setattr__(self, "clock_offset_grid_s",
-                           tuple(float(v) + 0.0 for v in self.clock_offset_grid_s))
+                           tuple(sorted(float(v) + 0.0 for v in self.clock_offset_grid_s)))
+        if not self.fine_clock_step_s > 0:
+            raise ValueError(f"fine_clock_step_s must be positive, got "
+                             f"{self.fine_clock_step_s}")
         if self.min_readings < 3:
             raise ValueError("min_readings must be >= 3")
 
@@ -217,6 +256,8 @@ class CalibrationReport:
         uwb_sigma: (3,) the UWB noise ``(range m, azimuth rad, elevation rad)`` estimated
             by the weighted refinement, or None.
         height_gauge: Which of tag height / anchor height was held fixed.
+        camera_cue: How the camera placed the walker (feet, heads).
+        head_width_note: Where the head width came from.
         nlos_detector: The trained detector, or None.
         nlos_note: Why there is no detector, or a short description of it.
         nlos_model_path: Where the detector was saved, or None.
@@ -237,6 +278,8 @@ class CalibrationReport:
     clock_offset_s: float
     clock_offset_scores: list[tuple[float, int, float]]
     height_gauge: str
+    camera_cue: str
+    head_width_note: str
     mahalanobis: np.ndarray | None
     uwb_sigma: np.ndarray | None
     nlos_detector: object | None
@@ -245,6 +288,8 @@ class CalibrationReport:
     noise: NoiseTuningResult | None
     seconds: float
     timings_s: dict[str, float]
+
+    head_width_m: float = math.nan
 
     @property
     def n_inliers(self) -> int:
@@ -286,8 +331,11 @@ class CalibrationReport:
             f"mean {st['mean_m']:.3f} m, p90 {st['p90_m']:.3f} m",
             f"  anchor position ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m, yaw "
             f"{ypr[0]:.2f} deg, pitch {ypr[1]:.2f} deg, roll {ypr[2]:.2f} deg",
-            f"  tag height {p.tag_height_m:.3f} m, head width {p.head_width_m:.4f} m "
-            f"({self.height_gauge}); clock offset {self.clock_offset_s:+.3f} s",
+            f"  camera: {self.camera_cue}",
+            f"  tag height {p.tag_height_m:.3f} m ({self.height_gauge}); head width "
+            f"{self.head_width_m:.4f} m ({self.head_width_note}); clock offset "
+            f"{self.clock_offset_s:+.3f} s (t_camera - t_uwb; searched "
+            f"{self.clock_offset_scores[0][0]:+.1f} to {self.clock_offset_scores[-1][0]:+.1f} s)",
             f"  tag offset from the head: {p.params[8]:+.3f} m forward, {p.params[9]:+.3f} m "
             f"right (nuisance parameter, not written)",
             f"  NLoS detector: {self.nlos_note}",
@@ -395,22 +443,42 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
     if crowd > cfg.max_crowded_fraction:
         raise _bad(recording, f"two or more people are in view in {crowd:.0%} of the frames "
                               f"(a calibration walk shows the tag carrier alone)")
-    heads = walker_heads(tracklets, cfg.min_track_rows)
-    if len(heads) < cfg.min_track_rows:
-        raise _bad(recording, f"no person track with head boxes ({len(tracklets)} tracked "
-                              f"rows, {len(heads)} with the walker's head)")
-    q_raw = unit_head_points(cam, heads.head_xyxy)
-    if cfg.smooth_half_window_s > 0:
-        smooth = smooth_track(heads.t_s, q_raw, cfg.smooth_half_window_s)
-    else:
-        smooth = SmoothedTrack(q_raw, np.ones(len(q_raw)), np.ones(len(q_raw), bool),
-                               np.zeros_like(q_raw), np.full_like(q_raw, np.nan))
+    heads = walker_rows(tracklets, cfg.min_track_rows)
+    points = walker_points(cam, heads, cfg.ground, cfg.min_feet_share)
+    n_cue = int(np.isfinite(points.q).all(1).sum())
+    if n_cue < cfg.min_track_rows:
+        raise _bad(recording, f"no person track that places the walker ({len(tracklets)} "
+                              f"tracked rows, {len(heads)} of the walker, {n_cue} with the "
+                              f"feet in view or a head box)")
     timings["camera_track"] = time.perf_counter() - t0
 
-    # ---- step 1: pose, head width, tag height (RANSAC + refinements)
+    # ---- step 1: pose, head width, tag height (RANSAC + refinements), once per camera
+    # cue the walk offers; the UWB readings decide between them (more readings within the
+    # RANSAC threshold, then the smaller median distance)
     t0 = time.perf_counter()
-    pose = _fit_pose(recording, cfg, cam, full, heads, q_raw, smooth, rng)
+    candidates = [points]
+    if points.metric and heads.has_head.sum() >= cfg.min_readings:
+        unit = np.full((len(heads), 3), np.nan)
+        unit[heads.has_head] = unit_head_points(cam, heads.head_xyxy[heads.has_head])
+        candidates.append(WalkerPoints(heads.t_s, unit, False, math.nan, 0,
+                                       int(heads.has_head.sum()), points.n_both))
+    pose, best_key, failure = None, None, None
+    for cand in candidates:
+        try:
+            got = _fit_pose(recording, cfg, cam, full, heads, cand.q,
+                            _smooth(heads.t_s, cand.q, cfg), rng, cand.metric)
+        except InputFileError as e:
+            failure = failure or e
+            continue
+        d, th = got.fit.distance_m, got.fit.threshold_m
+        near = np.isfinite(d) & (d < th)  # the same threshold for every cue
+        key = (int(near.sum()), -float(np.median(d[near])) if near.any() else -math.inf)
+        if best_key is None or key > best_key:
+            pose, best_key, points = got, key, cand
+    if pose is None:
+        raise failure  # type: ignore[misc]
     fit, offset, used_rows = pose.fit, pose.offset, pose.rows
+    head_width, head_note = _head_width(points, pose, heads, cam, uwb, cfg)
     n_matched = len(used_rows)
     labels = np.full(n, -1, np.int64)
     labels[used_rows] = np.where(fit.inliers, 0, 1)
@@ -432,7 +500,7 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
     timings["nlos"] = time.perf_counter() - t0
 
     calib = Calibration(camera=cam, anchor=fit.anchor, tag_height_m=fit.tag_height_m,
-                        head_width_m=fit.head_width_m, clock_offset_s=offset, ukf=UkfNoise(),
+                        head_width_m=head_width, clock_offset_s=offset, ukf=UkfNoise(),
                         nlos_model=model_path,
                         matching=MatchingParams(c_th=cfg.c_th, u_th=cfg.u_th))
 
@@ -440,13 +508,12 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
     t0 = time.perf_counter()
     noise = None
     if cfg.tune_noise:
-        from optincam.vision.ground import head_ground_positions
-
-        p_head, cam_cov = head_ground_positions(cam, heads.head_xyxy, fit.head_width_m,
-                                                cfg.ground)
-        good = np.isfinite(p_head).all(1) & np.isfinite(cam_cov).all(axis=(1, 2))
-        noise = tune_noise(uwb, calib, heads.t_s[good], p_head[good, :2], cam_cov[good],
-                           detector_nlos, cfg.noise, rng, cfg.tracker)
+        rows = _walker_ground(tracklets, heads, calib, cfg.ground)
+        good = np.isfinite(rows.xy_world_m).all(1) & np.isfinite(rows.ground_cov_m2).all(
+            axis=(1, 2))
+        noise = tune_noise(uwb, calib, rows.t_s[good], rows.xy_world_m[good],
+                           rows.ground_cov_m2[good], detector_nlos, cfg.noise, rng,
+                           cfg.tracker)
         calib = calib.with_(ukf=noise.ukf)
     timings["noise"] = time.perf_counter() - t0
 
@@ -462,6 +529,7 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         recording=str(recording.folder), tag_id=tag, n_readings=n, n_full=int(full.sum()),
         n_head_frames=len(heads), n_matched=n_matched, labels=labels, distance_m=distance,
         pose=fit, clock_offset_s=offset, clock_offset_scores=pose.scores, height_gauge=gauge,
+        camera_cue=_cue_note(points), head_width_note=head_note, head_width_m=head_width,
         mahalanobis=pose.mahalanobis, uwb_sigma=pose.uwb_sigma,
         nlos_detector=detector_nlos, nlos_note=note, nlos_model_path=model_path, noise=noise,
         seconds=time.perf_counter() - t_start, timings_s=timings)
@@ -484,19 +552,12 @@ def walk_error_model(recording: Recording, calib: Calibration, tracklets: object
     from optincam.matching.identify import VELOCITY_HALF_S, IdentifyConfig
     from optincam.matching.likelihood import tag_states_at
     from optincam.uwb import track_tags
-    from optincam.vision.ground import ground_positions
-
     rc = RunConfig()
     tags = track_tags(recording.uwb, calib, rc.uwb, nlos).with_state()
     if not tags.tag_ids:
         return None
-    rows = ground_positions(tracklets, calib.camera, calib.tag_height_m,  # type: ignore[arg-type]
-                            calib.head_width_m, rc.ground)
-    walker = set(zip(heads.frame.tolist(), heads.track_id.tolist(), strict=True))
-    sel = np.array([(int(f), int(k)) in walker for f, k in
-                    zip(rows.frame, rows.track_id, strict=True)], bool)
-    idx = np.flatnonzero(sel)
-    idx = idx[np.argsort(rows.t_s[idx], kind="stable")]
+    rows = _walker_ground(tracklets, heads, calib, rc.ground)  # type: ignore[arg-type]
+    idx = np.arange(len(rows))
     t, xy, cov, _ = tag_arrays(tags, tags.tag_ids[0], smoothed=True)
     xy_t, cov_t = tag_states_at(t, xy, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
                                 causal=False)
@@ -508,6 +569,67 @@ def walk_error_model(recording: Recording, calib: Calibration, tracklets: object
     v_t, _ = tag_states_at(t, v_tag, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
                            causal=False)
     return fit_error_model(rows.t_s[idx], d, cov_t, cam, v_t - v_rows)
+
+
+def _smooth(t_s: np.ndarray, q: np.ndarray, cfg: CalibrationConfig) -> SmoothedTrack:
+    if cfg.smooth_half_window_s > 0:
+        return smooth_track(t_s, q, cfg.smooth_half_window_s)
+    return SmoothedTrack(q, np.ones(len(q)), np.ones(len(q), bool), np.zeros_like(q),
+                         np.full_like(q, np.nan))
+
+
+def _walker_ground(tracklets: Tracklets, walker: HeadTrack, calib: Calibration,
+                   ground: GroundConfig) -> Tracklets:
+    """The walker's rows (time order) with ground positions as ``optincam run`` makes them
+    (:func:`~optincam.vision.ground.ground_positions` at the calibration's head width)."""
+    from optincam.vision.ground import ground_positions
+
+    key = {(int(f), int(k)): i for i, (f, k) in
+           enumerate(zip(tracklets.frame, tracklets.track_id, strict=True))}
+    idx = np.array([key[(int(f), int(k))] for f, k in
+                    zip(walker.frame, walker.track_id, strict=True)], np.int64)
+    return ground_positions(tracklets.select(idx), calib.camera, calib.tag_height_m,
+                            calib.head_width_m, ground)
+
+
+def _cue_note(points: WalkerPoints) -> str:
+    if points.metric:
+        return (f"feet in {points.n_feet} frames (metric ground points), heads at the "
+                f"measured head width in {points.n_heads} more")
+    return "heads at unit head width (too few frames show the feet)"
+
+
+def _head_width(points: WalkerPoints, pose: _PoseStep, walker: HeadTrack, cam: CameraModel,
+                uwb: object, cfg: CalibrationConfig) -> tuple[float, str]:
+    """The head width to write, and where it came from.
+
+    Head points at unit width: the pose fit's scale. Metric points: the frames with head
+    and feet (:func:`~optincam.calibration.camera_track.head_width_from_feet`); where too
+    few frames show both, the fitted tag positions of the inlier readings against the head
+    points at those times (the same ratio, the tag for the feet); with no head boxes at
+    all, the documented default of :class:`~optincam.io.calibration.Calibration`.
+    """
+    if not points.metric:
+        return pose.fit.head_width_m, "fitted (scale of the head points)"
+    if math.isfinite(points.head_width_m):
+        return points.head_width_m, f"from {points.n_both} frames with head and feet"
+    heads = walker.has_head
+    if heads.sum() >= cfg.min_track_rows:
+        q = unit_head_points(cam, walker.head_xyxy[heads])
+        t_read = uwb.t_s[pose.rows] + pose.offset  # type: ignore[attr-defined]
+        qi, ok = interpolate_rows(walker.t_s[heads], q, t_read, cfg.max_interp_gap_s)
+        ok &= pose.fit.inliers
+        if ok.sum() >= cfg.min_track_rows:
+            local = polar_to_local(np.stack(
+                [uwb.range_m[pose.rows], uwb.azimuth_rad[pose.rows],  # type: ignore[attr-defined]
+                 uwb.elevation_rad[pose.rows]], -1))  # type: ignore[attr-defined]
+            tag = pose.fit.anchor.local_to_world(local[ok])
+            ratio = (np.linalg.norm(tag[:, :2] - cam.centre_world_m[:2], axis=1)
+                     / np.linalg.norm(qi[ok, :2], axis=1))
+            return float(np.median(ratio)), (f"from the tag positions of {int(ok.sum())} "
+                                             f"readings (too few frames with head and feet)")
+    default = Calibration.__dataclass_fields__["head_width_m"].default
+    return float(default), "default (the walk shows no head boxes to measure it)"
 
 
 @dataclass(frozen=True)
@@ -522,8 +644,9 @@ class _PoseStep:
 
 def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
               full: np.ndarray, heads: HeadTrack, q_raw: np.ndarray, smooth: SmoothedTrack,
-              rng: np.random.Generator) -> _PoseStep:
-    """Step 1: RANSAC per clock offset, then the tag-offset and weighted refinements."""
+              rng: np.random.Generator, metric: bool = False) -> _PoseStep:
+    """Step 1: RANSAC per coarse clock offset, the fine offset, then the tag-offset and
+    weighted refinements; degenerate walks are errors."""
     uwb = recording.uwb
     q_ok = np.isfinite(smooth.values).all(1)
     t_rows, q_rows = heads.t_s[q_ok], smooth.values[q_ok]
@@ -531,23 +654,28 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
     local = polar_to_local(np.stack([uwb.range_m[fi], uwb.azimuth_rad[fi],
                                      uwb.elevation_rad[fi]], -1))
     centre = cam.centre_world_m
-    gauge = {"tag_height_m": cfg.tag_height_m, "anchor_height_m": cfg.anchor_height_m}
+    gauge = {"tag_height_m": cfg.tag_height_m, "anchor_height_m": cfg.anchor_height_m,
+             "fixed_scale": 1.0 if metric else None}
     best: tuple[tuple[int, float], float, PoseFit, np.ndarray] | None = None
     scores: list[tuple[float, int, float]] = []
     errors: list[str] = []
-    for off in cfg.clock_offset_grid_s:
+
+    def ransac_at(off: float) -> tuple[PoseFit, np.ndarray] | str:
         q, ok = interpolate_rows(t_rows, q_rows, uwb.t_s[fi] + off, cfg.max_interp_gap_s)
         if ok.sum() < cfg.min_readings:
-            errors.append(f"offset {off:+.2f} s: {int(ok.sum())} readings within the "
-                          f"camera track")
-            scores.append((off, 0, math.nan))
-            continue
+            return f"offset {off:+.2f} s: {int(ok.sum())} readings within the camera track"
         try:
-            fit = fit_pose_ransac(local[ok], q[ok], centre, cfg.pose, rng, **gauge)
+            return fit_pose_ransac(local[ok], q[ok], centre, cfg.pose, rng, **gauge), ok
         except ValueError as e:
-            errors.append(f"offset {off:+.2f} s: {e}")
+            return f"offset {off:+.2f} s: {e}"
+
+    for off in cfg.clock_offset_grid_s:
+        got = ransac_at(off)
+        if isinstance(got, str):
+            errors.append(got)
             scores.append((off, 0, math.nan))
             continue
+        fit, ok = got
         mean_d = float(np.mean(fit.distance_m[fit.inliers]))
         scores.append((off, fit.n_inliers, mean_d))
         key = (fit.n_inliers, -mean_d)
@@ -557,6 +685,12 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
         raise _bad(recording, "no consistent fit of UWB and camera positions: "
                    + "; ".join(errors[:3]))
     _, offset, fit, ok = best
+    if cfg.fine_clock_offset and len(cfg.clock_offset_grid_s) > 1:
+        fine = _fine_clock_offset(cfg, fit, offset, local, uwb.t_s[fi], t_rows, q_rows, centre)
+        if fine != offset:
+            got = ransac_at(fine)
+            if not isinstance(got, str) and got[0].n_inliers >= 0.9 * fit.n_inliers:
+                offset, (fit, ok) = fine, got
     if fit.n_inliers < cfg.min_inlier_fraction * ok.sum():
         raise _bad(recording, f"no consistent fit of UWB and camera positions: only "
                               f"{fit.n_inliers} of {int(ok.sum())} readings agree with the "
@@ -564,11 +698,12 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
     rows, local_used = fi[ok], local[ok]
     t_read = uwb.t_s[rows] + offset
     q, _ = interpolate_rows(t_rows, q_rows, t_read, cfg.max_interp_gap_s)
+    _check_walk_geometry(recording, fit, local_used, q, centre, cfg)
 
     heading = None
     if cfg.estimate_tag_offset:
-        # walking directions from a wider smoothing of the head track (speeds at the fitted
-        # head width); the refit adds the tag's offset from the head in the body frame
+        # walking directions from a wider smoothing of the camera points (speeds at the
+        # fitted scale); the refit adds the tag's offset from the body axis in the body frame
         wide = smooth_track(heads.t_s, q_raw, cfg.heading_half_window_s)
         head_dir = walking_headings(fit.head_width_m * wide.slope[:, :2],
                                     cfg.heading_min_speed_mps)
@@ -586,10 +721,104 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
         cov_rows = unit_covariances(q_rows, smooth.leverage[q_ok], s_rel, s_across)
         cq, _ = interpolate_rows(t_rows, cov_rows, t_read, cfg.max_interp_gap_s)
         fixed = (7,) if cfg.anchor_height_m is None else (2,)
+        if metric:
+            fixed = (*fixed, 6)
         fit, mahal, sigma = refine_pose_weighted(fit, local_used, q, centre, cq, heading,
                                                  cfg.weighted, cfg.pose, fixed)
     return _PoseStep(fit=fit, offset=offset, rows=rows, scores=scores, mahalanobis=mahal,
                      uwb_sigma=sigma)
+
+
+def _fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, coarse: float, local: np.ndarray,
+                       t_uwb: np.ndarray, t_rows: np.ndarray, q_rows: np.ndarray,
+                       centre: np.ndarray) -> float:
+    """The clock offset within one coarse step of ``coarse`` that minimises the robust
+    refinement cost (the fit's loss on the readings it called inliers, re-fitted at each
+    offset), on a grid of ``fine_clock_step_s`` with a parabola through the minimum.
+
+    Only readings inside the camera track at every offset of the window count, so that
+    every offset is scored on the same readings."""
+    grid = np.asarray(cfg.clock_offset_grid_s)
+    step = float(np.min(np.diff(grid))) if len(grid) > 1 else 0.0
+    if step <= cfg.fine_clock_step_s:
+        return coarse
+    k = int(math.ceil(step / cfg.fine_clock_step_s))
+    offs = coarse + cfg.fine_clock_step_s * np.arange(-k, k + 1)
+    q_at, ok_all = [], np.ones(len(t_uwb), bool)
+    for off in offs:
+        q, ok = interpolate_rows(t_rows, q_rows, t_uwb + off, cfg.max_interp_gap_s)
+        q_at.append(q)
+        ok_all &= ok
+    # the coarse fit's inliers, as rows of `local`
+    q0, ok0 = interpolate_rows(t_rows, q_rows, t_uwb + coarse, cfg.max_interp_gap_s)
+    inl = np.zeros(len(t_uwb), bool)
+    inl[np.flatnonzero(ok0)[fit.inliers]] = True
+    sel = inl & ok_all
+    if sel.sum() < cfg.min_readings:
+        return coarse
+    free = np.ones(len(fit.params), bool)
+    free[[6, 7, 8, 9]] = False  # scale and tag height as the coarse fit; no tag offsets
+    cost = np.array([_pose_cost(fit.params, free, local[sel], q[sel], centre, cfg.pose)
+                     for q in q_at])
+    i = int(np.argmin(cost))
+    if 0 < i < len(offs) - 1:
+        c0, c1, c2 = cost[i - 1], cost[i], cost[i + 1]
+        den = c0 - 2 * c1 + c2
+        shift = 0.5 * (c0 - c2) / den if den > 0 else 0.0
+        return float(offs[i] + np.clip(shift, -1, 1) * cfg.fine_clock_step_s)
+    return float(offs[i])
+
+
+def _pose_cost(params: np.ndarray, free: np.ndarray, local: np.ndarray, q: np.ndarray,
+               centre: np.ndarray, pcfg: PoseFitConfig) -> float:
+    """The pose refinement's robust cost after re-fitting the free parameters."""
+    from scipy.optimize import least_squares
+
+    from optincam.calibration.pose import pose_residuals
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        p = params.copy()
+        p[free] = x
+        return pose_residuals(p, local, q, centre).ravel()
+
+    sol = least_squares(fun, params[free], loss=pcfg.loss, f_scale=pcfg.f_scale_m,
+                        x_scale="jac")
+    return float(sol.cost)
+
+
+def _check_walk_geometry(recording: Recording, fit: PoseFit, local: np.ndarray, q: np.ndarray,
+                         centre: np.ndarray, cfg: CalibrationConfig) -> None:
+    """Errors for walks that cannot fix the pose: the walker standing (nearly) still or
+    too few readings (the anchor's yaw is not determined), or walking a line (its tilt about
+    the line is not). A rotation about the vertical displaces the readings horizontally by
+    the walk's spread along its major axis times the angle, a tilt about the major axis
+    displaces them vertically by the spread across it; with ``n`` inlier readings whose
+    median horizontal (vertical) residual is ``e``, the angle's standard deviation is
+    about ``e / (spread * sqrt(n))``, which must stay within ``max_rotation_sd_deg``
+    (``max_tilt_sd_deg``)."""
+    from optincam.calibration.pose import pose_residuals
+
+    inl = fit.inliers & np.isfinite(q).all(1)
+    if inl.sum() < 3:
+        return
+    pts = centre[:2] + fit.head_width_m * q[inl, :2]
+    res = pose_residuals(fit.params, local[inl], q[inl], centre)
+    e_h = float(np.median(np.linalg.norm(res[:, :2], axis=1)))
+    e_v = float(np.median(np.abs(res[:, 2])))
+    sd = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(pts.T)), 1e-12))[::-1]
+    n = len(pts)
+    yaw_sd = math.degrees(e_h / (sd[0] * math.sqrt(n)))
+    tilt_sd = math.degrees(e_v / (sd[1] * math.sqrt(n)))
+    if yaw_sd > cfg.max_rotation_sd_deg:
+        raise _bad(recording, f"degenerate walk: {n} readings of a walker whose positions "
+                              f"spread only {sd[0]:.2f} m (horizontal error {e_h:.2f} m) fix "
+                              f"the anchor's rotation to about {yaw_sd:.0f} degrees; walk "
+                              f"around the area, for longer")
+    if tilt_sd > cfg.max_tilt_sd_deg:
+        raise _bad(recording, f"degenerate walk: the walker went along a line ({sd[0]:.2f} m "
+                              f"along it, {sd[1]:.2f} m across; vertical error {e_v:.2f} m, "
+                              f"{n} readings): the anchor's tilt about it is fixed to about "
+                              f"{tilt_sd:.0f} degrees only; walk a loop or a zig-zag")
 
 
 def _train_detector(uwb: object, labels: np.ndarray, cfg: CalibrationConfig,

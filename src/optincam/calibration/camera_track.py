@@ -1,17 +1,25 @@
-"""The calibration walker's head track from the camera, and its head points at unit head width.
+"""The calibration walker's track from the camera: ground points from the feet, head points
+at unit head width, and the head width that relates them.
 
 A calibration recording shows one person. The person tracker may still split them into
 several tracklets (occlusion by the frame border, a missed detection) or add a short
-spurious one; :func:`walker_heads` keeps, per frame, the head of the longest tracklet
-present, ignoring tracklets shorter than a minimum.
+spurious one; :func:`walker_rows` keeps, per frame, the row of the longest tracklet present
+(:func:`walker_heads`: the same among rows with a head box), ignoring tracklets shorter
+than a minimum.
 
-The head point of a box is the point at camera-frame depth ``d = f_x w_r / w_p`` on the ray
-through the box centre (as :func:`optincam.vision.ground.head_ground_positions`); it is
-linear in ``w_r``: ``c + w_r q`` with ``q`` from :func:`unit_head_points`.
+Two camera cues place the walker. The head point of a box is the point at camera-frame
+depth ``d = f_x w_r / w_p`` on the ray through the head box centre (as
+:func:`optincam.vision.ground.head_ground_positions`); it is linear in the unknown real
+head width ``w_r``: ``c + w_r q`` with ``q`` from :func:`unit_head_points`. The foot point
+(:func:`optincam.vision.ground.foot_ground_positions`: the box bottom's ray on the ground,
+moved to the body's axis) is metric without any head width, and where the walk shows both,
+``w_r`` is their ratio (:func:`head_width_from_feet`). :func:`walker_points` gives the pose
+fit metric points wherever it can (feet, else heads at that head width).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,30 +27,77 @@ import numpy as np
 from optincam.geometry.camera import CameraModel
 from optincam.io.tables import Tracklets
 
-__all__ = ["HeadTrack", "SmoothedTrack", "camera_noise", "crowded_fraction", "interpolate_rows",
-           "smooth_track",
-           "unit_covariances", "unit_head_points", "walker_heads",
-           "walking_headings"]
+__all__ = ["HeadTrack", "SmoothedTrack", "WalkerPoints", "camera_noise", "crowded_fraction",
+           "cue_variance", "head_width_from_feet", "interpolate_rows", "smooth_track",
+           "unit_covariances", "unit_head_points", "walker_heads", "walker_points",
+           "walker_rows", "walking_headings"]
 
 
 @dataclass(frozen=True)
 class HeadTrack:
-    """The walker's head boxes, one per frame where one was seen, time order.
+    """The walker's rows, one per frame where they were seen, time order.
 
     Attributes:
         frame: (M,) frame index.
         t_s: (M,) frame time (camera clock).
-        head_xyxy: (M, 4) head box in pixels.
+        head_xyxy: (M, 4) head box in pixels (NaN rows: no head box, only from
+            :func:`walker_rows`).
         track_id: (M,) tracklet the row came from.
+        xyxy: (M, 4) person box in pixels.
     """
 
     frame: np.ndarray
     t_s: np.ndarray
     head_xyxy: np.ndarray
     track_id: np.ndarray
+    xyxy: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.xyxy is None:
+            object.__setattr__(self, "xyxy", np.full((len(self.t_s), 4), np.nan))
+
+    @property
+    def has_head(self) -> np.ndarray:
+        """(M,) bool: the row has a head box with a positive size."""
+        h = self.head_xyxy
+        return np.isfinite(h).all(1) & (h[:, 2] > h[:, 0]) & (h[:, 3] > h[:, 1])
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+
+def _empty_track() -> HeadTrack:
+    return HeadTrack(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4)),
+                     np.zeros(0, np.int64), np.zeros((0, 4)))
+
+
+def _longest_per_frame(tracklets: Tracklets, idx: np.ndarray, min_track_rows: int
+                       ) -> HeadTrack:
+    """Per frame the row of ``idx`` from the longest tracklet (counted within ``idx``)."""
+    if idx.size == 0:
+        return _empty_track()
+    tid = tracklets.track_id[idx]
+    _, inv, counts = np.unique(tid, return_inverse=True, return_counts=True)
+    length = counts[inv]
+    idx, length = idx[length >= min_track_rows], length[length >= min_track_rows]
+    if idx.size == 0:
+        return _empty_track()
+    frame = tracklets.frame[idx]
+    # per frame the row of the longest tracklet (ties: the higher score)
+    order = np.lexsort((-tracklets.score[idx], -length, frame))
+    idx, frame = idx[order], frame[order]
+    first = np.r_[True, frame[1:] != frame[:-1]]
+    idx = idx[first]
+    order = np.argsort(tracklets.t_s[idx], kind="stable")
+    idx = idx[order]
+    return HeadTrack(frame=tracklets.frame[idx].astype(np.int64), t_s=tracklets.t_s[idx],
+                     head_xyxy=tracklets.head_xyxy[idx], track_id=
+                     tracklets.track_id[idx].astype(np.int64), xyxy=tracklets.xyxy[idx])
+
+
+def _has_head(tracklets: Tracklets) -> np.ndarray:
+    h = tracklets.head_xyxy
+    return np.isfinite(h).all(1) & (h[:, 2] > h[:, 0]) & (h[:, 3] > h[:, 1])
 
 
 def walker_heads(tracklets: Tracklets, min_track_rows: int = 5) -> HeadTrack:
@@ -53,44 +108,177 @@ def walker_heads(tracklets: Tracklets, min_track_rows: int = 5) -> HeadTrack:
         min_track_rows: Tracklets with fewer head rows than this are ignored.
 
     Returns:
-        The head track (possibly empty).
+        The head track (possibly empty), every row with a head box.
     """
-    h = tracklets.head_xyxy
-    has = np.isfinite(h).all(1) & (h[:, 2] > h[:, 0]) & (h[:, 3] > h[:, 1])
-    idx = np.flatnonzero(has)
-    if idx.size == 0:
-        return HeadTrack(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4)),
-                         np.zeros(0, np.int64))
-    tid = tracklets.track_id[idx]
-    uniq, inv, counts = np.unique(tid, return_inverse=True, return_counts=True)
-    length = counts[inv]
-    idx, length = idx[length >= min_track_rows], length[length >= min_track_rows]
-    if idx.size == 0:
-        return HeadTrack(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4)),
-                         np.zeros(0, np.int64))
-    frame = tracklets.frame[idx]
-    # per frame the row of the longest tracklet (ties: the higher score)
-    order = np.lexsort((-tracklets.score[idx], -length, frame))
-    idx, frame = idx[order], frame[order]
-    first = np.r_[True, frame[1:] != frame[:-1]]
-    idx = idx[first]
-    order = np.argsort(tracklets.t_s[idx], kind="stable")
-    idx = idx[order]
-    return HeadTrack(frame=tracklets.frame[idx].astype(np.int64), t_s=tracklets.t_s[idx],
-                     head_xyxy=h[idx], track_id=tracklets.track_id[idx].astype(np.int64))
+    return _longest_per_frame(tracklets, np.flatnonzero(_has_head(tracklets)), min_track_rows)
+
+
+def walker_rows(tracklets: Tracklets, min_track_rows: int = 5) -> HeadTrack:
+    """The single walker's row per frame, with or without a head box.
+
+    Args:
+        tracklets: Tracked people (``head_xyxy`` NaN where no head was paired).
+        min_track_rows: Tracklets with fewer rows than this are ignored.
+
+    Returns:
+        The walker's track (possibly empty).
+    """
+    ok = np.isfinite(tracklets.xyxy).all(1)
+    return _longest_per_frame(tracklets, np.flatnonzero(ok), min_track_rows)
+
+
+def head_width_from_feet(camera: CameraModel, walker: HeadTrack, ground: object
+                         ) -> tuple[float, int]:
+    """The walker's real head width from the frames that show both their head and feet.
+
+    In such a frame the head point ``c + w_r q`` and the foot point (moved to the body's
+    axis) are on one vertical, so their horizontal distances from the camera give
+    ``w_r = |foot_xy - c_xy| / |q_xy|``; the median over the frames resists wrong
+    pairings and leg poses.
+
+    Args:
+        camera: The camera.
+        walker: The walker's rows (:func:`walker_rows`).
+        ground: A :class:`~optincam.vision.ground.GroundConfig` (border margin, offset).
+
+    Returns:
+        ``(w_r, n)``: the head width (NaN with no such frame) and the frames used.
+    """
+    from optincam.vision.ground import feet_in_view, foot_ground_positions
+
+    both = walker.has_head & feet_in_view(walker.xyxy, camera.image_size, ground)
+    if not both.any():
+        return math.nan, 0
+    q = unit_head_points(camera, walker.head_xyxy[both])
+    foot, _ = foot_ground_positions(camera, walker.xyxy[both], ground)
+    d_foot = np.linalg.norm(foot - camera.centre_world_m[:2], axis=1)
+    d_q = np.linalg.norm(q[:, :2], axis=1)
+    ratio = d_foot / d_q
+    ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+    if ratio.size == 0:
+        return math.nan, 0
+    return float(np.median(ratio)), int(ratio.size)
+
+
+@dataclass(frozen=True)
+class WalkerPoints:
+    """The walker's camera points for the pose fit (:func:`walker_points`).
+
+    Attributes:
+        t_s: (M,) frame times.
+        q: (M, 3) points relative to the camera centre, in units of ``scale_m``: the
+            camera puts the walker at ``c + w q`` for the fit's scale ``w``.
+        metric: True: ``q`` is metric (``scale_m`` = 1 fixed: feet, or heads at the head
+            width from the feet); False: unit-head-width head points (the fit estimates
+            ``w`` = the head width).
+        head_width_m: The head width from the feet (NaN when not measured).
+        n_feet: Rows placed by their feet.
+        n_heads: Rows placed by their head (at ``head_width_m`` when metric).
+        n_both: Frames with both, used for the head width.
+    """
+
+    t_s: np.ndarray
+    q: np.ndarray
+    metric: bool
+    head_width_m: float
+    n_feet: int
+    n_heads: int
+    n_both: int
+
+
+def walker_points(camera: CameraModel, walker: HeadTrack, ground: object,
+                  min_feet_share: float = 0.3, min_both: int = 20) -> WalkerPoints:
+    """Camera points of the walker: metric where the walk allows, unit head width otherwise.
+
+    With at least ``min_feet_share`` of the rows showing the feet: metric points. The head
+    width comes from the frames with both (:func:`head_width_from_feet`, when ``min_both``
+    frames measured it); a frame with both gets the inverse-variance mean of its foot
+    point and its head point at that width (:func:`cue_variance`), a frame with one cue
+    that cue's point. Otherwise the head points at unit head width (the paper's model;
+    the pose fit then estimates the head width).
+
+    Args:
+        camera: The camera.
+        walker: The walker's rows (:func:`walker_rows`).
+        ground: A :class:`~optincam.vision.ground.GroundConfig`.
+        min_feet_share: Smallest share of rows with the feet in view for metric points.
+        min_both: Fewest frames with head and feet for a head width.
+
+    Returns:
+        The points (rows without a usable cue are NaN).
+    """
+    from optincam.vision.ground import feet_in_view, foot_ground_positions
+
+    m = len(walker)
+    c = camera.centre_world_m
+    heads = walker.has_head
+    q = np.full((m, 3), np.nan)
+    if heads.any():
+        q[heads] = unit_head_points(camera, walker.head_xyxy[heads])
+    feet = feet_in_view(walker.xyxy, camera.image_size, ground) if m else np.zeros(0, bool)
+    w, n_both = head_width_from_feet(camera, walker, ground)
+    if m == 0 or feet.mean() < min_feet_share:
+        return WalkerPoints(walker.t_s, q, False, w if n_both >= min_both else math.nan, 0,
+                            int(heads.sum()), n_both)
+    out = np.full((m, 3), np.nan)
+    foot, _ = foot_ground_positions(camera, walker.xyxy[feet], ground)
+    out[feet, :2] = foot - c[:2]
+    out[feet, 2] = -c[2]
+    if n_both < min_both:
+        return WalkerPoints(walker.t_s, out, True, math.nan, int(feet.sum()), 0, n_both)
+    head = np.where(heads[:, None], w * q, np.nan)
+    both = feet & heads
+    if both.sum() >= min_both:
+        # one position per frame from both cues, each weighed by its own noise as the walk
+        # shows it (the smoothing residuals of its track): which cue is better depends on
+        # the detector's boxes, not on a rule
+        v_foot = cue_variance(walker.t_s, out, feet)
+        v_head = cue_variance(walker.t_s, head, heads)
+        wf = v_head[both] / (v_foot[both] + v_head[both])
+        out[both] = wf[:, None] * out[both] + (1 - wf[:, None]) * head[both]
+    use_head = heads & ~feet
+    out[use_head] = head[use_head]
+    return WalkerPoints(walker.t_s, out, True, w, int(feet.sum()), int(heads.sum()), n_both)
+
+
+def cue_variance(t_s: np.ndarray, points: np.ndarray, rows: np.ndarray,
+                 half_window_s: float = 0.5) -> np.ndarray:
+    """Per-row horizontal variance of one camera cue's points, from its own track.
+
+    The cue's rows are smoothed (:func:`smooth_track`); the residuals give its relative
+    noise along the viewing direction and its absolute noise across it
+    (:func:`camera_noise`), and a row at distance ``rho`` gets ``(s_rel rho)^2 +
+    s_across^2``.
+
+    Args:
+        t_s: (M,) row times.
+        points: (M, 3) points relative to the camera centre (metres).
+        rows: (M,) bool, the rows of this cue.
+        half_window_s: Half window of the smoothing.
+
+    Returns:
+        (M,) variances (m^2; inf outside ``rows`` or with too few rows to measure).
+    """
+    out = np.full(len(t_s), np.inf)
+    idx = np.flatnonzero(rows & np.isfinite(points).all(1))
+    if idx.size < 5:
+        return out
+    s_rel, s_across = camera_noise(smooth_track(t_s[idx], points[idx], half_window_s))
+    rho = np.linalg.norm(points[idx, :2], axis=1)
+    out[idx] = np.maximum((s_rel * rho) ** 2 + s_across**2, 1e-6)
+    return out
 
 
 def crowded_fraction(tracklets: Tracklets, min_track_rows: int = 5) -> float:
-    """Fraction of frames with a head in which two or more tracklets have a head.
+    """Fraction of frames with a tracked person in which two or more tracklets are present.
 
-    Tracklets with fewer head rows than ``min_track_rows`` are ignored (as in
-    :func:`walker_heads`). A calibration walk shows one person: this should be near 0.
+    Tracklets with fewer rows than ``min_track_rows`` are ignored (as in
+    :func:`walker_rows`). A calibration walk shows one person: this should be near 0.
     """
-    h = tracklets.head_xyxy
-    has = np.isfinite(h).all(1) & (h[:, 2] > h[:, 0]) & (h[:, 3] > h[:, 1])
-    if not has.any():
+    ok = np.isfinite(tracklets.xyxy).all(1)
+    if not ok.any():
         return 0.0
-    tid, frame = tracklets.track_id[has], tracklets.frame[has]
+    tid, frame = tracklets.track_id[ok], tracklets.frame[ok]
     _, inv, counts = np.unique(tid, return_inverse=True, return_counts=True)
     long = counts[inv] >= min_track_rows
     if not long.any():

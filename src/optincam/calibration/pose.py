@@ -64,6 +64,12 @@ __all__ = [
     "yaw_pitch_roll",
 ]
 
+#: With metric camera points (:func:`fit_pose_ransac`'s ``fixed_scale``) hypotheses whose
+#: camera-to-UWB scale is off by more than this factor are implausible: a camera
+#: calibration and a UWB range that disagree by 25 % on distances would be broken devices,
+#: while a hypothesis built on NLoS readings or a bad sample easily is.
+FIXED_SCALE_TOLERANCE = 1.25
+
 #: Order of the parameter vector of :func:`pose_residuals`.
 PARAM_NAMES = ("x_m", "y_m", "z_m", "yaw_rad", "pitch_rad", "roll_rad", "head_width_m",
                "tag_height_m", "tag_forward_m", "tag_right_m")
@@ -286,7 +292,8 @@ def fit_pose_ransac(local_m: np.ndarray, cam_q: np.ndarray, cam_centre_m: np.nda
                     config: PoseFitConfig = PoseFitConfig(),
                     rng: np.random.Generator | None = None, *, tag_height_m: float = 1.0,
                     anchor_height_m: float | None = None,
-                    heading_xy: np.ndarray | None = None) -> PoseFit:
+                    heading_xy: np.ndarray | None = None,
+                    fixed_scale: float | None = None) -> PoseFit:
     """Fit anchor pose, head width and tag height to position pairs (see the module doc).
 
     Args:
@@ -303,6 +310,10 @@ def fit_pose_ransac(local_m: np.ndarray, cam_q: np.ndarray, cam_centre_m: np.nda
             offset is not applied there), or None: with them, the refinement also
             estimates the tag's horizontal offset from the head in the body frame (a
             nuisance parameter that removes the bias of an off-centre pocket).
+        fixed_scale: Hold ``w_r`` at this value (metric camera points: ``cam_q`` in
+            metres, ``fixed_scale`` 1); hypotheses must then lie within
+            ``FIXED_SCALE_TOLERANCE`` of it. None (default): ``w_r`` is the head width,
+            estimated within ``config.head_width_bounds_m``.
 
     Returns:
         The fit.
@@ -330,6 +341,9 @@ def fit_pose_ransac(local_m: np.ndarray, cam_q: np.ndarray, cam_centre_m: np.nda
         H = np.where(np.isfinite(H).all(1, keepdims=True), H, 0.0)
     ng = len(gi)
     thr = cfg.threshold_m + cfg.threshold_per_m * np.linalg.norm(L, axis=1)
+    wr_bounds = cfg.head_width_bounds_m
+    if fixed_scale is not None:
+        wr_bounds = (fixed_scale / FIXED_SCALE_TOLERANCE, fixed_scale * FIXED_SCALE_TOLERANCE)
 
     # 1-2. closed-form hypotheses over the pitch grid, scored by inliers then MSAC
     s = min(cfg.sample_size, ng)
@@ -339,7 +353,7 @@ def fit_pose_ransac(local_m: np.ndarray, cam_q: np.ndarray, cam_centre_m: np.nda
         pitch = math.radians(pitch_deg)
         m = L @ _tilt(pitch).T
         idx = np.argsort(rng.random((cfg.iterations, ng)), axis=1)[:, :s]
-        alpha, beta, c, ok = _hypotheses(m, Q, idx, cfg.head_width_bounds_m, cfg.threshold_m)
+        alpha, beta, c, ok = _hypotheses(m, Q, idx, wr_bounds, cfg.threshold_m)
         if not ok.any():
             continue
         alpha, beta, c = alpha[ok], beta[ok], c[ok]
@@ -363,9 +377,12 @@ def fit_pose_ransac(local_m: np.ndarray, cam_q: np.ndarray, cam_centre_m: np.nda
     free[7 if anchor_height_m is None else 2] = False
     if H is None:
         free[8:] = False
+    if fixed_scale is not None:
+        free[6] = False
+        params[6] = fixed_scale
     lo = np.full(_NP, -np.inf)
     hi = np.full(_NP, np.inf)
-    lo[6], hi[6] = cfg.head_width_bounds_m
+    lo[6], hi[6] = wr_bounds
     lo[8:], hi[8:] = -cfg.max_tag_offset_m, cfg.max_tag_offset_m
     params[6] = float(np.clip(params[6], lo[6] * 1.0001, hi[6] * 0.9999))
     wz = np.array([1.0, 1.0, cfg.z_weight])
@@ -521,7 +538,8 @@ def refine_pose_weighted(fit: PoseFit, local_m: np.ndarray, cam_q: np.ndarray,
         heading_xy: (N, 2) walking directions (as given to the fit), or None.
         config: Settings.
         pose_config: The fit's settings (head-width and offset bounds, minimum inliers).
-        fixed: Indices of parameters held (7: tag height, or 2: anchor height).
+        fixed: Indices of parameters held (7: tag height, or 2: anchor height; 6 too
+            with metric camera points).
 
     Returns:
         ``(fit, mahalanobis (N,), uwb_sigma (3,))``; ``fit.inliers`` by Mahalanobis
@@ -553,7 +571,8 @@ def refine_pose_weighted(fit: PoseFit, local_m: np.ndarray, cam_q: np.ndarray,
     lo[6], hi[6] = pose_config.head_width_bounds_m
     lo[8:], hi[8:] = -pose_config.max_tag_offset_m, pose_config.max_tag_offset_m
     base = fit.params.copy()
-    base[6] = float(np.clip(base[6], lo[6] * 1.0001, hi[6] * 0.9999))
+    if 6 not in fixed:
+        base[6] = float(np.clip(base[6], lo[6] * 1.0001, hi[6] * 0.9999))
     base[8:] = np.clip(base[8:], lo[8] * 0.9999, hi[8] * 0.9999)
     hz2 = config.tag_height_sigma_m**2
 
@@ -565,6 +584,7 @@ def refine_pose_weighted(fit: PoseFit, local_m: np.ndarray, cam_q: np.ndarray,
         S[:, 2, 2] += hz2
         Lc = np.linalg.cholesky(S)
         return np.linalg.solve(Lc, r[:, :, None])[:, :, 0]
+
 
     def fun(x: np.ndarray, sel: np.ndarray) -> np.ndarray:
         p = base.copy()

@@ -13,7 +13,9 @@ Two methods, per row, vectorised:
   the foot method.
 - ``foot``: where no (plausible) head is available but the feet are in view (box bottom
   not at the image border, and the box not synthetic), the ray through the box's
-  bottom-centre pixel intersected with the ground ``z = 0``.
+  bottom-centre pixel intersected with the ground ``z = 0``, moved ``foot_to_centre_m``
+  further along the horizontal viewing direction: a box's bottom is the nearest point of
+  the person's footprint, not the body's vertical axis that the head and the tag are on.
 
 Other rows get ``none`` (NaN position and covariance).
 
@@ -55,6 +57,14 @@ class GroundConfig:
             height is given).
         foot_pixel_sigma_px: Pixel noise of the bottom-centre point.
         foot_height_frac_sigma: Extra vertical sigma of the box bottom, in box heights.
+        foot_to_centre_m: Horizontal distance from the box bottom's ground point to the
+            body's axis, along the viewing direction (default 0.15 m). A box's lowest pixel
+            is the footprint's nearest point; its distance from the axis is the
+            footprint's support function, 0.154 m averaged over viewing directions for an
+            ellipse with semi-axes 0.18 m (half the hip breadth, 0.36 m) and 0.125 m (half
+            the chest depth, 0.25 m), the pooled means of the ANSUR II anthropometric
+            survey (Gordon et al. 2014). Without it foot positions lie about that much
+            too near the camera (measured on both simulators' walks: 0.16-0.22 m).
         border_margin_px: A box bottom within this many pixels of the image's bottom edge
             counts as clipped (feet not in view).
         require_sides_in_view: The foot method also needs both box sides off the left and
@@ -85,6 +95,7 @@ class GroundConfig:
     head_below_tag_m: float = 0.5
     foot_pixel_sigma_px: float = 1.5
     foot_height_frac_sigma: float = 0.03
+    foot_to_centre_m: float = 0.15
     border_margin_px: float = 2.0
     require_sides_in_view: bool = False
     floor_sigma_m: float = 0.03
@@ -101,6 +112,8 @@ class GroundConfig:
                 and self.head_size_gate > 0):
             raise ValueError("head_width_noise_rel, head_size_accel and head_size_gate must "
                              "be positive")
+        if not (math.isfinite(self.foot_to_centre_m) and self.foot_to_centre_m >= 0):
+            raise ValueError(f"foot_to_centre_m must be >= 0, got {self.foot_to_centre_m}")
         if self.smooth_lag_s is not None and not self.smooth_lag_s >= 0:
             raise ValueError("smooth_lag_s must be >= 0 or None")
 
@@ -256,7 +269,11 @@ def smooth_log_head_width(track_id: np.ndarray, t_s: np.ndarray, width_px: np.nd
 def foot_ground_positions(camera: CameraModel, xyxy: np.ndarray,
                           config: GroundConfig = GroundConfig()
                           ) -> tuple[np.ndarray, np.ndarray]:
-    """Ground points under the bottom centre of person boxes, and their covariances.
+    """Ground points of people from the bottom centre of their boxes, and covariances.
+
+    The ray through the bottom-centre pixel meets the ground at the footprint's nearest
+    point; the body's axis is ``config.foot_to_centre_m`` further along the horizontal
+    viewing direction (from the camera centre's ground point).
 
     Args:
         camera: The camera.
@@ -274,6 +291,10 @@ def foot_ground_positions(camera: CameraModel, xyxy: np.ndarray,
         return camera.pixel_to_plane(q, 0.0)
 
     xy = plane(uv)[:, :2]
+    away = xy - camera.centre_world_m[:2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        away = away / np.linalg.norm(away, axis=1, keepdims=True)
+    xy = xy + config.foot_to_centre_m * np.nan_to_num(away)
     ju, jv = _jacobian_uv(plane, uv)
     ju, jv = ju[:, :2], jv[:, :2]
     var_u = np.full(len(b), config.foot_pixel_sigma_px**2)

@@ -1,0 +1,150 @@
+"""The walk's camera cues (feet, heads), the clock-offset search and degenerate walks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from optincam.calibration.calibrate import CalibrationConfig, _check_walk_geometry, calibrate
+from optincam.calibration.camera_track import (
+    HeadTrack,
+    head_width_from_feet,
+    walker_points,
+)
+from optincam.calibration.pose import PoseFit, rotation_zyx
+from optincam.geometry.anchor import AnchorPose
+from optincam.geometry.camera import CameraModel
+from optincam.io.errors import InputFileError
+from optincam.io.recording import load_recording
+from optincam.vision.ground import GroundConfig
+
+HEAD_W = 0.23
+
+
+def camera() -> CameraModel:
+    centre, target = np.array([0.0, -6.0, 3.0]), np.array([0.0, 4.0, 0.8])
+    f = (target - centre) / np.linalg.norm(target - centre)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    R = np.stack([r, np.cross(f, r), f])
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
+    return CameraModel(K=K, dist=np.zeros(5), R=R, t=-R @ centre, image_size=(1280, 720))
+
+
+def walker(cam: CameraModel, xy: np.ndarray, heads: bool = True) -> HeadTrack:
+    """Rows of one person at ground points ``xy`` (body axis): a person box whose bottom is
+    ``foot_to_centre_m`` nearer the camera than the axis, and a head box of width
+    ``fx * HEAD_W / depth`` around the head centre 1.65 m above the axis."""
+    n = len(xy)
+    c = cam.centre_world_m[:2]
+    away = (xy - c) / np.linalg.norm(xy - c, axis=1, keepdims=True)
+    near = xy - GroundConfig().foot_to_centre_m * away
+    foot_uv, _ = cam.project(np.column_stack([near, np.zeros(n)]))
+    head_uv, depth = cam.project(np.column_stack([xy, np.full(n, 1.65)]))
+    w = cam.fx * HEAD_W / depth
+    box = np.column_stack([foot_uv[:, 0] - 30, head_uv[:, 1] - w, foot_uv[:, 0] + 30,
+                           foot_uv[:, 1]])
+    head = np.column_stack([head_uv[:, 0] - w / 2, head_uv[:, 1] - 0.6 * w,
+                            head_uv[:, 0] + w / 2, head_uv[:, 1] + 0.6 * w])
+    if not heads:
+        head[:] = np.nan
+    t = 0.1 * np.arange(n)
+    return HeadTrack(frame=np.arange(n), t_s=t, head_xyxy=head, track_id=np.zeros(n, int),
+                     xyxy=box)
+
+
+def loop(n: int = 200) -> np.ndarray:
+    a = np.linspace(0, 4 * np.pi, n)
+    return np.column_stack([1.5 * np.cos(a), 4.0 + 1.2 * np.sin(a)])
+
+
+def test_head_width_from_feet_recovers_the_head_width() -> None:
+    cam = camera()
+    w, n = head_width_from_feet(cam, walker(cam, loop()), GroundConfig())
+    assert n == 200
+    assert w == pytest.approx(HEAD_W, rel=0.02)
+
+
+def test_walker_points_are_metric_from_the_feet_alone() -> None:
+    # a walk whose head boxes are all missing (cut off at the image top) still places the
+    # walker: metric points at the body axis, no head width measured
+    cam = camera()
+    xy = loop()
+    pts = walker_points(cam, walker(cam, xy, heads=False), GroundConfig())
+    assert pts.metric and pts.n_feet == len(xy) and math.isnan(pts.head_width_m)
+    np.testing.assert_allclose(cam.centre_world_m[:2] + pts.q[:, :2], xy, atol=1e-3)
+
+
+def test_walker_points_fuse_feet_and_heads_on_the_same_axis() -> None:
+    cam = camera()
+    xy = loop()
+    pts = walker_points(cam, walker(cam, xy), GroundConfig())
+    assert pts.metric and pts.n_both == len(xy)
+    assert pts.head_width_m == pytest.approx(HEAD_W, rel=0.02)
+    np.testing.assert_allclose(cam.centre_world_m[:2] + pts.q[:, :2], xy, atol=0.05)
+
+
+def _fit_on(xy: np.ndarray, rng: np.random.Generator) -> tuple[PoseFit, np.ndarray, np.ndarray]:
+    """A pose fit's stand-in: the true pose, readings with 0.1 m noise."""
+    anchor = AnchorPose.from_yaw_pitch_roll(np.array([0.5, -6.0, 2.5]), math.pi / 2,
+                                            math.radians(15), 0.0)
+    tag = np.column_stack([xy, np.full(len(xy), 1.0)]) + rng.normal(0, 0.1, (len(xy), 3))
+    local = anchor.world_to_local(tag)
+    q = np.column_stack([xy, np.zeros(len(xy))]) - np.array([0.0, -6.0, 3.0])
+    ypr = (math.pi / 2, math.radians(15), 0.0)
+    np.testing.assert_allclose(rotation_zyx(*ypr), anchor.rotation, atol=1e-12)
+    params = np.array([0.5, -6.0, 2.5, *ypr, 1.0, 1.0, 0.0, 0.0])
+    d = np.linalg.norm(tag - np.column_stack([xy, np.ones(len(xy))]), axis=1)
+    n = len(xy)
+    fit = PoseFit(anchor=anchor, head_width_m=1.0, tag_height_m=1.0, params=params,
+                  inliers=np.ones(n, bool), distance_m=d, n_hypotheses=1, n_refinements=1,
+                  threshold_m=np.full(n, 0.5))
+    return fit, local, q
+
+
+def test_walk_geometry_accepts_a_loop_and_refuses_a_point_and_a_line() -> None:
+    rng = np.random.default_rng(0)
+    centre = np.array([0.0, -6.0, 3.0])
+    cfg = CalibrationConfig()
+    rec = type("R", (), {"folder": "walk"})()
+    fit, local, q = _fit_on(loop(), rng)
+    _check_walk_geometry(rec, fit, local, q, centre, cfg)  # type: ignore[arg-type]
+    still = np.array([0.3, 4.0]) + rng.normal(0, 0.03, (200, 2))
+    fit, local, q = _fit_on(still, rng)
+    with pytest.raises(InputFileError, match="degenerate walk: .* spread only"):
+        _check_walk_geometry(rec, fit, local, q, centre, cfg)  # type: ignore[arg-type]
+    line = np.column_stack([np.linspace(-2, 2, 200), 4.0 + rng.normal(0, 0.01, 200)])
+    fit, local, q = _fit_on(line, rng)
+    with pytest.raises(InputFileError, match="along a line"):
+        _check_walk_geometry(rec, fit, local, q, centre, cfg)  # type: ignore[arg-type]
+
+
+def test_default_search_finds_a_clock_offset_off_the_coarse_grid(tmp_path) -> None:
+    from optincam.sim import SceneConfig, make_layout, simulate_calibration_walk
+
+    rng = np.random.default_rng(3)
+    cfg = SceneConfig(clock_offset_s=0.75)
+    scene = simulate_calibration_walk(cfg, rng, 30.0, layout=make_layout(cfg, rng))
+    scene.write(tmp_path / "rec", video=False)
+    config = CalibrationConfig(tune_noise=False, train_nlos=False)
+    cal, rep = calibrate(load_recording(tmp_path / "rec"), config=config,
+                         rng=np.random.default_rng(0))
+    assert abs(cal.clock_offset_s - 0.75) <= 0.1, rep.clock_offset_scores
+    assert rep.clock_offset_scores[0][0] == -2.0 and rep.clock_offset_scores[-1][0] == 2.0
+
+
+def test_a_walk_cut_to_two_seconds_is_refused(tmp_path) -> None:
+    from optincam.sim import SceneConfig, make_layout, simulate_calibration_walk
+
+    rng = np.random.default_rng(4)
+    cfg = SceneConfig()
+    scene = simulate_calibration_walk(cfg, rng, 20.0, layout=make_layout(cfg, rng))
+    scene.write(tmp_path / "rec", video=False)
+    rec = load_recording(tmp_path / "rec")
+    short = rec.uwb.select(np.flatnonzero(rec.uwb.t_s < 2.5))
+    with pytest.raises(InputFileError, match="degenerate walk|only .* readings|no consistent"):
+        calibrate(replace(rec, uwb=short), config=CalibrationConfig(
+            tune_noise=False, train_nlos=False, min_readings=5), rng=np.random.default_rng(0))
