@@ -148,3 +148,31 @@ def test_a_walk_cut_to_two_seconds_is_refused(tmp_path) -> None:
     with pytest.raises(InputFileError, match="degenerate walk|only .* readings|no consistent"):
         calibrate(replace(rec, uwb=short), config=CalibrationConfig(
             tune_noise=False, train_nlos=False, min_readings=5), rng=np.random.default_rng(0))
+
+
+def test_noise_trace_prices_an_angle_by_the_distance_it_moves_the_tag() -> None:
+    # tr(R) in metres at the walk's median range: an azimuth standard deviation s moves a
+    # tag at range r by r * s, and costs what a range standard deviation of r * s costs
+    from optincam.calibration.noise import NoiseTuningConfig, evaluate_noise
+    from optincam.io.calibration import Calibration, UkfNoise
+    from optincam.io.tables import UwbReadings
+
+    n = 50
+    uwb = UwbReadings(t_s=0.2 * np.arange(n), tag_id=np.array(["a"] * n),
+                      range_m=np.full(n, 5.0), azimuth_rad=np.zeros(n),
+                      elevation_rad=np.zeros(n))
+    cal = Calibration(camera=camera(), anchor=AnchorPose.from_yaw_pitch_roll(
+        np.array([0.0, -6.0, 2.5]), math.pi / 2))
+    t = 0.1 * np.arange(2 * n)
+    xy = np.column_stack([np.zeros(2 * n), np.full(2 * n, -1.0)])
+    cov = np.tile(0.01 * np.eye(2), (2 * n, 1, 1))
+    s = 0.02
+
+    def trace(r_los: tuple[float, float, float]) -> float:
+        return evaluate_noise(UkfNoise(R_los=r_los), uwb, cal, t, xy, cov, None,
+                              NoiseTuningConfig())[1]
+
+    base = trace((1e-4, 1e-4, 1e-4))
+    by_range = trace((1e-4 + (5.0 * s) ** 2, 1e-4, 1e-4)) - base
+    by_angle = trace((1e-4, 1e-4 + s**2, 1e-4)) - base
+    assert by_angle == pytest.approx(by_range, rel=1e-9)

@@ -594,8 +594,9 @@ def _walker_ground(tracklets: Tracklets, walker: HeadTrack, calib: Calibration,
 
 def _cue_note(points: WalkerPoints) -> str:
     if points.metric:
-        return (f"feet in {points.n_feet} frames (metric ground points), heads at the "
-                f"measured head width in {points.n_heads} more")
+        return (f"feet in {points.n_feet} frames (metric ground points), fused with the "
+                f"head at the measured head width in the {points.n_both} frames with "
+                f"both; heads alone in {points.n_heads - points.n_both}")
     return "heads at unit head width (too few frames show the feet)"
 
 

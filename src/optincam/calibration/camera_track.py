@@ -166,14 +166,14 @@ class WalkerPoints:
 
     Attributes:
         t_s: (M,) frame times.
-        q: (M, 3) points relative to the camera centre, in units of ``scale_m``: the
-            camera puts the walker at ``c + w q`` for the fit's scale ``w``.
-        metric: True: ``q`` is metric (``scale_m`` = 1 fixed: feet, or heads at the head
-            width from the feet); False: unit-head-width head points (the fit estimates
-            ``w`` = the head width).
+        q: (M, 3) points relative to the camera centre: the camera puts the walker at
+            ``c + w q`` for the fit's scale ``w``.
+        metric: True: ``q`` is in metres (``w`` = 1, held: feet, fused with heads at the
+            head width from the feet); False: head points at unit head width (the fit
+            estimates ``w``, the head width).
         head_width_m: The head width from the feet (NaN when not measured).
         n_feet: Rows placed by their feet.
-        n_heads: Rows placed by their head (at ``head_width_m`` when metric).
+        n_heads: Rows with a head box (placed by it, alone or fused with the feet).
         n_both: Frames with both, used for the head width.
     """
 

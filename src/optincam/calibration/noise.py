@@ -12,9 +12,12 @@ model lags), so it is relaxed here to a penalty, exactly:
 
 with ``allowed = allowed_violation_fraction``: a chance constraint (at most that fraction
 of moments may exceed ``d_th``), with a hinge that shows the optimiser how far it is from
-feasibility. The traces are in the units of R (m^2 for range, rad^2 for the angles; the
-paper's definition: a 0.1 m range and a 4 degree angle standard deviation have similar
-variances, 0.01 and 0.005).
+feasibility. The traces are in metres squared at the walk's median range ``r``
+(``tr(R) = var_range + r^2 (var_azimuth + var_elevation)``), where the paper adds m^2 and
+rad^2: in those mixed units an angle's variance is ``r^2`` (about 40 at 6 m) times cheaper
+than the position error it causes, and the tuner inflated the azimuth noise to 12-24
+degrees on walks whose pose fit measured 3.7 degrees (validation_crowds v05), after which
+the matcher never became confident of the tag's carrier in 20-person crowds.
 
 Moments: every camera frame with a head position (the walker's head point at the fitted
 head width, compared in the ground plane as the matcher does) at which the UKF has a state:
@@ -62,6 +65,8 @@ class NoiseTuningConfig:
             trace objective pushes a variance that barely moves the ground track, such as
             the elevation's, to its lower bound, so the bound is a plausible best case).
         max_interp_gap_s: UKF outputs further apart than this do not bracket a moment.
+        trace_range_m: The range at which the angles' variances are put into metres in the
+            trace (default None: the median range of the walk's readings).
         no_moment_cost: Objective of a candidate that leaves no moment to compare (a large
             number, so such candidates lose).
     """
@@ -75,6 +80,7 @@ class NoiseTuningConfig:
     angle_sd_bounds_deg: tuple[float, float] = (1.0, 60.0)
     max_interp_gap_s: float = 1.0
     no_moment_cost: float = 1e6
+    trace_range_m: float | None = None
 
     def __post_init__(self) -> None:
         if not self.d_th > 0:
@@ -186,6 +192,13 @@ def _penalty(d: np.ndarray, cfg: NoiseTuningConfig) -> tuple[float, float]:
     return float(kept.sum() / n), float(np.mean(d > cfg.d_th))
 
 
+def _trace_range(readings: UwbReadings, config: NoiseTuningConfig) -> float:
+    if config.trace_range_m is not None:
+        return float(config.trace_range_m)
+    r = readings.range_m[np.isfinite(readings.range_m)]
+    return float(np.median(r)) if r.size else 1.0
+
+
 def evaluate_noise(ukf: UkfNoise, readings: UwbReadings, calibration: Calibration,
                    cam_t: np.ndarray, cam_xy: np.ndarray, cam_cov: np.ndarray,
                    nlos: object | None, config: NoiseTuningConfig = NoiseTuningConfig(),
@@ -205,7 +218,10 @@ def evaluate_noise(ukf: UkfNoise, readings: UwbReadings, calibration: Calibratio
     d = moment_distances_for(readings, calibration.with_(ukf=ukf), cam_t, cam_xy, cam_cov,
                              nlos, tracker_config, config.max_interp_gap_s)
     d = d[np.isfinite(d)]
-    trace = float(sum(ukf.R_los) + (sum(ukf.R_nlos) if nlos is not None else 0.0))
+    r = _trace_range(readings, config)
+    w = np.array([1.0, r * r, r * r])
+    trace = float(w @ np.asarray(ukf.R_los)
+                  + (w @ np.asarray(ukf.R_nlos) if nlos is not None else 0.0))
     if d.size == 0:
         return config.no_moment_cost, trace, math.inf, d
     pen, _ = _penalty(d, config)
