@@ -163,10 +163,14 @@ class RunConfig:
     """Everything ``optincam run`` can be told, by stage."""
 
     #: ``optincam run`` adapts the tags' R to their innovations (the tracker's own default
-    #: is the paper's fixed-R filter, which the noise calibration tunes) and keeps a row
-    #: for every reading (``tag_tracks.csv``: one per reading, stateless ones empty).
+    #: is the paper's fixed-R filter, which the noise calibration tunes), down-weights
+    #: readings beyond the 95 % quantile of their innovation distance (Huber's weight: an
+    #: NLoS reading the detector misses pulls the track less; on validation_crowds the
+    #: filtered tag error fell from 0.85 to 0.76 m and the smoothed from 0.50 to 0.43 m,
+    #: ``benchmarks/uwb_crowds.py``) and keeps a row for every reading
+    #: (``tag_tracks.csv``: one per reading, stateless ones empty).
     uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(
-        adaptive_noise=True, keep_stateless_rows=True))
+        adaptive_noise=True, keep_stateless_rows=True, robust_probability=0.95))
     person_tracking: PersonTrackerConfig = field(default_factory=PersonTrackerConfig)
     #: Where a recording has a video: clothes colour re-links the tracker's fragments
     #: (:mod:`optincam.vision.linking`) and masks rows whose look departs from their

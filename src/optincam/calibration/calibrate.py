@@ -87,6 +87,7 @@ from optincam.calibration.pose import (
     PoseFitConfig,
     WeightedFitConfig,
     fit_pose_ransac,
+    pose_residuals,
     refine_pose_weighted,
     yaw_pitch_roll,
 )
@@ -499,8 +500,10 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         note += f" -> {model_path.name}"
     timings["nlos"] = time.perf_counter() - t0
 
+    bias = _nlos_range_bias(pose, cfg) if detector_nlos is not None else 0.0
     calib = Calibration(camera=cam, anchor=fit.anchor, tag_height_m=fit.tag_height_m,
-                        head_width_m=head_width, clock_offset_s=offset, ukf=UkfNoise(),
+                        head_width_m=head_width, clock_offset_s=offset,
+                        ukf=UkfNoise(nlos_range_bias_m=bias),
                         nlos_model=model_path,
                         matching=MatchingParams(c_th=cfg.c_th, u_th=cfg.u_th))
 
@@ -569,6 +572,21 @@ def walk_error_model(recording: Recording, calib: Calibration, tracklets: object
     v_t, _ = tag_states_at(t, v_tag, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
                            causal=False)
     return fit_error_model(rows.t_s[idx], d, cov_t, cam, v_t - v_rows)
+
+
+def _nlos_range_bias(pose: _PoseStep, cfg: CalibrationConfig) -> float:
+    """The walk's NLoS range excess: the median range excess of the readings the fit
+    calls outliers, less the inliers' (whatever the camera's own distance bias is), never
+    negative (a delayed first path only lengthens a range); 0 with fewer than
+    ``min_nlos_class_size`` of either."""
+    e = pose.range_excess_m
+    if e is None:
+        return 0.0
+    inl = pose.fit.inliers & np.isfinite(e)
+    out = ~pose.fit.inliers & np.isfinite(e)
+    if inl.sum() < cfg.min_nlos_class_size or out.sum() < cfg.min_nlos_class_size:
+        return 0.0
+    return max(0.0, float(np.median(e[out]) - np.median(e[inl])))
 
 
 def _smooth(t_s: np.ndarray, q: np.ndarray, cfg: CalibrationConfig) -> SmoothedTrack:
@@ -641,6 +659,7 @@ class _PoseStep:
     scores: list[tuple[float, int, float]]
     mahalanobis: np.ndarray | None
     uwb_sigma: np.ndarray | None
+    range_excess_m: np.ndarray | None = None
 
 
 def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
@@ -726,8 +745,14 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
             fixed = (*fixed, 6)
         fit, mahal, sigma = refine_pose_weighted(fit, local_used, q, centre, cq, heading,
                                                  cfg.weighted, cfg.pose, fixed)
+    # each reading's range beyond the anchor's distance to the camera's point (the tag's
+    # height): what NLoS adds to a range (step 2's range bias)
+    res = pose_residuals(fit.params, local_used, q, centre, heading)
+    cam_w = fit.anchor.local_to_world(local_used) - res
+    excess = np.linalg.norm(local_used, axis=1) - np.linalg.norm(
+        cam_w - fit.anchor.position_m, axis=1)
     return _PoseStep(fit=fit, offset=offset, rows=rows, scores=scores, mahalanobis=mahal,
-                     uwb_sigma=sigma)
+                     uwb_sigma=sigma, range_excess_m=excess)
 
 
 def _fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, coarse: float, local: np.ndarray,
@@ -775,7 +800,6 @@ def _pose_cost(params: np.ndarray, free: np.ndarray, local: np.ndarray, q: np.nd
     """The pose refinement's robust cost after re-fitting the free parameters."""
     from scipy.optimize import least_squares
 
-    from optincam.calibration.pose import pose_residuals
 
     def fun(x: np.ndarray) -> np.ndarray:
         p = params.copy()
@@ -797,7 +821,6 @@ def _check_walk_geometry(recording: Recording, fit: PoseFit, local: np.ndarray, 
     median horizontal (vertical) residual is ``e``, the angle's standard deviation is
     about ``e / (spread * sqrt(n))``, which must stay within ``max_rotation_sd_deg``
     (``max_tilt_sd_deg``)."""
-    from optincam.calibration.pose import pose_residuals
 
     inl = fit.inliers & np.isfinite(q).all(1)
     if inl.sum() < 3:
@@ -886,4 +909,6 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
              f"velocity sd {em.velocity_sd_mps:.2f} m/s, tag covariance x"
              f"{em.tag_cov_scale:.2f}"
              if em is not None else "\n  error model (matcher): too few residuals; defaults")
+    extra += (f"\n  NLoS range bias {written.ukf.nlos_range_bias_m:.3f} m (the walk's outliers' "
+              f"median excess range over its inliers'; subtracted from NLoS readings)")
     return written, report.summary() + extra + f"\n  wrote {out_path}"

@@ -31,6 +31,10 @@ class UkfNoise:
         R_nlos: The same in non-line-of-sight. Default: 0.6 m and 20 degrees.
         velocity_var: Process-noise variance of the ground velocity (paper: 4.0 m^2).
         height_var: Process-noise variance of the tag height (paper: 0.25 m^2).
+        nlos_range_bias_m: Expected excess range of a reading the NLoS detector calls NLoS
+            (its first path arrives late, never early), subtracted before the update
+            (default 0: none, as the paper; ``optincam calibrate`` measures it on the
+            walk's outliers). Optional key of ``calibration.json``'s ``ukf``.
     """
 
     R_los: tuple[float, float, float] = (0.1**2, math.radians(4.0) ** 2,
@@ -39,6 +43,7 @@ class UkfNoise:
                                           math.radians(20.0) ** 2)
     velocity_var: float = 4.0
     height_var: float = 0.25
+    nlos_range_bias_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("R_los", "R_nlos"):
@@ -51,6 +56,10 @@ class UkfNoise:
             if not (math.isfinite(x) and x > 0):
                 raise ValueError(f"ukf.{name} must be positive, got {x}")
             object.__setattr__(self, name, x)
+        b = float(self.nlos_range_bias_m)
+        if not (math.isfinite(b) and b >= 0):
+            raise ValueError(f"ukf.nlos_range_bias_m must be >= 0, got {b}")
+        object.__setattr__(self, "nlos_range_bias_m", b)
 
 
 @dataclass(frozen=True)
@@ -194,7 +203,9 @@ class Calibration:
             "head_width_m": self.head_width_m,
             "clock_offset_s": self.clock_offset_s,
             "ukf": {"R_los": list(self.ukf.R_los), "R_nlos": list(self.ukf.R_nlos),
-                    "velocity_var": self.ukf.velocity_var, "height_var": self.ukf.height_var},
+                    "velocity_var": self.ukf.velocity_var, "height_var": self.ukf.height_var,
+                    **({"nlos_range_bias_m": self.ukf.nlos_range_bias_m}
+                       if self.ukf.nlos_range_bias_m else {})},
             "nlos_model": model,
             "matching": {"c_th": self.matching.c_th, "u_th": self.matching.u_th},
             **({"error_model": self.error_model.to_dict()}
@@ -259,7 +270,9 @@ class Calibration:
             ukf = UkfNoise(R_los=tuple(u.get("R_los", du.R_los)),
                            R_nlos=tuple(u.get("R_nlos", du.R_nlos)),
                            velocity_var=u.get("velocity_var", du.velocity_var),
-                           height_var=u.get("height_var", du.height_var))
+                           height_var=u.get("height_var", du.height_var),
+                           nlos_range_bias_m=u.get("nlos_range_bias_m",
+                                                   du.nlos_range_bias_m))
             m = d.get("matching") or {}
             dm = MatchingParams()
             matching = MatchingParams(c_th=m.get("c_th", dm.c_th), u_th=m.get("u_th", dm.u_th))

@@ -61,8 +61,8 @@ toward the anchor (the Gaussian mean of a spread-out ring lies inside it).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, Literal
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -153,10 +153,18 @@ class UwbTrackerConfig:
             ``adaptive_max``.
         adaptive_rate: Step of the log scale per update.
         adaptive_max: Largest scale.
+        robust_probability: A heavy-tailed update: a reading whose squared innovation
+            Mahalanobis distance exceeds this chi-square quantile (1 or 3 degrees of
+            freedom) updates with its R scaled by the distance over the quantile (Huber's
+            weight: its pull on the state then grows only as the square root of its
+            distance, where a Gaussian update follows it all the way), or None (default)
+            for the Gaussian update. Unlike the gate it never ignores a reading, so a
+            track cannot lose its tag by rejecting it.
         nlos_range_bias_m: Expected excess range of an NLoS reading (the first path is
             delayed, never advanced), subtracted from readings the detector calls NLoS
-            (weighted by the probability in ``"soft"`` mode); default 0 (none, as the
-            paper). Needs a detector.
+            (weighted by the probability in ``"soft"`` mode); default None: the
+            calibration's (``ukf.nlos_range_bias_m``, measured by ``optincam calibrate``);
+            a number overrides it (0: none, as the paper). Needs a detector.
     """
 
     alpha: float = 1.0
@@ -176,7 +184,8 @@ class UwbTrackerConfig:
     smoother: Literal["rts", "none"] = "rts"
     smoother_lag_s: float | None = None
     refine_lag_s: float | None = None
-    nlos_range_bias_m: float = 0.0
+    nlos_range_bias_m: float | None = None
+    robust_probability: float | None = None
     adaptive_noise: bool = False
     adaptive_rate: float = 0.1
     adaptive_max: float = 100.0
@@ -203,6 +212,9 @@ class UwbTrackerConfig:
         if self.height_ref_dt_s is not None and not self.height_ref_dt_s > 0:
             raise ValueError(f"height_ref_dt_s must be positive or None, got "
                              f"{self.height_ref_dt_s}")
+        if self.robust_probability is not None and not 0.0 < self.robust_probability < 1.0:
+            raise ValueError(f"robust_probability must be in (0, 1) or None, got "
+                             f"{self.robust_probability}")
         if self.gate_probability is not None and not 0.0 < self.gate_probability < 1.0:
             raise ValueError(f"gate_probability must be in (0, 1) or None, got "
                              f"{self.gate_probability}")
@@ -352,10 +364,13 @@ class TagTracker:
         self._R_los = np.asarray(u.R_los, dtype=float)
         self._R_nlos = np.asarray(u.R_nlos, dtype=float)
         self._gate: dict[int, float] = {}
-        if c.gate_probability is not None:
-            from scipy.stats import chi2
+        self._huber: dict[int, float] = {}
+        from scipy.stats import chi2
 
+        if c.gate_probability is not None:
             self._gate = {m: float(chi2.ppf(c.gate_probability, m)) for m in (1, 3)}
+        if c.robust_probability is not None:
+            self._huber = {m: float(chi2.ppf(c.robust_probability, m)) for m in (1, 3)}
         self.reset()
 
     # ----------------------------------------------------------------- state
@@ -522,11 +537,13 @@ class TagTracker:
             has_ang = np.isfinite(az) & np.isfinite(el) & (np.abs(el) <= 0.5 * np.pi)
         cnt["n_failed"] += int((~finite_r).sum())
         cnt["n_implausible_range"] += int((finite_r & ~plausible).sum())
-        if self.config.nlos_range_bias_m and self.nlos is not None:
+        bias = (self.calibration.ukf.nlos_range_bias_m if self.config.nlos_range_bias_m is None
+                else self.config.nlos_range_bias_m)
+        if bias and self.nlos is not None:
             # the expected excess delay of NLoS readings (always positive)
             w = (np.where(np.isfinite(p), p, 0.0) if self.config.nlos_mode == "soft"
                  else g.astype(float))
-            r = np.where(plausible, np.maximum(r - self.config.nlos_range_bias_m * w, 0.05), r)
+            r = np.where(plausible, np.maximum(r - bias * w, 0.05), r)
         z = np.stack([r, az, el], -1)
 
         xo = np.full((m, STATE_DIM), np.nan)
@@ -656,7 +673,8 @@ class TagTracker:
                 hist[0][ui], hist[1][ui] = xp, Pp
             f3 = full[upd]
             if f3.all():  # the common case: one 3-D update for all
-                res = self.ukf.update(xp, Pp, sig, z[ui], Rd[ui][:, :, None] * _EYE3)
+                res = self._robust(self.ukf.update, xp, Pp, sig, z[ui],
+                                   Rd[ui][:, :, None] * _EYE3, 3)
                 xn, Pn, accept = self._accept(res, xp, Pp, 3)
                 nis[ui] = res.mahalanobis2
             else:
@@ -667,11 +685,11 @@ class TagTracker:
                         continue
                     rows = ui[mask]
                     if dims == 3:
-                        res = self.ukf.update(xp[mask], Pp[mask], sig[mask], z[rows],
-                                              Rd[rows][:, :, None] * _EYE3)
+                        res = self._robust(self.ukf.update, xp[mask], Pp[mask], sig[mask],
+                                           z[rows], Rd[rows][:, :, None] * _EYE3, 3)
                     else:
-                        res = self.ukf.update_range(xp[mask], Pp[mask], sig[mask], z[rows, 0],
-                                                    Rd[rows, 0])
+                        res = self._robust(self.ukf.update_range, xp[mask], Pp[mask],
+                                           sig[mask], z[rows, 0], Rd[rows, 0], 1)
                     xn[mask], Pn[mask], accept[mask] = self._accept(res, xp[mask], Pp[mask],
                                                                     dims)
                     nis[rows] = res.mahalanobis2
@@ -715,6 +733,28 @@ class TagTracker:
             if hist is not None:
                 hist[0][si], hist[1][si] = np.nan, np.nan
         cnt["n_used"] += int(used[idx].sum())
+
+    def _robust(self, update: Any, xp: np.ndarray, Pp: np.ndarray, sig: np.ndarray,
+                z: np.ndarray, R: np.ndarray, dims: int) -> UkfUpdate:
+        """The update, redone with R scaled by ``nis / k2`` where the squared innovation
+        distance ``nis`` exceeds ``k2`` (``robust_probability``'s chi-square quantile):
+        Huber's weight, one reweighting step of a heavy-tailed likelihood. The returned
+        ``mahalanobis2`` is the first pass's (the reading's surprise under R)."""
+        res = update(xp, Pp, sig, z, R)
+        if not self._huber:
+            return res
+        k2 = self._huber[dims]
+        far = res.ok & np.isfinite(res.mahalanobis2) & (res.mahalanobis2 > k2)
+        if not far.any():
+            return res
+        scale = res.mahalanobis2[far] / k2
+        Rf = R[far] * scale.reshape((-1,) + (1,) * (R.ndim - 1))
+        again = update(xp[far], Pp[far], sig[far], z[far], Rf)
+        x, P = res.x.copy(), res.P.copy()
+        x[far], P[far] = again.x, again.P
+        ok = res.ok.copy()
+        ok[far] = again.ok
+        return replace(res, x=x, P=P, ok=ok)
 
     def _adapt(self, tags: np.ndarray, cls: np.ndarray, nis: np.ndarray, full: np.ndarray
                ) -> None:
