@@ -26,12 +26,13 @@ ground-plane errors, the anchor's yaw / pitch / roll errors and the angle of the
 rotation error, tag height, head width (against the crowd's mean in the oracle and against
 the walker's own in ``truth.json``), clock offset, inlier share, the camera cue the
 readings chose, seconds; then the mean and the worst scene. A scene whose walk is refused
-prints its error.
+prints its error. ``--first S`` cuts every walk to its first ``S`` seconds (the
+calibration-duration table).
 
 Usage::
 
     python benchmarks/calibration.py [--seeds 0 1 2 3 4] [--walk 20] [--recall]
-    python benchmarks/calibration.py --crowds [--workers 2] [--no-tune]
+    python benchmarks/calibration.py --crowds [--workers 2] [--no-tune] [--first 10]
 """
 
 from __future__ import annotations
@@ -111,18 +112,35 @@ def run_seed(seed: int, walk_s: float, work: Path, recall: bool) -> dict[str, fl
 CROWDS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "validation_crowds"
 
 
-def crowd_scene(args: tuple[str, bool]) -> dict[str, object]:
-    """Calibrate one validation scene's walk; its errors against the oracle."""
+def first_seconds(rec: object, seconds: float | None) -> object:
+    """The recording cut to its first ``seconds`` (camera frames and UWB readings)."""
+    from dataclasses import replace
+
+    if seconds is None:
+        return rec
+    fr = rec.frames  # type: ignore[attr-defined]
+    keep = fr.t_s < fr.t_s[0] + seconds
+    frames = fr.select(np.flatnonzero(keep))
+    last = frames.frame.max()
+    det = rec.detections  # type: ignore[attr-defined]
+    det = det.select(np.flatnonzero(det.frame <= last)) if det is not None else None
+    uwb = rec.uwb.select(np.flatnonzero(rec.uwb.t_s < fr.t_s[0] + seconds))  # type: ignore[attr-defined]
+    return replace(rec, frames=frames, detections=det, uwb=uwb)  # type: ignore[type-var]
+
+
+def crowd_scene(args: tuple[str, bool, float | None]) -> dict[str, object]:
+    """Calibrate one validation scene's walk (its first ``seconds``, or all); its errors
+    against the oracle."""
     from optincam.calibration.calibrate import CalibrationConfig
     from optincam.io.errors import InputFileError
 
-    name, tune = args
+    name, tune, seconds = args
     scene = CROWDS / name
     oracle = Calibration.from_json(scene / "oracle_calibration.json")
     walker = json.loads((scene / "truth.json").read_text())["calib_person"]
     t0 = time.perf_counter()
     try:
-        est, rep = calibrate(load_recording(scene / "calib"),
+        est, rep = calibrate(first_seconds(load_recording(scene / "calib"), seconds),
                              config=CalibrationConfig(tune_noise=tune),
                              rng=np.random.default_rng(0))
     except InputFileError as e:
@@ -148,13 +166,14 @@ def crowd_scene(args: tuple[str, bool]) -> dict[str, object]:
     }
 
 
-def crowds_main(workers: int, tune: bool, json_path: str | None) -> None:
-    """Part 3: the validation crowds' walks."""
+def crowds_main(workers: int, tune: bool, json_path: str | None,
+                seconds: float | None = None) -> None:
+    """Part 3: the validation crowds' walks (cut to their first ``seconds``)."""
     from concurrent.futures import ProcessPoolExecutor
 
     names = sorted(p.name for p in CROWDS.iterdir() if (p / "calib").is_dir())
     with ProcessPoolExecutor(workers) as ex:
-        rows = list(ex.map(crowd_scene, [(n, tune) for n in names]))
+        rows = list(ex.map(crowd_scene, [(n, tune, seconds) for n in names]))
     for r in rows:
         print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                        for k, v in r.items()), flush=True)
@@ -176,13 +195,15 @@ def main() -> None:
     ap.add_argument("--crowds", action="store_true", help="part 3: validation_crowds walks")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-tune", action="store_true", help="skip the R tuning (faster)")
+    ap.add_argument("--first", type=float, default=None,
+                    help="--crowds: calibrate from the walks' first this many seconds")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--walk", type=float, default=20.0, help="walk length, seconds")
     ap.add_argument("--recall", action="store_true", help="also run the pipeline")
     ap.add_argument("--json", help="write the rows to this file")
     args = ap.parse_args()
     if args.crowds:
-        crowds_main(args.workers, not args.no_tune, args.json)
+        crowds_main(args.workers, not args.no_tune, args.json, args.first)
         return
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

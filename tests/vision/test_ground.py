@@ -65,7 +65,8 @@ def test_head_width_depth_recovers_synthetic_heads() -> None:
     cam = camera()
     xy = people(50)
     tl = ground_positions(tracklets(person_boxes(cam, xy), head_boxes(cam, xy)), cam,
-                          tag_height_m=1.0, head_width_m=HEAD_W)
+                          tag_height_m=1.0, head_width_m=HEAD_W,
+                          config=GroundConfig(per_track_head_width=False))
     assert (tl.ground_method == "head").all()
     np.testing.assert_allclose(tl.xy_world_m, xy, atol=1e-6)
     # A 10 % wider real head than assumed puts people 10 % deeper along the ray.
@@ -181,7 +182,48 @@ def test_accepts_a_calibration() -> None:
     calib = Calibration(camera=cam, anchor=AnchorPose(np.zeros(3), np.eye(3)),
                         tag_height_m=1.0, head_width_m=HEAD_W)
     xy = people(5, seed=6)
-    tl = ground_positions(tracklets(person_boxes(cam, xy), head_boxes(cam, xy)), calib)
+    tl = ground_positions(tracklets(person_boxes(cam, xy), head_boxes(cam, xy)), calib,
+                          config=GroundConfig(per_track_head_width=False))
     np.testing.assert_allclose(tl.xy_world_m, xy, atol=1e-6)
     empty = ground_positions(tracklets(np.zeros((0, 4))), cam)
     assert len(empty) == 0
+
+
+def test_each_track_gets_its_own_head_width_from_its_feet() -> None:
+    # one person walking, head 20 % wider than the calibrated width; boxes whose bottom is
+    # the footprint's near edge: their head rows end at their true positions, offline,
+    # and online (lag 0) only from the frames seen so far
+    from optincam.vision.ground import track_head_widths
+
+    cam = camera()
+    n = 60
+    xy = np.column_stack([np.linspace(-2, 2, n), np.linspace(3, 6, n)])
+    c = cam.centre_world_m[:2]
+    away = (xy - c) / np.linalg.norm(xy - c, axis=1, keepdims=True)
+    near = xy - GroundConfig().foot_to_centre_m * away
+    feet = person_boxes(cam, near)
+    p = np.column_stack([xy, np.full(n, 1.65)])
+    uv, depth = cam.project(p)
+    w = cam.fx * HEAD_W * 1.2 / depth
+    heads = np.column_stack([uv[:, 0] - w / 2, uv[:, 1] - 0.6 * w, uv[:, 0] + w / 2,
+                             uv[:, 1] + 0.6 * w])
+    tl = Tracklets(frame=np.arange(n), t_s=0.1 * np.arange(n), track_id=np.zeros(n, int),
+                   xyxy=feet, score=np.ones(n), xy_world_m=np.full((n, 2), np.nan),
+                   head_xyxy=heads)
+    plain = ground_positions(tl, cam, head_width_m=HEAD_W,
+                             config=GroundConfig(per_track_head_width=False))
+    own = ground_positions(tl, cam, head_width_m=HEAD_W)
+    err_plain = np.linalg.norm(plain.xy_world_m - xy, axis=1)
+    err_own = np.linalg.norm(own.xy_world_m - xy, axis=1)
+    assert np.median(err_plain) > 0.5
+    assert np.median(err_own) < 0.1 * np.median(err_plain)
+    # causal: a row's width uses no later frame
+    unit, _ = head_ground_positions(cam, heads, 1.0)
+    fd = np.linalg.norm(near + GroundConfig().foot_to_centre_m * away - c, axis=1)
+    ud = np.linalg.norm(unit[:, :2] - c, axis=1)
+    online = GroundConfig(smooth_lag_s=0.0)
+    full, _ = track_head_widths(np.zeros(n, int), tl.t_s, fd, ud, HEAD_W, online)
+    cut, _ = track_head_widths(np.zeros(20, int), tl.t_s[:20], fd[:20], ud[:20], HEAD_W,
+                               online)
+    np.testing.assert_allclose(full[:20], cut, rtol=0, atol=0)
+    assert full[0] < full[-1] <= HEAD_W * 1.2 + 1e-9

@@ -85,6 +85,13 @@ class GroundConfig:
         smooth_lag_s: None: full smoothing over each track (offline); a number: fixed
             lag, each row smoothed with the rows up to this many seconds after it (0:
             the causal filter; online).
+        per_track_head_width: Each track's own head width, where its frames show head and
+            feet (:func:`track_head_widths`; default True): the calibrated ``w_r`` is one
+            walker's, people's differ by about ``head_width_rel_sigma``, and a person
+            10 % off is placed 10 % too near or far by every head row. The per-frame
+            ratios of foot distance to unit-head distance are combined with ``w_r`` as a
+            prior (Gaussian in the log, variances from the recording), using the rows up
+            to ``smooth_lag_s`` after each row.
     """
 
     prefer: str = "head"
@@ -104,6 +111,7 @@ class GroundConfig:
     head_size_accel: float = 0.3
     head_size_gate: float = 3.5
     smooth_lag_s: float | None = None
+    per_track_head_width: bool = True
 
     def __post_init__(self) -> None:
         if self.prefer not in ("head", "foot"):
@@ -127,22 +135,26 @@ def _jacobian_uv(fn: Any, uv: np.ndarray, step: float = 0.5) -> tuple[np.ndarray
     return ju, jv
 
 
-def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray, head_width_m: float,
+def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray,
+                          head_width_m: float | np.ndarray,
                           config: GroundConfig = GroundConfig(),
                           log_width: np.ndarray | None = None,
-                          log_width_var: np.ndarray | None = None
+                          log_width_var: np.ndarray | None = None,
+                          width_rel_sigma: np.ndarray | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
     """3-D head points from head-box widths, and their ground-plane covariances.
 
     Args:
         camera: The camera.
         head_xyxy: (N, 4) head boxes (NaN rows give NaN).
-        head_width_m: Real head width ``w_r``.
+        head_width_m: Real head width ``w_r``, or (N,) one per row.
         config: Noise parameters.
         log_width: (N,) smoothed ``log w_p`` to use instead of the boxes' own widths
             (NaN: the box's), with ``log_width_var`` its variance (replacing the pixel
             noise of the width).
         log_width_var: (N,) variance of ``log_width``.
+        width_rel_sigma: (N,) relative standard deviation of each row's real head width
+            (default ``config.head_width_rel_sigma`` for every row).
 
     Returns:
         ``(p_world, cov)``: (N, 3) head points and (N, 2, 2) covariance of their (x, y).
@@ -163,7 +175,8 @@ def head_ground_positions(camera: CameraModel, head_xyxy: np.ndarray, head_width
     c = camera.centre_world_m
     with np.errstate(divide="ignore", invalid="ignore"):
         a = (p - c) / d[:, None]  # dP/dd, exact: the point is linear in depth
-        var_d = d**2 * (config.head_width_rel_sigma**2 + rel_var)
+        sw = config.head_width_rel_sigma if width_rel_sigma is None else width_rel_sigma
+        var_d = d**2 * (np.square(sw) + rel_var)
     ju, jv = _jacobian_uv(lambda q: camera.pixel_at_depth(q, d), uv)
     s2 = config.head_pixel_sigma_px**2
     cov3 = (var_d[:, None, None] * a[:, :, None] * a[:, None, :]
@@ -306,6 +319,65 @@ def foot_ground_positions(camera: CameraModel, xyxy: np.ndarray,
     return xy, cov
 
 
+def track_head_widths(track_id: np.ndarray, t_s: np.ndarray, foot_dist_m: np.ndarray,
+                      unit_dist: np.ndarray, prior_m: float, config: GroundConfig
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's head width from its track's frames with head and feet.
+
+    A frame with both gives ``l = log(foot_dist / unit_dist)`` (the foot point's and the
+    unit-width head point's horizontal distances from the camera, on one vertical). Per
+    track, the log head width has the prior ``N(log prior_m, head_width_rel_sigma^2)``
+    (people's spread about the calibrated width) and each frame's ``l`` is an observation
+    with the per-frame variance ``s^2`` measured on the recording (the pooled robust
+    variance of the frames' ``l`` about their track's median); frames more than
+    ``log 1.5`` from the prior (an occluded foot, a wrong pairing) are left out. A row
+    uses the track's frames up to ``config.smooth_lag_s`` after it (all of them when None).
+
+    Args:
+        track_id: (N,) track of each row (rows with a head box).
+        t_s: (N,) row times.
+        foot_dist_m: (N,) horizontal distance of the row's foot point (NaN: feet not in
+            view).
+        unit_dist: (N,) horizontal distance of its head point at unit head width.
+        prior_m: The calibrated head width.
+        config: ``head_width_rel_sigma`` and ``smooth_lag_s``.
+
+    Returns:
+        ``(width_m (N,), rel_sigma (N,))``: the posterior mean width and its relative
+        standard deviation per row.
+    """
+    n = len(t_s)
+    l0 = math.log(prior_m)
+    sp2 = config.head_width_rel_sigma**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        obs = np.log(foot_dist_m / unit_dist)
+    ok = np.isfinite(obs) & (np.abs(obs - l0) < math.log(1.5))
+    width = np.full(n, prior_m)
+    rel = np.full(n, config.head_width_rel_sigma)
+    if ok.sum() < 3:
+        return width, rel
+    dev = []
+    for k in np.unique(track_id[ok]):
+        o = obs[ok & (track_id == k)]
+        dev.append(o - np.median(o))
+    dev_all = np.concatenate(dev)
+    s2 = max(float((1.4826 * np.median(np.abs(dev_all))) ** 2), 1e-4)
+    lag = math.inf if config.smooth_lag_s is None else float(config.smooth_lag_s)
+    for k in np.unique(track_id):
+        rows = np.flatnonzero(track_id == k)
+        rows = rows[np.argsort(t_s[rows], kind="stable")]
+        o = np.where(ok[rows], obs[rows], 0.0)
+        cnt = np.cumsum(ok[rows])
+        tot = np.cumsum(o)
+        upto = np.searchsorted(t_s[rows], t_s[rows] + lag, side="right") - 1
+        c, sm = cnt[upto], tot[upto]
+        prec = 1.0 / sp2 + c / s2
+        mean = (l0 / sp2 + sm / s2) / prec
+        width[rows] = np.exp(mean)
+        rel[rows] = np.sqrt(1.0 / prec)
+    return width, rel
+
+
 def feet_in_view(xyxy: np.ndarray, image_size: tuple[int, int],
                  config: GroundConfig = GroundConfig()) -> np.ndarray:
     """(N,) bool: the box bottom (and, if required, its sides) is off the image border."""
@@ -364,21 +436,6 @@ def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | No
     foot_cov = np.full((n, 2, 2), np.nan)
     heads = tracklets.head_xyxy
     has_head = np.isfinite(heads).all(1) & (heads[:, 2] > heads[:, 0])
-    head_ok = np.zeros(n, bool)
-    if has_head.any():
-        idx = np.flatnonzero(has_head)
-        lw = lw_var = None
-        if config.smooth_head_size:
-            lw, lw_var = smooth_log_head_width(tracklets.track_id[idx], tracklets.t_s[idx],
-                                               heads[idx, 2] - heads[idx, 0], config)
-        p, c = head_ground_positions(cam, heads[idx], head_width_m, config, lw, lw_var)
-        z_min = config.head_z_min_m
-        if tag_height_m is not None:
-            z_min = max(z_min, tag_height_m - config.head_below_tag_m)
-        good = np.isfinite(p).all(1) & (p[:, 2] >= z_min) & (p[:, 2] <= config.head_z_max_m)
-        head_ok[idx[good]] = True
-        head_xy[idx] = p[:, :2]
-        head_cov[idx] = c
     synthetic = tracklets.extra.get("synthetic")
     foot_ok = feet_in_view(tracklets.xyxy, cam.image_size, config)
     if synthetic is not None:
@@ -390,6 +447,30 @@ def ground_positions(tracklets: Tracklets, camera: Any, tag_height_m: float | No
         foot_ok[idx[~good]] = False
         foot_xy[idx] = fxy
         foot_cov[idx] = fcov
+    head_ok = np.zeros(n, bool)
+    if has_head.any():
+        idx = np.flatnonzero(has_head)
+        lw = lw_var = None
+        if config.smooth_head_size:
+            lw, lw_var = smooth_log_head_width(tracklets.track_id[idx], tracklets.t_s[idx],
+                                               heads[idx, 2] - heads[idx, 0], config)
+        w_rows: float | np.ndarray = head_width_m
+        sw_rows = None
+        if config.per_track_head_width and (foot_ok & has_head).any():
+            unit, _ = head_ground_positions(cam, heads[idx], 1.0, config)
+            w_rows, sw_rows = track_head_widths(
+                tracklets.track_id[idx], tracklets.t_s[idx],
+                np.linalg.norm(foot_xy[idx] - cam.centre_world_m[:2], axis=1),
+                np.linalg.norm(unit[:, :2] - cam.centre_world_m[:2], axis=1),
+                head_width_m, config)
+        p, c = head_ground_positions(cam, heads[idx], w_rows, config, lw, lw_var, sw_rows)
+        z_min = config.head_z_min_m
+        if tag_height_m is not None:
+            z_min = max(z_min, tag_height_m - config.head_below_tag_m)
+        good = np.isfinite(p).all(1) & (p[:, 2] >= z_min) & (p[:, 2] <= config.head_z_max_m)
+        head_ok[idx[good]] = True
+        head_xy[idx] = p[:, :2]
+        head_cov[idx] = c
     lag = 0.0
     if config.smooth_head_size:
         lag = math.inf if config.smooth_lag_s is None else float(config.smooth_lag_s)
