@@ -26,8 +26,9 @@ ground-plane errors, the anchor's yaw / pitch / roll errors and the angle of the
 rotation error, tag height, head width (against the crowd's mean in the oracle and against
 the walker's own in ``truth.json``), clock offset, inlier share, the camera cue the
 readings chose, seconds; then the mean and the worst scene. A scene whose walk is refused
-prints its error. ``--first S`` cuts every walk to its first ``S`` seconds (the
-calibration-duration table).
+prints its error. Then each walk's Cramer-Rao bound (:func:`crowd_bound`: the pose's
+standard deviations with a perfect camera and NLoS detector). ``--first S`` cuts every
+walk to its first ``S`` seconds (the calibration-duration table).
 
 Usage::
 
@@ -166,6 +167,43 @@ def crowd_scene(args: tuple[str, bool, float | None]) -> dict[str, object]:
     }
 
 
+def crowd_bound(name: str) -> dict[str, float]:
+    """The Cramer-Rao bound of one walk's anchor pose (standard deviations).
+
+    From the walk's LoS readings (its ``nlos`` column, the generator's truth, read only
+    here) at the true tag positions (``calib/tag_truth.csv``) and true pose, with the
+    generator's LoS noise measured against them (range 0.08 m, azimuth 3.6 degrees,
+    elevation 5.0 degrees on these walks): the best any estimator can do with a perfect
+    camera and a perfect NLoS detector. Tag height held (the gauge)."""
+    from optincam.calibration.pose import rotation_zyx
+    from optincam.geometry.anchor import local_to_polar
+
+    scene = CROWDS / name
+    oracle = Calibration.from_json(scene / "oracle_calibration.json")
+    uwb = load_recording(scene / "calib").uwb
+    tt = np.genfromtxt(scene / "calib" / "tag_truth.csv", delimiter=",", names=True,
+                       dtype=None, encoding=None)
+    los = ~uwb.failed & np.isfinite(uwb.azimuth_rad) & (uwb.nlos_true != 1)
+    p = np.column_stack([tt["x_m"], tt["y_m"], tt["z_m"]]).astype(float)[los]
+    sig = np.array([0.08, math.radians(3.6), math.radians(5.0)])
+    x0 = np.r_[oracle.anchor.position_m, yaw_pitch_roll(oracle.anchor.rotation)]
+
+    def pred(x: np.ndarray) -> np.ndarray:
+        return local_to_polar((p - x[:3]) @ rotation_zyx(*x[3:6]))
+
+    J = np.zeros((p.shape[0] * 3, 6))
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = 1e-6
+        d = pred(x0 + e) - pred(x0 - e)
+        d[:, 1:] = (d[:, 1:] + np.pi) % (2 * np.pi) - np.pi
+        J[:, k] = (d / sig).ravel() / 2e-6
+    sd = np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+    return {"scene": name, "crb_xy_m": float(np.hypot(sd[0], sd[1])), "crb_z_m": float(sd[2]),
+            "crb_yaw_deg": math.degrees(sd[3]), "crb_pitch_deg": math.degrees(sd[4]),
+            "crb_roll_deg": math.degrees(sd[5])}
+
+
 def crowds_main(workers: int, tune: bool, json_path: str | None,
                 seconds: float | None = None) -> None:
     """Part 3: the validation crowds' walks (cut to their first ``seconds``)."""
@@ -185,6 +223,14 @@ def crowds_main(workers: int, tune: bool, json_path: str | None,
         worst = min(vals) if k == "inlier_share" else max(vals)
         print(f"crowds_{k}_mean: {np.mean(vals):.3f}")
         print(f"crowds_{k}_worst: {worst:.3f}")
+    bounds = [crowd_bound(n) for n in names]
+    for b in bounds:
+        print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                       for k, v in b.items()))
+    for k in [k for k in bounds[0] if k != "scene"]:
+        vals = [float(b[k]) for b in bounds]
+        print(f"crowds_{k}_min: {min(vals):.3f}")
+        print(f"crowds_{k}_max: {max(vals):.3f}")
     if json_path:
         Path(json_path).write_text(json.dumps(rows, indent=1))
 

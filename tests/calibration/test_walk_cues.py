@@ -8,7 +8,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from optincam.calibration.calibrate import CalibrationConfig, _check_walk_geometry, calibrate
+from optincam.calibration.calibrate import (
+    CalibrationConfig,
+    _check_walk_geometry,
+    calibrate,
+    pose_uncertainty,
+    walk_tilt_sd,
+)
 from optincam.calibration.camera_track import (
     HeadTrack,
     head_width_from_feet,
@@ -110,16 +116,26 @@ def test_walk_geometry_accepts_a_loop_and_refuses_a_point_and_a_line() -> None:
     centre = np.array([0.0, -6.0, 3.0])
     cfg = CalibrationConfig()
     rec = type("R", (), {"folder": "walk"})()
-    fit, local, q = _fit_on(loop(), rng)
-    _check_walk_geometry(rec, fit, local, q, centre, cfg)  # type: ignore[arg-type]
+    free = np.ones(10, bool)
+    free[[6, 7, 8, 9]] = False
+
+    def check(xy: np.ndarray) -> np.ndarray:
+        fit, local, q = _fit_on(xy, rng)
+        sd = pose_uncertainty(fit, local, q, centre, None, free)
+        tilt = walk_tilt_sd(fit, local, q, centre)
+        _check_walk_geometry(rec, sd, len(xy), cfg, tilt)  # type: ignore[arg-type]
+        return sd
+
+    sd = check(loop())
+    assert math.degrees(sd[3]) < 1.0 and math.degrees(max(sd[4], sd[5])) < 3.0
     still = np.array([0.3, 4.0]) + rng.normal(0, 0.03, (200, 2))
-    fit, local, q = _fit_on(still, rng)
-    with pytest.raises(InputFileError, match="degenerate walk: .* spread only"):
-        _check_walk_geometry(rec, fit, local, q, centre, cfg)  # type: ignore[arg-type]
+    with pytest.raises(InputFileError, match="degenerate walk: .* stood still"):
+        check(still)
     line = np.column_stack([np.linspace(-2, 2, 200), 4.0 + rng.normal(0, 0.01, 200)])
-    fit, local, q = _fit_on(line, rng)
     with pytest.raises(InputFileError, match="along a line"):
-        _check_walk_geometry(rec, fit, local, q, centre, cfg)  # type: ignore[arg-type]
+        check(line)
+    with pytest.raises(InputFileError, match="degenerate walk"):
+        check(loop(6))
 
 
 def test_default_search_finds_a_clock_offset_off_the_coarse_grid(tmp_path) -> None:

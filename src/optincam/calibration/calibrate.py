@@ -30,9 +30,10 @@ camera known (``camera.json``), :func:`calibrate` estimates, in order:
    inlier distance) winning, then a fine fit (``fine_clock_offset``) minimising the robust
    refinement cost over the offset within one coarse step, so that a lag is not absorbed
    into the pose. Range-only readings are not used in the fit (the UKF of step 3 uses
-   them). Degenerate walks are errors, not calibrations that look valid: the walker
-   barely moving, or walking a line (the rotation about it is then not determined), both
-   measured against the fit's own inlier residuals.
+   them). Degenerate walks are errors, not calibrations that look valid: where the fit's
+   own standard deviations (:func:`pose_uncertainty`, Gauss-Newton on the inliers) leave
+   the yaw or the tilt undetermined (the walker barely moving, walking a line, too few
+   readings); the report gives those standard deviations.
 2. **NLoS labels and detector** (Sec. IV-B): readings the fit calls outliers (the final
    fit's: Mahalanobis distance above ``weighted.mahalanobis_threshold``, or with the
    weighted refinement off, 3-D distance above the RANSAC threshold) are labelled NLoS
@@ -139,14 +140,16 @@ class CalibrationConfig:
             ``fine_clock_step_s`` and a parabola through its minimum.
         fine_clock_step_s: Step of that search (default 0.02 s: a walker moves 3 cm in it).
         max_rotation_sd_deg: Largest standard deviation of the anchor's yaw that the walk
-            may leave (default 5 degrees, predicted from its spread, its readings'
-            horizontal error and their number): at 5 degrees a person 6 m from the anchor
-            is put 0.5 m off, more than a person's width. Walks standing still or too
-            short are refused with that figure.
-        max_tilt_sd_deg: The same for the anchor's tilt about the walk's major axis
-            (default 10 degrees: a tilt moves ground positions only at second order, but
-            the tag's predicted height 3 m off the walk's line by 0.5 m, the standard
-            deviation of the UKF's height prior). Walks along a line are refused.
+            may leave (default 5 degrees; the fit's own, :func:`pose_uncertainty`): at 5
+            degrees a person 6 m from the anchor is put 0.5 m off, more than a person's
+            width. Walks standing still or too short are refused with that figure.
+        max_position_sd_m: The same for the anchor's horizontal position (default 0.25 m,
+            half a person's shoulder breadth, 0.46 m in the ANSUR II survey: beyond it the
+            tag may be put on a neighbour).
+        max_tilt_sd_deg: The same for the anchor's pitch and roll (default 10 degrees: a
+            tilt moves ground positions only at second order, but the tag's predicted
+            height 3 m off the walk by 0.5 m, the standard deviation of the UKF's height
+            prior). Walks along a line or over too small an area are refused.
         min_feet_share: Smallest share of the walker's frames with the feet in view for
             metric foot points (default 0.3; fewer: the paper's head points).
         max_interp_gap_s: Camera frames bracketing a reading time may be at most this far
@@ -199,6 +202,7 @@ class CalibrationConfig:
     min_feet_share: float = 0.3
     max_rotation_sd_deg: float = 5.0
     max_tilt_sd_deg: float = 10.0
+    max_position_sd_m: float = 0.25
     max_interp_gap_s: float = 0.5
     smooth_half_window_s: float = 0.5
     estimate_tag_offset: bool = True
@@ -258,6 +262,7 @@ class CalibrationReport:
             by the weighted refinement, or None.
         height_gauge: Which of tag height / anchor height was held fixed.
         camera_cue: How the camera placed the walker (feet, heads).
+        pose_sd: (10,) the fit's standard deviations (:func:`pose_uncertainty`).
         head_width_note: Where the head width came from.
         nlos_detector: The trained detector, or None.
         nlos_note: Why there is no detector, or a short description of it.
@@ -281,6 +286,7 @@ class CalibrationReport:
     height_gauge: str
     camera_cue: str
     head_width_note: str
+    pose_sd: np.ndarray
     mahalanobis: np.ndarray | None
     uwb_sigma: np.ndarray | None
     nlos_detector: object | None
@@ -332,6 +338,10 @@ class CalibrationReport:
             f"mean {st['mean_m']:.3f} m, p90 {st['p90_m']:.3f} m",
             f"  anchor position ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m, yaw "
             f"{ypr[0]:.2f} deg, pitch {ypr[1]:.2f} deg, roll {ypr[2]:.2f} deg",
+            f"  its standard deviations: position {self.pose_sd[0]:.3f}, "
+            f"{self.pose_sd[1]:.3f}, {self.pose_sd[2]:.3f} m; yaw "
+            f"{math.degrees(self.pose_sd[3]):.2f}, pitch {math.degrees(self.pose_sd[4]):.2f}, "
+            f"roll {math.degrees(self.pose_sd[5]):.2f} deg (from the inliers' residuals)",
             f"  camera: {self.camera_cue}",
             f"  tag height {p.tag_height_m:.3f} m ({self.height_gauge}); head width "
             f"{self.head_width_m:.4f} m ({self.head_width_note}); clock offset "
@@ -533,6 +543,7 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         n_head_frames=len(heads), n_matched=n_matched, labels=labels, distance_m=distance,
         pose=fit, clock_offset_s=offset, clock_offset_scores=pose.scores, height_gauge=gauge,
         camera_cue=_cue_note(points), head_width_note=head_note, head_width_m=head_width,
+        pose_sd=pose.param_sd if pose.param_sd is not None else np.full(10, np.nan),
         mahalanobis=pose.mahalanobis, uwb_sigma=pose.uwb_sigma,
         nlos_detector=detector_nlos, nlos_note=note, nlos_model_path=model_path, noise=noise,
         seconds=time.perf_counter() - t_start, timings_s=timings)
@@ -660,6 +671,7 @@ class _PoseStep:
     mahalanobis: np.ndarray | None
     uwb_sigma: np.ndarray | None
     range_excess_m: np.ndarray | None = None
+    param_sd: np.ndarray | None = None
 
 
 def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
@@ -702,8 +714,10 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
         if best is None or key > best[0]:
             best = (key, off, fit, ok)
     if best is None:
-        raise _bad(recording, "no consistent fit of UWB and camera positions: "
-                   + "; ".join(errors[:3]))
+        mid = errors[len(errors) // 2] if errors else ""
+        raise _bad(recording, f"no consistent fit of UWB and camera positions at any clock "
+                              f"offset from {cfg.clock_offset_grid_s[0]:+.1f} to "
+                              f"{cfg.clock_offset_grid_s[-1]:+.1f} s (e.g. {mid})")
     _, offset, fit, ok = best
     if cfg.fine_clock_offset and len(cfg.clock_offset_grid_s) > 1:
         fine = _fine_clock_offset(cfg, fit, offset, local, uwb.t_s[fi], t_rows, q_rows, centre)
@@ -718,7 +732,6 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
     rows, local_used = fi[ok], local[ok]
     t_read = uwb.t_s[rows] + offset
     q, _ = interpolate_rows(t_rows, q_rows, t_read, cfg.max_interp_gap_s)
-    _check_walk_geometry(recording, fit, local_used, q, centre, cfg)
 
     heading = None
     if cfg.estimate_tag_offset:
@@ -735,6 +748,15 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
             heading = hd
         except ValueError:
             pass  # keep the first pass
+    free = np.ones(len(fit.params), bool)
+    free[[7 if cfg.anchor_height_m is None else 2]] = False
+    if metric:
+        free[6] = False
+    if heading is None:
+        free[8:] = False
+    sd = pose_uncertainty(fit, local_used, q, centre, heading, free)
+    _check_walk_geometry(recording, sd, fit.n_inliers, cfg,
+                         walk_tilt_sd(fit, local_used, q, centre))
     mahal = sigma = None
     if cfg.weighted_refinement:
         s_rel, s_across = camera_noise(smooth)
@@ -752,7 +774,7 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
     excess = np.linalg.norm(local_used, axis=1) - np.linalg.norm(
         cam_w - fit.anchor.position_m, axis=1)
     return _PoseStep(fit=fit, offset=offset, rows=rows, scores=scores, mahalanobis=mahal,
-                     uwb_sigma=sigma, range_excess_m=excess)
+                     uwb_sigma=sigma, range_excess_m=excess, param_sd=sd)
 
 
 def _fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, coarse: float, local: np.ndarray,
@@ -811,38 +833,88 @@ def _pose_cost(params: np.ndarray, free: np.ndarray, local: np.ndarray, q: np.nd
     return float(sol.cost)
 
 
-def _check_walk_geometry(recording: Recording, fit: PoseFit, local: np.ndarray, q: np.ndarray,
-                         centre: np.ndarray, cfg: CalibrationConfig) -> None:
-    """Errors for walks that cannot fix the pose: the walker standing (nearly) still or
-    too few readings (the anchor's yaw is not determined), or walking a line (its tilt about
-    the line is not). A rotation about the vertical displaces the readings horizontally by
-    the walk's spread along its major axis times the angle, a tilt about the major axis
-    displaces them vertically by the spread across it; with ``n`` inlier readings whose
-    median horizontal (vertical) residual is ``e``, the angle's standard deviation is
-    about ``e / (spread * sqrt(n))``, which must stay within ``max_rotation_sd_deg``
-    (``max_tilt_sd_deg``)."""
+def pose_uncertainty(fit: PoseFit, local: np.ndarray, q: np.ndarray, centre: np.ndarray,
+                     heading: np.ndarray | None, free: np.ndarray) -> np.ndarray:
+    """Standard deviations of the fitted parameters from the inliers' residuals.
 
+    The Gauss-Newton covariance ``s^2 (J^T J)^-1`` of the Euclidean residuals
+    (:func:`~optincam.calibration.pose.pose_residuals`) at the fit, ``J`` by central
+    differences, ``s^2`` the residuals' mean square over their degrees of freedom. A walk
+    that leaves a direction of the pose undetermined (standing still, a line, too few
+    readings) shows it as a large standard deviation there.
+
+    Returns:
+        (10,) standard deviations in :data:`~optincam.calibration.pose.PARAM_NAMES` order
+        (radians for the angles; NaN for held parameters, inf where undetermined).
+    """
+    inl = fit.inliers & np.isfinite(q).all(1) & np.isfinite(local).all(1)
+    out = np.full(len(fit.params), np.nan)
+    k = int(free.sum())
+    if inl.sum() * 3 <= k:
+        out[free] = np.inf
+        return out
+    L, Q = local[inl], q[inl]
+    H = None if heading is None else heading[inl]
+    r0 = pose_residuals(fit.params, L, Q, centre, H).ravel()
+    J = np.zeros((r0.size, k))
+    for j, i in enumerate(np.flatnonzero(free)):
+        h = 1e-5 * max(1.0, abs(float(fit.params[i])))
+        pp, pm = fit.params.copy(), fit.params.copy()
+        pp[i] += h
+        pm[i] -= h
+        J[:, j] = (pose_residuals(pp, L, Q, centre, H).ravel()
+                   - pose_residuals(pm, L, Q, centre, H).ravel()) / (2 * h)
+    s2 = float(r0 @ r0) / max(r0.size - k, 1)
+    try:
+        cov = s2 * np.linalg.inv(J.T @ J)
+        out[free] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    except np.linalg.LinAlgError:
+        out[free] = np.inf
+    return out
+
+
+def walk_tilt_sd(fit: PoseFit, local: np.ndarray, q: np.ndarray, centre: np.ndarray
+                 ) -> float:
+    """Standard deviation of the anchor's tilt about the walk's major axis, radians.
+
+    A tilt about that axis displaces the readings vertically by their distance across it,
+    so with ``n`` inliers whose median vertical residual is ``e`` and camera points spread
+    ``s`` across the axis, the tilt is known to about ``e / (s sqrt(n))``. The spread is
+    the camera points' (the walk's geometry), not the readings': a line walked with noisy
+    readings is still a line, which :func:`pose_uncertainty` (Gauss-Newton on the noisy
+    readings) would take for a spread."""
     inl = fit.inliers & np.isfinite(q).all(1)
     if inl.sum() < 3:
-        return
+        return math.inf
     pts = centre[:2] + fit.head_width_m * q[inl, :2]
-    res = pose_residuals(fit.params, local[inl], q[inl], centre)
-    e_h = float(np.median(np.linalg.norm(res[:, :2], axis=1)))
-    e_v = float(np.median(np.abs(res[:, 2])))
-    sd = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(pts.T)), 1e-12))[::-1]
-    n = len(pts)
-    yaw_sd = math.degrees(e_h / (sd[0] * math.sqrt(n)))
-    tilt_sd = math.degrees(e_v / (sd[1] * math.sqrt(n)))
-    if yaw_sd > cfg.max_rotation_sd_deg:
-        raise _bad(recording, f"degenerate walk: {n} readings of a walker whose positions "
-                              f"spread only {sd[0]:.2f} m (horizontal error {e_h:.2f} m) fix "
-                              f"the anchor's rotation to about {yaw_sd:.0f} degrees; walk "
-                              f"around the area, for longer")
-    if tilt_sd > cfg.max_tilt_sd_deg:
-        raise _bad(recording, f"degenerate walk: the walker went along a line ({sd[0]:.2f} m "
-                              f"along it, {sd[1]:.2f} m across; vertical error {e_v:.2f} m, "
-                              f"{n} readings): the anchor's tilt about it is fixed to about "
-                              f"{tilt_sd:.0f} degrees only; walk a loop or a zig-zag")
+    e_v = float(np.median(np.abs(pose_residuals(fit.params, local[inl], q[inl], centre)[:, 2])))
+    minor = math.sqrt(max(float(np.linalg.eigvalsh(np.cov(pts.T))[0]), 1e-12))
+    return e_v / (minor * math.sqrt(int(inl.sum())))
+
+
+def _check_walk_geometry(recording: Recording, sd: np.ndarray, n: int,
+                         cfg: CalibrationConfig, tilt_sd: float = 0.0) -> None:
+    """Errors for walks that cannot fix the pose: the anchor's horizontal position or yaw
+    (standing still, too short, too few readings) or its tilt (a line) more uncertain than
+    the configured limits, by :func:`pose_uncertainty` and :func:`walk_tilt_sd`."""
+    yaw, pitch, roll = np.degrees(sd[3:6])
+    pos = float(np.hypot(sd[0], sd[1]))
+    if not pos <= cfg.max_position_sd_m:
+        raise _bad(recording, f"degenerate walk: its {n} agreeing readings fix the anchor's "
+                              f"position to about {pos:.2f} m (limit "
+                              f"{cfg.max_position_sd_m:g} m): the walker stood still or "
+                              f"walked too briefly; walk around the area for longer")
+    if not yaw <= cfg.max_rotation_sd_deg:
+        raise _bad(recording, f"degenerate walk: its {n} agreeing readings fix the anchor's "
+                              f"rotation to about {yaw:.0f} degrees (limit "
+                              f"{cfg.max_rotation_sd_deg:g}): the walker stood still or "
+                              f"walked too briefly; walk around the area for longer")
+    tilt = max(float(pitch), float(roll), math.degrees(tilt_sd))
+    if not tilt <= cfg.max_tilt_sd_deg:
+        raise _bad(recording, f"degenerate walk: its {n} agreeing readings fix the anchor's "
+                              f"tilt to about {tilt:.0f} degrees only (limit "
+                              f"{cfg.max_tilt_sd_deg:g}): the walker went along a line or "
+                              f"over too small an area; walk a loop or a zig-zag")
 
 
 def _train_detector(uwb: object, labels: np.ndarray, cfg: CalibrationConfig,
