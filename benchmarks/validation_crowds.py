@@ -3,7 +3,10 @@ not optincam's.
 
 Every scene is run as a user would run it: ``optincam calibrate SCENE/calib`` (the
 deployment path, ``self``) and, beside it, with the generator's
-``oracle_calibration.json`` (``oracle``: true geometry, rough noise, no NLoS model); then
+``oracle_calibration.json`` (``oracle``: true geometry, rough noise, no NLoS model), and
+on request the paper's ablations (``hand``: the oracle pose with hand-measurement errors
+and no clock offset, the walk's noise and detector; ``no_nlos``: no NLoS detector;
+``no_tuning``: R not tuned; see ``ABLATIONS`` and ``HAND_SD``); then
 ``optincam run SCENE/eval`` from its ``detections.csv``, offline and online at delays 0, 1
 and 2 s, each scored against ``SCENE/eval/gt.csv`` with
 ``evaluation.metrics.evaluate_identities``. ``mis`` is the wrong-person share: the
@@ -29,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optincam.calibration.calibrate import calibrate_recording
+from optincam.calibration.calibrate import CalibrationConfig, calibrate_recording
 from optincam.config import RunConfig
 from optincam.evaluation.metrics import evaluate_identities
 from optincam.io.errors import InputFileError
@@ -46,6 +49,40 @@ def scene_names(data: Path) -> list[str]:
                   and (p / "calib").is_dir())
 
 
+#: Calibrations beside ``self`` and ``oracle``: the paper's ablations (its Table of
+#: calibration steps), each the self-calibration without one step.
+ABLATIONS = {
+    "no_nlos": lambda: CalibrationConfig(train_nlos=False),
+    "no_tuning": lambda: CalibrationConfig(tune_noise=False),
+}
+
+#: A hand-measured anchor pose (``hand``: the self-calibration's noise and detector, the
+#: pose measured instead of fitted): per axis a tape measure's error over a room
+#: (0.1 m horizontally and vertically, one standard deviation) and an eyeballed
+#: orientation (3 degrees of yaw, 2 of pitch and roll), drawn once per scene from a
+#: generator seeded by the scene's name.
+HAND_SD = {"position_m": 0.1, "yaw_deg": 3.0, "tilt_deg": 2.0}
+
+
+def hand_measured(cal_path: Path, oracle_path: Path, name: str) -> None:
+    """Replace the calibration's pose by the oracle's with hand-measurement errors."""
+    import math
+    import zlib
+
+    from optincam.geometry.anchor import AnchorPose
+    from optincam.io.calibration import Calibration
+
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    cal, oracle = Calibration.from_json(cal_path), Calibration.from_json(oracle_path)
+    R = oracle.anchor.rotation
+    err = rng.normal(0, 1, 6) * np.r_[[HAND_SD["position_m"]] * 3, math.radians(
+        HAND_SD["yaw_deg"]), [math.radians(HAND_SD["tilt_deg"])] * 2]
+    Rz = AnchorPose.from_yaw_pitch_roll(np.zeros(3), err[3], err[4], err[5]).rotation
+    pose = AnchorPose(oracle.anchor.position_m + err[:3], Rz @ R)
+    # without the fit there is no clock estimate either: a hand-set system assumes none
+    cal.with_(anchor=pose, clock_offset_s=0.0).to_json(cal_path)
+
+
 def run_scene(args: tuple) -> list[dict]:
     """Calibrate one scene (where asked) and run every mode with every calibration."""
     data, name, calibrations, modes, config_path, tmp = args
@@ -57,16 +94,19 @@ def run_scene(args: tuple) -> list[dict]:
         work = Path(work)
         for cal in calibrations:
             t0 = time.perf_counter()
-            if cal == "self":
-                cal_path = work / "calibration.json"
+            if cal == "oracle":
+                cal_path = scene / "oracle_calibration.json"
+            else:
+                cal_path = work / f"calibration_{cal}.json"
                 try:
-                    calibrate_recording(scene / "calib", cal_path)
+                    calibrate_recording(scene / "calib", cal_path,
+                                        config=ABLATIONS.get(cal, CalibrationConfig)())
                 except InputFileError as e:  # a walk optincam cannot calibrate from
                     out += [{"scene": name, "calibration": cal, "mode": m,
                              "failed": str(e)} for m in modes]
                     continue
-            else:
-                cal_path = scene / "oracle_calibration.json"
+                if cal == "hand":
+                    hand_measured(cal_path, scene / "oracle_calibration.json", name)
             cal_s = time.perf_counter() - t0
             for mode in modes:
                 online = mode != "offline"
