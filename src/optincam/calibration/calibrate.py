@@ -87,6 +87,7 @@ from optincam.calibration.pose import (
     PoseFit,
     PoseFitConfig,
     WeightedFitConfig,
+    estimate_uwb_sigma,
     fit_pose_ransac,
     pose_residuals,
     refine_pose_weighted,
@@ -524,9 +525,13 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         rows = _walker_ground(tracklets, heads, calib, cfg.ground)
         good = np.isfinite(rows.xy_world_m).all(1) & np.isfinite(rows.ground_cov_m2).all(
             axis=(1, 2))
+        floor = None
+        if pose.uwb_sigma is not None:
+            floor = (pose.uwb_sigma, pose.nlos_sigma if pose.nlos_sigma is not None
+                     else pose.uwb_sigma)
         noise = tune_noise(uwb, calib, rows.t_s[good], rows.xy_world_m[good],
                            rows.ground_cov_m2[good], detector_nlos, cfg.noise, rng,
-                           cfg.tracker)
+                           cfg.tracker, floor_sd=floor)
         calib = calib.with_(ukf=noise.ukf)
     timings["noise"] = time.perf_counter() - t0
 
@@ -672,6 +677,7 @@ class _PoseStep:
     uwb_sigma: np.ndarray | None
     range_excess_m: np.ndarray | None = None
     param_sd: np.ndarray | None = None
+    nlos_sigma: np.ndarray | None = None
 
 
 def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
@@ -757,7 +763,7 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
     sd = pose_uncertainty(fit, local_used, q, centre, heading, free)
     _check_walk_geometry(recording, sd, fit.n_inliers, cfg,
                          walk_tilt_sd(fit, local_used, q, centre))
-    mahal = sigma = None
+    mahal = sigma = nlos_sigma = None
     if cfg.weighted_refinement:
         s_rel, s_across = camera_noise(smooth)
         cov_rows = unit_covariances(q_rows, smooth.leverage[q_ok], s_rel, s_across)
@@ -767,6 +773,11 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
             fixed = (*fixed, 6)
         fit, mahal, sigma = refine_pose_weighted(fit, local_used, q, centre, cq, heading,
                                                  cfg.weighted, cfg.pose, fixed)
+        out = ~fit.inliers & np.isfinite(cq).all(axis=(1, 2)) & np.isfinite(q).all(1)
+        if out.sum() >= cfg.min_nlos_class_size:
+            nlos_sigma = estimate_uwb_sigma(fit.params, local_used, q, centre, heading,
+                                            np.where(np.isfinite(cq), cq, 0.0), out,
+                                            cfg.weighted.sigma_floor)
     # each reading's range beyond the anchor's distance to the camera's point (the tag's
     # height): what NLoS adds to a range (step 2's range bias)
     res = pose_residuals(fit.params, local_used, q, centre, heading)
@@ -774,7 +785,8 @@ def _fit_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel,
     excess = np.linalg.norm(local_used, axis=1) - np.linalg.norm(
         cam_w - fit.anchor.position_m, axis=1)
     return _PoseStep(fit=fit, offset=offset, rows=rows, scores=scores, mahalanobis=mahal,
-                     uwb_sigma=sigma, range_excess_m=excess, param_sd=sd)
+                     uwb_sigma=sigma, range_excess_m=excess, param_sd=sd,
+                     nlos_sigma=nlos_sigma)
 
 
 def _fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, coarse: float, local: np.ndarray,

@@ -232,7 +232,8 @@ def tune_noise(readings: UwbReadings, calibration: Calibration, cam_t: np.ndarra
                cam_xy: np.ndarray, cam_cov: np.ndarray, nlos: object | None,
                config: NoiseTuningConfig = NoiseTuningConfig(),
                rng: np.random.Generator | None = None,
-               tracker_config: object | None = None) -> NoiseTuningResult:
+               tracker_config: object | None = None,
+               floor_sd: tuple[np.ndarray, np.ndarray] | None = None) -> NoiseTuningResult:
     """Tune R_LoS (and R_NLoS with a detector) by CMA-ES (see the module docstring).
 
     Args:
@@ -246,6 +247,14 @@ def tune_noise(readings: UwbReadings, calibration: Calibration, cam_t: np.ndarra
         config: Tuning settings.
         rng: Seeds CMA-ES.
         tracker_config: Tracker settings (:class:`~optincam.uwb.tracker.UwbTrackerConfig`).
+        floor_sd: ``(los (3,), nlos (3,))`` standard deviations (range m, azimuth rad,
+            elevation rad) the readings themselves were measured to have (the pose fit's
+            inliers and outliers): R is never tuned below them. The paper's objective
+            rewards small variances wherever they barely move the ground track (the
+            elevation's above all: tuned to 1.5 degrees where the walk's readings scatter
+            by 5 and NLoS ones by 14, validation_crowds), which then lets those readings
+            move the tag's height and through it its ground position. None: the config's
+            bounds only.
 
     Returns:
         The tuned noise and its diagnostics.
@@ -262,6 +271,9 @@ def tune_noise(readings: UwbReadings, calibration: Calibration, cam_t: np.ndarra
     dims = 6 if replay is not None else 3
     base = calibration.ukf
     bounds = config.log_bounds(dims)
+    if floor_sd is not None:
+        lo = np.log(np.square(np.r_[floor_sd[0], floor_sd[1]][:dims]))
+        bounds[:, 0] = np.minimum(np.maximum(bounds[:, 0], lo), bounds[:, 1] - 1e-3)
     x0 = np.log(np.r_[base.R_los, base.R_nlos][:dims])
     x0 = np.clip(x0, bounds[:, 0] + 1e-6, bounds[:, 1] - 1e-6)
 
