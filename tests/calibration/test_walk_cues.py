@@ -8,19 +8,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from optincam.calibration.calibrate import (
-    CalibrationConfig,
-    _check_walk_geometry,
-    calibrate,
-    pose_uncertainty,
-    walk_tilt_sd,
-)
+from optincam.calibration.calibrate import CalibrationConfig, calibrate
 from optincam.calibration.camera_track import (
     HeadTrack,
     head_width_from_feet,
     walker_points,
 )
 from optincam.calibration.pose import PoseFit, rotation_zyx
+from optincam.calibration.walk_pose import _check_walk_geometry, pose_uncertainty, walk_tilt_sd
 from optincam.geometry.anchor import AnchorPose
 from optincam.geometry.camera import CameraModel
 from optincam.io.errors import InputFileError
