@@ -617,10 +617,14 @@ def _walker_ground(tracklets: Tracklets, walker: HeadTrack, calib: Calibration,
 
 
 def _cue_note(points: WalkerPoints) -> str:
+    if points.metric and not math.isfinite(points.head_width_m):
+        return (f"feet in {points.n_feet} frames (metric ground points); heads not used "
+                f"(only {points.n_both} frames show head and feet to measure the head "
+                f"width)")
     if points.metric:
         return (f"feet in {points.n_feet} frames (metric ground points), fused with the "
                 f"head at the measured head width in the {points.n_both} frames with "
-                f"both; heads alone in {points.n_heads - points.n_both}")
+                f"both; heads alone in {max(points.n_heads - points.n_both, 0)}")
     return "heads at unit head width (too few frames show the feet)"
 
 
@@ -654,7 +658,9 @@ def _head_width(points: WalkerPoints, pose: PoseStep, walker: HeadTrack, cam: Ca
             return float(np.median(ratio)), (f"from the tag positions of {int(ok.sum())} "
                                              f"readings (too few frames with head and feet)")
     default = Calibration.__dataclass_fields__["head_width_m"].default
-    return float(default), "default (the walk shows no head boxes to measure it)"
+    return float(default), (f"the default: {int(heads.sum())} head boxes, too few of them "
+                            f"beside the feet or the readings to measure it; the run "
+                            f"measures each person's own where their feet are in view")
 
 
 def _train_detector(uwb: object, labels: np.ndarray, cfg: CalibrationConfig,
