@@ -115,6 +115,9 @@ def fit_walk_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel
     if cfg.fine_clock_offset and len(cfg.clock_offset_grid_s) > 1:
         fine = fine_clock_offset(cfg, fit, offset, local, uwb.t_s[fi], t_rows, q_rows, centre)
         if fine != offset:
+            # the fine optimum was found on the coarse fit's inliers; it is taken when its
+            # own RANSAC fit explains about as many readings (90 %), not where the readings
+            # as a whole disagree with it
             got = ransac_at(fine)
             if not isinstance(got, str) and got[0].n_inliers >= 0.9 * fit.n_inliers:
                 offset, (fit, ok) = fine, got
