@@ -187,3 +187,20 @@ def test_noise_trace_prices_an_angle_by_the_distance_it_moves_the_tag() -> None:
     by_range = trace((1e-4 + (5.0 * s) ** 2, 1e-4, 1e-4)) - base
     by_angle = trace((1e-4, 1e-4 + s**2, 1e-4)) - base
     assert by_angle == pytest.approx(by_range, rel=1e-9)
+
+
+def test_nlos_range_bias_is_the_outliers_excess_over_the_inliers() -> None:
+    # the camera's own range bias (0.05 m on every reading) is not NLoS; the outliers'
+    # further 0.3 m is; a walk whose outliers are shorter gives 0, never a negative bias
+    from optincam.calibration.calibrate import _nlos_range_bias
+    from optincam.calibration.walk_pose import PoseStep
+
+    rng = np.random.default_rng(1)
+    fit, _, _ = _fit_on(loop(), rng)
+    inl = rng.random(200) < 0.7
+    excess = 0.05 + rng.normal(0, 0.05, 200) + np.where(inl, 0.0, 0.3)
+    step = PoseStep(fit=replace(fit, inliers=inl), offset=0.0, rows=np.arange(200), scores=[],
+                    mahalanobis=None, uwb_sigma=None, range_excess_m=excess)
+    assert _nlos_range_bias(step, CalibrationConfig()) == pytest.approx(0.3, abs=0.03)
+    short = replace(step, range_excess_m=np.where(inl, excess, excess - 0.6))
+    assert _nlos_range_bias(short, CalibrationConfig()) == 0.0

@@ -118,3 +118,22 @@ def test_recording_needs_video_or_detections(tmp_path):
 def test_anchor_pose_rejects_non_rotation():
     with pytest.raises(ValueError, match="rotation"):
         AnchorPose(np.zeros(3), np.diag([1.0, 1.0, -1.0]))
+
+
+
+def test_the_nlos_range_bias_key_round_trips_and_is_checked(tmp_path):
+    # optional: absent means 0 (the paper's filter) and is not written; a negative bias
+    # (an NLoS path arriving early) is an error naming the key and the file
+    from optincam.io.calibration import UkfNoise
+
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(calibration_dict()))
+    c = Calibration.from_json(p)
+    assert c.ukf.nlos_range_bias_m == 0.0
+    assert "nlos_range_bias_m" not in json.loads(c.to_json(tmp_path / "a.json").read_text())["ukf"]
+    out = c.with_(ukf=UkfNoise(nlos_range_bias_m=0.34)).to_json(tmp_path / "b.json")
+    assert Calibration.from_json(out).ukf.nlos_range_bias_m == 0.34
+    p.write_text(json.dumps({**calibration_dict(), "ukf": {"nlos_range_bias_m": -0.1}}))
+    with pytest.raises(InputFileError) as e:
+        Calibration.from_json(p)
+    assert "nlos_range_bias_m" in str(e.value) and str(p) in str(e.value)

@@ -355,6 +355,43 @@ def test_gating_rejects_gross_outliers_and_restarts_when_stuck():
     assert abs(ranges[11] - 5.0) < 0.1 and abs(ranges[-1] - 9.0) < 0.1
 
 
+def test_heavy_tailed_update_resists_outliers_and_leaves_clean_readings_alone():
+    # NLoS-like readings the detector misses (range +1.5 m, angles 15 degrees off, 15 %):
+    # Huber's weight cuts the filtered error; on clean readings it changes little
+    cal = make_calibration()
+    rng = np.random.default_rng(5)
+    rd, truth = walk_readings(cal, rng, n_tags=2, duration_s=60.0, p_nlos=0.15)
+    gauss = track_tags(rd, cal, UwbTrackerConfig())
+    robust = track_tags(rd, cal, UwbTrackerConfig(robust_probability=0.95))
+    assert rmse_xy(robust, truth) < 0.9 * rmse_xy(gauss, truth)
+    clean, truth_c = walk_readings(cal, np.random.default_rng(6), n_tags=2, duration_s=60.0)
+    g, r = track_tags(clean, cal, UwbTrackerConfig()), track_tags(
+        clean, cal, UwbTrackerConfig(robust_probability=0.95))
+    assert rmse_xy(r, truth_c) < 1.1 * rmse_xy(g, truth_c)
+    with pytest.raises(ValueError, match="robust_probability"):
+        UwbTrackerConfig(robust_probability=1.0)
+
+
+def test_the_calibrations_nlos_range_bias_is_subtracted_from_nlos_readings():
+    # every reading NLoS with a 0.8 m excess range: the calibration's bias brings the
+    # track 0.8 m nearer; a config value overrides it
+    cal = make_calibration()
+    n = 40
+    t = np.arange(n) * 0.2
+    rd = readings(t, np.full(n, 5.8), features={"snr_db": np.full(n, 5.0)})
+    biased = cal.with_(ukf=UkfNoise(R_los=R_LOS, R_nlos=R_NLOS, nlos_range_bias_m=0.8))
+
+    def last_range(c: Calibration, cfg: UwbTrackerConfig) -> float:
+        tr = track_tags(rd, c, cfg, SnrDetector())
+        return float(np.linalg.norm(tr.xyz_world_m[-1] - c.anchor.position_m))
+
+    with_bias = last_range(biased, UwbTrackerConfig())
+    without = last_range(cal, UwbTrackerConfig())
+    assert abs((without - with_bias) - 0.8) < 0.1
+    assert last_range(biased, UwbTrackerConfig(nlos_range_bias_m=0.0)) == pytest.approx(
+        without, abs=1e-9)
+
+
 # --------------------------------------------------------------------------- robustness
 
 
