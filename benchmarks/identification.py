@@ -151,13 +151,38 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             detector = LightGbmNlosDetector().fit(X[sel], labels[sel], names, rng=rng)
+    # as optincam calibrate: the readings' own noise (inliers, outliers) as the tuning's
+    # floor, and the outliers' excess range over the inliers' as the NLoS range bias
+    from optincam.geometry.anchor import local_to_polar
+
+    meas = np.stack([uwb.range_m[fi], uwb.azimuth_rad[fi], uwb.elevation_rad[fi]], -1)
+    pred = local_to_polar(truth.anchor.world_to_local(p_cam))
+    d = meas - pred
+    d[:, 1:] = (d[:, 1:] + np.pi) % (2 * np.pi) - np.pi
+    lab = labels[fi]
+
+    def spread(rows: np.ndarray) -> np.ndarray:
+        e = d[rows & okq]
+        return np.maximum(1.4826 * np.median(np.abs(e - np.median(e, 0)), 0),
+                          [0.02, np.radians(0.5), np.radians(0.5)])
+
+    floor = bias = None
+    if (lab == 0).sum() >= 5:
+        floor = (spread(lab == 0), spread(lab == 1) if (lab == 1).sum() >= 5
+                 else spread(lab == 0))
+        if (lab == 1).sum() >= 5 and detector is not None:
+            bias = max(0.0, float(np.median(d[(lab == 1) & okq, 0])
+                                  - np.median(d[(lab == 0) & okq, 0])))
+    start = truth if bias is None else truth.with_(ukf=replace(truth.ukf,
+                                                                 nlos_range_bias_m=bias))
     # R_LoS / R_NLoS by CMA-ES against the walker's per-frame head positions
     p_head, cov = head_ground_positions(cam, heads.head_xyxy, truth.head_width_m,
                                         GroundConfig())
     good = np.isfinite(p_head).all(1) & np.isfinite(cov).all(axis=(1, 2))
-    res = tune_noise(uwb, truth, heads.t_s[good], p_head[good, :2], cov[good], detector,
+    res = tune_noise(uwb, start, heads.t_s[good], p_head[good, :2], cov[good], detector,
                      NoiseTuningConfig(budget=budget), rng,
-                     tracker_config=UwbTrackerConfig(smoother="none", adaptive_noise=False))
+                     tracker_config=UwbTrackerConfig(smoother="none", adaptive_noise=False),
+                     floor_sd=floor)
     cal = scene_truth.with_(ukf=res.ukf)
     if detector is not None:
         detector.save(nlos_path)
