@@ -162,7 +162,7 @@ def crowd_scene(args: tuple[str, bool, float | None]) -> dict[str, object]:
         "head_width_err_walker_m": float(abs(est.head_width_m - walker["head_w"])),
         "clock_offset_err_s": float(abs(est.clock_offset_s - oracle.clock_offset_s)),
         "inlier_share": rep.n_inliers / max(rep.n_matched, 1),
-        "cue": "feet" if rep.camera_cue.startswith("feet") else "heads",
+        "cue": "feet" if getattr(rep, "camera_cue", "heads").startswith("feet") else "heads",
         "seconds": time.perf_counter() - t0,
     }
 
@@ -172,9 +172,10 @@ def crowd_bound(name: str) -> dict[str, float]:
 
     From the walk's LoS readings (its ``nlos`` column, the generator's truth, read only
     here) at the true tag positions (``calib/tag_truth.csv``) and true pose, with the
-    generator's LoS noise measured against them (range 0.08 m, azimuth 3.6 degrees,
-    elevation 5.0 degrees on these walks): the best any estimator can do with a perfect
-    camera and a perfect NLoS detector. Tag height held (the gauge)."""
+    walk's own LoS noise measured against them (the standard deviations of the readings'
+    range, azimuth and elevation errors; printed, with the NLoS readings' beside them):
+    the best any estimator can do with a perfect camera and a perfect NLoS detector. Tag
+    height held (the gauge)."""
     from optincam.calibration.pose import rotation_zyx
     from optincam.geometry.anchor import local_to_polar
 
@@ -183,9 +184,15 @@ def crowd_bound(name: str) -> dict[str, float]:
     uwb = load_recording(scene / "calib").uwb
     tt = np.genfromtxt(scene / "calib" / "tag_truth.csv", delimiter=",", names=True,
                        dtype=None, encoding=None)
-    los = ~uwb.failed & np.isfinite(uwb.azimuth_rad) & (uwb.nlos_true != 1)
-    p = np.column_stack([tt["x_m"], tt["y_m"], tt["z_m"]]).astype(float)[los]
-    sig = np.array([0.08, math.radians(3.6), math.radians(5.0)])
+    full = ~uwb.failed & np.isfinite(uwb.azimuth_rad)
+    los = full & (uwb.nlos_true != 1)
+    p_all = np.column_stack([tt["x_m"], tt["y_m"], tt["z_m"]]).astype(float)
+    err = np.stack([uwb.range_m, uwb.azimuth_rad, uwb.elevation_rad], -1) - local_to_polar(
+        oracle.anchor.world_to_local(p_all))
+    err[:, 1:] = (err[:, 1:] + np.pi) % (2 * np.pi) - np.pi
+    sig = np.std(err[los], axis=0)
+    sig_nlos = np.std(err[full & ~los], axis=0) if (full & ~los).any() else np.full(3, np.nan)
+    p = p_all[los]
     x0 = np.r_[oracle.anchor.position_m, yaw_pitch_roll(oracle.anchor.rotation)]
 
     def pred(x: np.ndarray) -> np.ndarray:
@@ -199,7 +206,13 @@ def crowd_bound(name: str) -> dict[str, float]:
         d[:, 1:] = (d[:, 1:] + np.pi) % (2 * np.pi) - np.pi
         J[:, k] = (d / sig).ravel() / 2e-6
     sd = np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
-    return {"scene": name, "crb_xy_m": float(np.hypot(sd[0], sd[1])), "crb_z_m": float(sd[2]),
+    return {"scene": name, "los_range_sd_m": float(sig[0]),
+            "los_azimuth_sd_deg": math.degrees(sig[1]),
+            "los_elevation_sd_deg": math.degrees(sig[2]),
+            "nlos_range_sd_m": float(sig_nlos[0]),
+            "nlos_azimuth_sd_deg": math.degrees(sig_nlos[1]),
+            "nlos_elevation_sd_deg": math.degrees(sig_nlos[2]),
+            "crb_xy_m": float(np.hypot(sd[0], sd[1])), "crb_z_m": float(sd[2]),
             "crb_yaw_deg": math.degrees(sd[3]), "crb_pitch_deg": math.degrees(sd[4]),
             "crb_roll_deg": math.degrees(sd[5])}
 

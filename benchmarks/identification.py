@@ -76,7 +76,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from optincam.calibration.calibrate import walk_error_model
+from optincam.calibration.calibrate import walk_error_model, walker_ground
 from optincam.calibration.camera_track import (
     interpolate_rows,
     smooth_track,
@@ -188,7 +188,8 @@ def true_geometry_calibration(walk, scene_truth: Calibration, rng: np.random.Gen
         detector.save(nlos_path)
         cal = cal.with_(nlos_model=Path(nlos_path).resolve())
     # the matcher's error model, fitted on the walk as optincam calibrate does
-    em = walk_error_model(walk, cal, tracklets, heads, detector)
+    em = walk_error_model(walk, cal, walker_ground(tracklets, heads, cal, GroundConfig()),
+                          detector)
     if em is not None:
         cal = cal.with_(error_model=em)
     info.update(R_los_sd=np.sqrt(res.ukf.R_los).round(4).tolist(),

@@ -20,6 +20,11 @@ never in ``run`` or ``calibrate``).
 
     .venv/bin/python benchmarks/uwb_crowds.py [--scenes v01_p8t1,...] [--cal-dir DIR]
         [--window 1.0] [--workers 2] [--set gate_probability=0.99 ...]
+        [--true-labels] [--velocity-var 0.25]
+
+``--set``, ``--true-labels`` and ``--velocity-var`` change the filtered and smoothed
+tracks only (oracles and settings to compare; ``--set robust_probability=null`` is the
+Gaussian update).
 """
 
 from __future__ import annotations
@@ -67,8 +72,18 @@ def truth(scene: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.column_stack([tt["x_m"], tt["y_m"], tt["z_m"]]).astype(float))
 
 
-def scene_tracks(args: tuple[str, Path, float, dict]) -> dict:
-    name, cal_dir, window, overrides = args
+class TrueLabels:
+    """An oracle NLoS detector: the readings' own ``nlos`` column (``--true-labels``)."""
+
+    feature_names = ["_nlos_true"]
+    threshold = 0.5
+
+    def predict_proba(self, features: np.ndarray) -> np.ndarray:
+        return np.nan_to_num(np.asarray(features[:, 0], float))
+
+
+def scene_tracks(args: tuple[str, Path, float, dict, dict]) -> dict:
+    name, cal_dir, window, overrides, oracle_opts = args
     scene = DATA / name
     cal_path = cal_dir / name / "calibration.json"
     if not cal_path.exists():
@@ -84,7 +99,13 @@ def scene_tracks(args: tuple[str, Path, float, dict]) -> dict:
         det = load_detector(walk.nlos_model)
     tt, tid, txyz = truth(scene)
     raw = raw_inversion(rec.uwb, cal)
-    filt = track_tags(rec.uwb, cal, replace(RunConfig().uwb, **overrides), det)
+    uwb, filt_det = rec.uwb, det
+    if oracle_opts.get("true_labels"):
+        uwb = replace(uwb, features={**uwb.features, "_nlos_true": uwb.nlos_true})
+        filt_det = TrueLabels()
+    if oracle_opts.get("velocity_var") is not None:
+        cal = cal.with_(ukf=replace(cal.ukf, velocity_var=oracle_opts["velocity_var"]))
+    filt = track_tags(uwb, cal, replace(RunConfig().uwb, **overrides), filt_det)
     xy_s, _ = tag_states(filt, True)
     smooth = replace(filt, xyz_world_m=np.column_stack([xy_s, filt.xyz_world_m[:, 2]]))
     out: dict = {"scene": name}
@@ -112,6 +133,10 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a UwbTrackerConfig setting to change (JSON value), repeatable")
+    ap.add_argument("--true-labels", action="store_true",
+                    help="oracle: the filter switches R by the readings' nlos column")
+    ap.add_argument("--velocity-var", type=float, default=None,
+                    help="replace the calibration's process noise (ukf.velocity_var)")
     args = ap.parse_args()
     import json
 
@@ -119,8 +144,9 @@ def main() -> None:
     names = (args.scenes.split(",") if args.scenes else
              sorted(p.name for p in DATA.iterdir() if (p / "eval").is_dir()))
     with ProcessPoolExecutor(args.workers) as ex:
-        rows = list(ex.map(scene_tracks, [(n, args.cal_dir, args.window, overrides)
-                                          for n in names]))
+        oracle_opts = {"true_labels": args.true_labels, "velocity_var": args.velocity_var}
+        rows = list(ex.map(scene_tracks, [(n, args.cal_dir, args.window, overrides,
+                                           oracle_opts) for n in names]))
     labels = ("raw", "median", "filtered", "smoothed")
     print("scene        " + " ".join(f"{k:>9}" for k in labels)
           + "  filt/med  smooth/med  nlos_acc")

@@ -166,8 +166,9 @@ class RunConfig:
     #: is the paper's fixed-R filter, which the noise calibration tunes), down-weights
     #: readings beyond the 95 % quantile of their innovation distance (Huber's weight: an
     #: NLoS reading the detector misses pulls the track less; on validation_crowds the
-    #: filtered tag error fell from 0.85 to 0.76 m and the smoothed from 0.50 to 0.43 m,
-    #: ``benchmarks/uwb_crowds.py``) and keeps a row for every reading
+    #: filtered tag error is 0.71 m against 0.78 m with the Gaussian update, smoothed 0.38
+    #: against 0.43 m: ``benchmarks/uwb_crowds.py`` with and without ``--set
+    #: robust_probability=null``) and keeps a row for every reading
     #: (``tag_tracks.csv``: one per reading, stateless ones empty).
     uwb: UwbTrackerConfig = field(default_factory=lambda: UwbTrackerConfig(
         adaptive_noise=True, keep_stateless_rows=True, robust_probability=0.95))

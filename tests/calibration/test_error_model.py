@@ -13,15 +13,11 @@ from optincam.calibration.error_model import (
     integrated_autocorrelation_s,
 )
 from optincam.io.calibration import Calibration, ErrorModel
+from optincam.sim.uwb_model import ou_process
 
 
 def _ou(n: int, dt: float, sd: float, tau: float, rng: np.random.Generator) -> np.ndarray:
-    a = np.exp(-dt / tau)
-    out = np.zeros((n, 2))
-    out[0] = rng.normal(0, sd, 2)
-    for i in range(1, n):
-        out[i] = a * out[i - 1] + rng.normal(0, sd * np.sqrt(1 - a * a), 2)
-    return out
+    return ou_process(dt * np.arange(n), sd, tau, rng)
 
 
 def test_integrated_autocorrelation_of_an_ou_process_is_twice_its_time_constant():

@@ -27,6 +27,7 @@ from optincam.matching.model import (
     carrier_posteriors,
 )
 from optincam.matching.paper import match_paper
+from optincam.sim.uwb_model import ou_process
 
 # ------------------------------------------------------------------ helpers
 
@@ -53,12 +54,7 @@ def _tracklets(tracks: dict[int, tuple[np.ndarray, np.ndarray]], dt: float = 0.1
 
 
 def _ou(n: int, dt: float, sd: float, tau: float, rng: np.random.Generator) -> np.ndarray:
-    a = np.exp(-dt / tau)
-    out = np.zeros((n, 2))
-    out[0] = rng.normal(0, sd, 2)
-    for i in range(1, n):
-        out[i] = a * out[i - 1] + rng.normal(0, sd * np.sqrt(1 - a * a), 2)
-    return out
+    return ou_process(dt * np.arange(n), sd, tau, rng)
 
 
 # ------------------------------------------------------------------ the HMM itself

@@ -181,10 +181,10 @@ class CalibrationConfig:
         u_th: Matching uncertainty threshold to write (paper: 1.5).
         tracker: UWB tracker settings of the tuning passes.
         person_tracker: Person tracker settings.
-        ground: Camera ground-position model of the Eq. 9 moments (default
-            :class:`~optincam.vision.ground.GroundConfig`, as ``optincam run`` uses): the
-            moments compare the walker's raw per-frame head positions and covariances, as
-            the matcher will, with the UKF track.
+        ground: Camera ground-position model of the Eq. 9 moments and of the error
+            model's residuals (default :class:`~optincam.vision.ground.GroundConfig`, as
+            ``optincam run`` uses): both compare the walker's per-frame ground positions
+            and covariances, as the matcher will, with the UKF track.
     """
 
     pose: PoseFitConfig = field(default_factory=PoseFitConfig)
@@ -508,11 +508,13 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
                         nlos_model=model_path,
                         matching=MatchingParams(c_th=cfg.c_th, u_th=cfg.u_th))
 
+    # the walker's ground positions as a run makes them (steps 3 and 4)
+    rows = walker_ground(tracklets, heads, calib, cfg.ground)
+
     # ---- step 3: R_LoS / R_NLoS by CMA-ES
     t0 = time.perf_counter()
     noise = None
     if cfg.tune_noise:
-        rows = _walker_ground(tracklets, heads, calib, cfg.ground)
         good = np.isfinite(rows.xy_world_m).all(1) & np.isfinite(rows.ground_cov_m2).all(
             axis=(1, 2))
         floor = None
@@ -528,7 +530,7 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
     # ---- step 4: the tag-to-carrier error model of the matcher, on the walk as a run
     # would see it (its tag states and the walker's ground positions)
     t0 = time.perf_counter()
-    error_model = walk_error_model(recording, calib, tracklets, heads, detector_nlos)
+    error_model = walk_error_model(recording, calib, rows, detector_nlos)
     if error_model is not None:
         calib = calib.with_(error_model=error_model)
     timings["error_model"] = time.perf_counter() - t0
@@ -545,13 +547,13 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
     return calib, report
 
 
-def walk_error_model(recording: Recording, calib: Calibration, tracklets: object,
-                     heads: HeadTrack, nlos: object) -> ErrorModel | None:
+def walk_error_model(recording: Recording, calib: Calibration, rows: Tracklets,
+                     nlos: object) -> ErrorModel | None:
     """The matcher's error model fitted on the walk
     (:func:`~optincam.calibration.error_model.fit_error_model`): the tag tracked as
-    ``optincam run`` tracks it (``RunConfig().uwb``, smoothed states), the walker's rows
-    (the head track's rows) with ground positions as a run makes them
-    (``RunConfig().ground``). None where the walk has too few residuals."""
+    ``optincam run`` tracks it (``RunConfig().uwb``, smoothed states) against the
+    walker's rows with ground positions (:func:`walker_ground`). None where the walk has
+    too few residuals."""
     from optincam.config import RunConfig
     from optincam.matching.costs import (
         finite_difference_velocity,
@@ -565,19 +567,16 @@ def walk_error_model(recording: Recording, calib: Calibration, tracklets: object
     tags = track_tags(recording.uwb, calib, rc.uwb, nlos).with_state()
     if not tags.tag_ids:
         return None
-    rows = _walker_ground(tracklets, heads, calib, rc.ground)  # type: ignore[arg-type]
-    idx = np.arange(len(rows))
     t, xy, cov, _ = tag_arrays(tags, tags.tag_ids[0], smoothed=True)
-    xy_t, cov_t = tag_states_at(t, xy, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
-                                causal=False)
-    d = xy_t - rows.xy_world_m[idx]
-    cam = ground_covariances(rows, IdentifyConfig().default_ground_var_m2)[idx]
+    gap = IdentifyConfig().max_tag_gap_s
+    xy_t, cov_t = tag_states_at(t, xy, cov, rows.t_s, gap, causal=False)
+    d = xy_t - rows.xy_world_m
+    cam = ground_covariances(rows, IdentifyConfig().default_ground_var_m2)
     half = VELOCITY_HALF_S
-    v_rows = finite_difference_velocity(rows.t_s, rows.xy_world_m, rows.track_id, half)[idx]
+    v_rows = finite_difference_velocity(rows.t_s, rows.xy_world_m, rows.track_id, half)
     v_tag = finite_difference_velocity(t, xy, np.zeros(len(t)), half)
-    v_t, _ = tag_states_at(t, v_tag, cov, rows.t_s[idx], IdentifyConfig().max_tag_gap_s,
-                           causal=False)
-    return fit_error_model(rows.t_s[idx], d, cov_t, cam, v_t - v_rows)
+    v_t, _ = tag_states_at(t, v_tag, cov, rows.t_s, gap, causal=False)
+    return fit_error_model(rows.t_s, d, cov_t, cam, v_t - v_rows)
 
 
 def _nlos_range_bias(pose: PoseStep, cfg: CalibrationConfig) -> float:
@@ -602,10 +601,11 @@ def _smooth(t_s: np.ndarray, q: np.ndarray, cfg: CalibrationConfig) -> SmoothedT
                          np.full_like(q, np.nan))
 
 
-def _walker_ground(tracklets: Tracklets, walker: HeadTrack, calib: Calibration,
-                   ground: GroundConfig) -> Tracklets:
+def walker_ground(tracklets: Tracklets, walker: HeadTrack, calib: Calibration,
+                  ground: GroundConfig) -> Tracklets:
     """The walker's rows (time order) with ground positions as ``optincam run`` makes them
-    (:func:`~optincam.vision.ground.ground_positions` at the calibration's head width)."""
+    (:func:`~optincam.vision.ground.ground_positions` at the calibration's head width and
+    tag height): what the noise tuning and the error model compare the tag with."""
     from optincam.vision.ground import ground_positions
 
     key = {(int(f), int(k)): i for i, (f, k) in

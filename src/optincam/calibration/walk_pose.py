@@ -113,7 +113,8 @@ def fit_walk_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel
                               f"{cfg.clock_offset_grid_s[-1]:+.1f} s (e.g. {mid})")
     _, offset, fit, ok = best
     if cfg.fine_clock_offset and len(cfg.clock_offset_grid_s) > 1:
-        fine = fine_clock_offset(cfg, fit, offset, local, uwb.t_s[fi], t_rows, q_rows, centre)
+        fine = fine_clock_offset(cfg, fit, ok, offset, local, uwb.t_s[fi], t_rows, q_rows,
+                                 centre)
         if fine != offset:
             # the fine optimum was found on the coarse fit's inliers; it is taken when its
             # own RANSAC fit explains about as many readings (90 %), not where the readings
@@ -179,9 +180,9 @@ def fit_walk_pose(recording: Recording, cfg: CalibrationConfig, cam: CameraModel
                      nlos_sigma=nlos_sigma)
 
 
-def fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, coarse: float, local: np.ndarray,
-                       t_uwb: np.ndarray, t_rows: np.ndarray, q_rows: np.ndarray,
-                       centre: np.ndarray) -> float:
+def fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, fit_rows: np.ndarray,
+                      coarse: float, local: np.ndarray, t_uwb: np.ndarray,
+                      t_rows: np.ndarray, q_rows: np.ndarray, centre: np.ndarray) -> float:
     """The clock offset within one coarse step of ``coarse`` that minimises the robust
     refinement cost (the fit's loss on the readings it called inliers, re-fitted at each
     offset), on a grid of ``fine_clock_step_s`` with a parabola through the minimum.
@@ -199,10 +200,9 @@ def fine_clock_offset(cfg: CalibrationConfig, fit: PoseFit, coarse: float, local
         q, ok = interpolate_rows(t_rows, q_rows, t_uwb + off, cfg.max_interp_gap_s)
         q_at.append(q)
         ok_all &= ok
-    # the coarse fit's inliers, as rows of `local`
-    q0, ok0 = interpolate_rows(t_rows, q_rows, t_uwb + coarse, cfg.max_interp_gap_s)
+    # the coarse fit's inliers, as rows of `local` (``fit_rows``: the rows it was fitted on)
     inl = np.zeros(len(t_uwb), bool)
-    inl[np.flatnonzero(ok0)[fit.inliers]] = True
+    inl[np.flatnonzero(fit_rows)[fit.inliers]] = True
     sel = inl & ok_all
     if sel.sum() < cfg.min_readings:
         return coarse

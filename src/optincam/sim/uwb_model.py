@@ -246,13 +246,33 @@ def _tag_offsets(t: np.ndarray, k: np.ndarray, p: UwbSimParams, rng: np.random.G
     for tag in np.unique(k):
         idx = np.flatnonzero(k == tag)
         idx = idx[np.argsort(t[idx], kind="stable")]
-        z = rng.standard_normal((len(idx), 2))
-        a = np.exp(-np.diff(t[idx], prepend=t[idx[0]]) / p.offset_tau_s)
-        b = np.zeros(2)
-        for j, i in enumerate(idx):
-            b = a[j] * b + p.offset_sd_m * np.sqrt(1.0 - a[j] ** 2) * z[j] if j else \
-                p.offset_sd_m * z[j]
-            out[i, :2] = b
+        out[idx, :2] = ou_process(t[idx], p.offset_sd_m, p.offset_tau_s, rng)
+    return out
+
+
+def ou_process(t_s: np.ndarray, sd: float, tau_s: float, rng: np.random.Generator,
+               dims: int = 2) -> np.ndarray:
+    """A stationary Ornstein-Uhlenbeck process sampled at increasing times.
+
+    Args:
+        t_s: (n,) increasing sample times.
+        sd: Stationary standard deviation per component.
+        tau_s: Correlation time.
+        rng: Random generator (one ``(n, dims)`` standard-normal draw).
+        dims: Components.
+
+    Returns:
+        (n, dims) samples.
+    """
+    t = np.asarray(t_s, float)
+    z = rng.standard_normal((len(t), dims))
+    out = np.zeros((len(t), dims))
+    if len(t) == 0:
+        return out
+    a = np.exp(-np.diff(t, prepend=t[0]) / tau_s)
+    out[0] = sd * z[0]
+    for j in range(1, len(t)):
+        out[j] = a[j] * out[j - 1] + sd * np.sqrt(1.0 - a[j] ** 2) * z[j]
     return out
 
 

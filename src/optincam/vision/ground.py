@@ -64,7 +64,7 @@ class GroundConfig:
             ellipse with semi-axes 0.18 m (half the hip breadth, 0.36 m) and 0.125 m (half
             the chest depth, 0.25 m), the pooled means of the ANSUR II anthropometric
             survey (Gordon et al. 2014). Without it foot positions lie about that much
-            too near the camera (measured on both simulators' walks: 0.16-0.22 m).
+            too near the camera.
         border_margin_px: A box bottom within this many pixels of the image's bottom edge
             counts as clipped (feet not in view).
         require_sides_in_view: The foot method also needs both box sides off the left and
