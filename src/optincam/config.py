@@ -84,17 +84,42 @@ class MaskingConfig:
     """Masking settings.
 
     Attributes:
+        mode: ``silhouette`` (reveal box AND the person's silhouette,
+            :class:`optincam.masking.silhouette.SilhouetteMasker`) or ``box`` (the
+            paper's dilated box); ``auto`` (default): silhouette where the model and its
+            runtime are installed, box otherwise with a warning in ``run.json``.
+        style: What hidden pixels show: ``background`` (default, the paper's), ``blur``,
+            ``pixelate`` or ``fill`` (:mod:`optincam.masking.styles`).
+        opt_out: Hide the tagged people and show everyone else (default False).
         dilate_frac: Each revealed box grows by this fraction of its size on every side.
         dilate_px: And by this many pixels.
+        silhouette_model: The segmenter's model file (None: ``pose_landmark_lite.tflite``
+            in the models folder).
         background_frames: Frames sampled for the median background (when no clean
             background image is given).
+        background_image: A clean background image (``optincam run --background``); None:
+            built from the recording's pixels no detected person covers.
         debug_video: Also write the annotated ``debug.mp4``.
     """
 
+    mode: str = "auto"
+    style: str = "background"
+    opt_out: bool = False
     dilate_frac: float = 0.05
     dilate_px: int = 4
+    silhouette_model: str | None = None
     background_frames: int = 50
+    background_image: str | None = None
     debug_video: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("auto", "box", "silhouette"):
+            raise ValueError(f"masking.mode {self.mode!r}: expected auto, box or silhouette")
+        from optincam.masking.styles import STYLES
+
+        if self.style not in STYLES:
+            raise ValueError(f"masking.style {self.style!r}: expected one of "
+                             f"{', '.join(STYLES)}")
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,49 @@ def _fmt(x: float | None, pct: bool = False) -> str:
     return f"{x:.2%}" if pct else f"{x:.3f}"
 
 
+def masking_table(out: Path, rec: Path, result, ev: dict, say) -> list[str]:  # noqa: ANN001
+    """The report's pixel figures: the run's masking beside the paper's box masking of the
+    same identities (re-rendered into ``out/box_masking/``)."""
+    if "pixels" not in ev:
+        return []
+    from optincam.evaluation.pixels import pixel_leaks
+    from optincam.io.recording import load_recording
+    from optincam.masking import BoxMasker, render_masked
+
+    mode = result.summary["video"].get("masking_mode", "box")
+    cols = {mode: ev["pixels"]}
+    if mode != "box":
+        say("re-rendering with box masking for comparison")
+        box_dir = out / "box_masking"
+        box_dir.mkdir(exist_ok=True)
+        recording = load_recording(rec)
+        for name in ("identities.csv", "background.png"):
+            (box_dir / name).write_bytes((out / name).read_bytes())
+        m = RunConfig().masking
+        render_masked(recording.video_path, recording.frames, result.identities,
+                      box_dir / "masked.mp4", background=box_dir / "background.png",
+                      masker=BoxMasker(dilate_frac=m.dilate_frac, dilate_px=m.dilate_px))
+        cols["box"] = pixel_leaks(box_dir, rec)
+    names = list(cols)
+    rows = [("bystanders' pixels shown (pooled)", "leak_pixel_share", True),
+            ("carriers' pixels shown while revealed", "carrier_pixel_share", True)]
+    lines = ["", f"Masking in pixels (`evaluation.json`'s `pixels`; `{mode}` is this run's "
+             "`masked.mp4`" + (", `box` the same identities with box masking, "
+                               "`box_masking/masked.mp4`" if "box" in cols and mode != "box"
+                               else "") + "):", "",
+             "| figure | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for label, key, pct in rows:
+        lines.append(f"| {label} | " + " | ".join(_fmt(cols[n][key], pct) for n in names)
+                     + " |")
+    lines.append("| bystanders with a frame above 5 % shown, by masking | " +
+                 " | ".join(str(len(cols[n]["people_leaked_by_masking"])) for n in names)
+                 + " |")
+    lines.append("| the same, by a misidentification (the matcher's) | " +
+                 " | ".join(str(len(cols[n]["people_leaked_by_matcher"])) for n in names)
+                 + " |")
+    return lines
+
+
 def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
     """Simulate 12 people with 2 tags for 60 s plus a 20 s calibration walk, calibrate from
     the walk, run, evaluate, and write the opt-in video, the debug video and ``REPORT.md``
@@ -111,6 +154,7 @@ def run_demo(out: Path, seed: int = 7, progress=None) -> Path:  # noqa: ANN001
     if "ground_positions" in ev:
         lines.append(f"| ground position error, median | "
                      f"{_fmt(ev['ground_positions']['median_m'])} m |")
+    lines += masking_table(out, rec, result, ev, say)
     counts = s["counts"]
     lines += ["", "Why rows were masked (`run.json`'s `masked_rows_by_reason`; "
               "`identities.csv`'s `mask_reason`, defined in `optincam.matching.identify` and, "

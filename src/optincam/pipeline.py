@@ -7,7 +7,6 @@ files (``tag_tracks.csv``, ``tracklets.csv``, ``identities.csv``) of an earlier 
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import queue
@@ -417,7 +416,7 @@ def camera_differences(recorded: CameraModel, calibrated: CameraModel,
 
 #: Every file ``run_recording`` may write; a run removes those it did not write this time.
 RUN_OUTPUTS = ("tag_tracks.csv", "tracklets.csv", "identities.csv", "masked.mp4",
-               "masked_frames.csv", "debug.mp4", "run.json")
+               "masked_frames.csv", "background.png", "debug.mp4", "run.json")
 #: What ``optincam evaluate`` writes into a run folder: about an earlier run, removed too.
 EVALUATION_OUTPUTS = ("evaluation.json", "evaluation.png")
 
@@ -750,101 +749,117 @@ def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
     return Detections.concat(parts) if parts else Detections.empty()
 
 
-def render_masked_frames(images: list[np.ndarray], frames: Frames, identities: Identities,
-                         out_path: Path, background: np.ndarray, masker: Masker,
-                         progress: Progress | None = None) -> dict:
-    """``masking.render_masked`` over frames already in memory, encoding in a writer
-    thread: the same ``masked.mp4`` and ``masked_frames.csv``, the same summary keys."""
-    from optincam.masking.masker import (
-        hidden_boxes_by_frame,
-        open_writer,
-        revealed_boxes_by_frame,
+def make_masker(config: RunConfig) -> Masker:
+    """The compositor ``config.masking`` asks for (``auto`` with silhouettes unavailable:
+    the box masker, with a warning that ``run.json`` records).
+
+    Raises:
+        ValueError: ``mode`` is ``silhouette`` and the segmenter cannot be built.
+    """
+    from optincam.masking import BoxMasker
+    from optincam.masking.silhouette import (
+        SilhouetteMasker,
+        default_segmenter,
+        segmenter_unavailable_reason,
     )
 
-    n_total = len(frames)
-    fps = frames.fps if n_total >= 2 else 10.0
-    if not (math.isfinite(fps) and fps > 0):
-        fps = 10.0
-    lookup = revealed_boxes_by_frame(identities)
-    hidden = hidden_boxes_by_frame(identities)
-    t1 = time.perf_counter()
-    q: queue.Queue = queue.Queue(maxsize=PREFETCH_FRAMES)
-    errors: list[BaseException] = []
-    writer = None
-    thread: threading.Thread | None = None
-    written = n_boxes = 0
-
-    def encode() -> None:
-        while (img := q.get()) is not _END:
-            if not errors:
-                try:
-                    writer.write(img)
-                except BaseException as e:  # noqa: BLE001 (raised by the caller)
-                    errors.append(e)
-
-    try:
-        for i, img in enumerate(images[:n_total]):
-            if background.shape != img.shape:
-                raise ValueError(f"background {background.shape} does not match the "
-                                 f"video's frames {img.shape}")
-            if writer is None:
-                writer = open_writer(out_path, fps, (img.shape[1], img.shape[0]))
-                thread = threading.Thread(target=encode, name="optincam-encode", daemon=True)
-                thread.start()
-            boxes = lookup(int(frames.frame[i]))
-            n_boxes += len(boxes)
-            q.put(masker.composite(img, background, boxes, hidden(int(frames.frame[i]))))
-            if errors:
-                raise errors[0]
-            written += 1
-            if progress is not None:
-                progress("masking", written / max(n_total, 1))
-    finally:
-        if thread is not None:
-            q.put(_END)
-            thread.join()
-        if writer is not None:
-            writer.release()
-    if errors:
-        raise errors[0]
-    side = out_path.parent / "masked_frames.csv"
-    Frames(frame=frames.frame[:written], t_s=frames.t_s[:written]).to_csv(side)
-    return {"frames_written": written, "frames_expected": n_total, "revealed_boxes": n_boxes,
-            "render_s": time.perf_counter() - t1, "fps": fps, "video": str(out_path),
-            "frames_csv": str(side)}
+    m = config.masking
+    box = BoxMasker(dilate_frac=m.dilate_frac, dilate_px=m.dilate_px)
+    if m.mode == "box" or m.opt_out:
+        return box
+    why = segmenter_unavailable_reason(m.silhouette_model)
+    if why is not None:
+        if m.mode == "silhouette":
+            raise ValueError(f"masking.mode silhouette: {why}")
+        warnings.warn(f"silhouette masking unavailable ({why}): whole boxes are revealed",
+                      stacklevel=2)
+        return box
+    return SilhouetteMasker(default_segmenter(m.silhouette_model), box=box)
 
 
 def write_masked_video(recording: Recording, identities: Identities, out_path: Path,
                        config: RunConfig, store: FrameStore | None = None,
                        progress: Progress | None = None) -> dict:
-    """Stage 4: ``masked.mp4``, decoding the video at most once more.
+    """Stage 4: ``masked.mp4`` (and ``background.png``), decoding the video at most once
+    more.
 
     Frames kept by detection (``store``) are used as they are; otherwise the video is
-    decoded into a new store first. All frames in memory: the background is their
-    sampled median and they are composited from memory; otherwise the background comes
-    from the kept samples and ``masking.render_masked`` decodes the video once more.
+    decoded into a new store first. All frames in memory: they are composited from
+    memory; otherwise the video is decoded once more while compositing. The background
+    (for the ``background`` style) is the user's image or the kept samples' median, and
+    is written to ``background.png`` beside the video.
+
+    Returns:
+        :func:`optincam.masking.masker.write_masked`'s summary, ``background_s``,
+        ``decode_s``, ``frames_in_memory`` and ``masking_mode``.
     """
-    from optincam.masking import BoxMasker, render_masked
+    from optincam.masking.masker import RevealPlan, decoded_frames, write_masked
+    from optincam.masking.styles import MaskStyle
 
     assert recording.video_path is not None
-    masker = BoxMasker(dilate_frac=config.masking.dilate_frac,
-                       dilate_px=config.masking.dilate_px)
+    m = config.masking
+    masker = make_masker(config)
+    style = MaskStyle(m.style)
     t0 = time.perf_counter()
+    notes: dict = {}
     decoded_here = store is None or store.rows_seen == 0
     if decoded_here:
-        store = FrameStore(len(recording.frames), config.masking.background_frames)
+        store = FrameStore(len(recording.frames), m.background_frames)
         decode_into(store, recording.video_path, recording.frames)
     t_decode = time.perf_counter() - t0 if decoded_here else 0.0
-    background = store.background()
+    background = None
+    if style.uses_background:
+        if m.background_image is not None:
+            from optincam.masking.background import load_background
+
+            background = load_background(m.background_image)
+        else:
+            background, filled = clean_background(store, recording.frames, identities)
+            notes["background_filled_share"] = round(filled, 4)
+        write_image_atomic(out_path.parent / "background.png", background)
     t_bg = time.perf_counter() - t0
-    if store.complete:
-        assert store.frames is not None
-        info = render_masked_frames(store.frames, recording.frames, identities, out_path,
-                                    background, masker, progress)
-    else:
-        info = render_masked(recording.video_path, recording.frames, identities, out_path,
-                             background=background, masker=masker,
-                             progress=None if progress is None else
-                             (lambda done, total: progress("masking", done / max(total, 1))))
-    info.update(background_s=t_bg, decode_s=t_decode, frames_in_memory=int(store.complete))
+    images = store.frames if store.complete else \
+        decoded_frames(recording.video_path, len(recording.frames))
+    info = write_masked(images, recording.frames, out_path,
+                        RevealPlan(identities, m.opt_out), masker, background, style,
+                        None if progress is None else
+                        (lambda done, total: progress("masking", done / max(total, 1))))
+    # names within the run folder: the files are written into a staging folder first
+    info.update(video=out_path.name, frames_csv=Path(info["frames_csv"]).name)
+    info.update(background_s=t_bg, decode_s=t_decode, frames_in_memory=int(store.complete),
+                masking_mode="silhouette" if hasattr(masker, "segmenter") else "box", **notes)
     return info
+
+
+def clean_background(store: FrameStore, frames: Frames, identities: Identities
+                     ) -> tuple[np.ndarray, float]:
+    """The background from the kept samples' pixels no tracked person covers
+    (:func:`optincam.masking.background.occupancy_median_background`; every identity
+    row's box, revealed or not, is a person), and the share of its pixels that had too few
+    free samples and were filled from their surroundings.
+    """
+    from optincam.masking.background import occupancy_median_background
+
+    rows = sorted(store.samples)
+    if not rows:
+        raise OSError("no video frame could be decoded")
+    order = np.argsort(identities.frame, kind="stable")
+    f = identities.frame[order]
+    xyxy = identities.xyxy[order]
+    boxes = []
+    for r in rows:
+        fr = int(frames.frame[r])
+        a, b = np.searchsorted(f, fr, "left"), np.searchsorted(f, fr, "right")
+        boxes.append(xyxy[a:b])
+    bg = occupancy_median_background([store.samples[r] for r in rows], boxes)
+    return bg.image, float(bg.filled.mean())
+
+
+def write_image_atomic(path: Path, image: np.ndarray) -> None:
+    """Write an image (format by suffix) through a temporary file in the same folder."""
+    import cv2
+
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    if not cv2.imwrite(str(tmp), image):
+        raise OSError(f"{path}: cannot write the image")
+    tmp.replace(path)

@@ -47,3 +47,14 @@ def test_writes_recording_and_walk(tmp_path, capsys):
     assert walk.uwb.tag_ids == ["tag0"]
     assert len(walk.frames) == 20
     assert (walk.folder / "gt.csv").is_file()
+
+
+def test_person_ids_beside_the_video_unless_turned_off(tmp_path):
+    out = tmp_path / "rec"
+    argv = ["--out", str(out), "--people", "3", "--tags", "1", "--seconds", "1"]
+    assert cli.main(argv) == 0
+    assert (out / "video.mp4").is_file()
+    assert len(list((out / "person_ids").glob("*.png"))) == 10
+    assert (out / "person_ids" / "index.csv").is_file()
+    assert cli.main([*argv, "--force", "--no-person-ids"]) == 0
+    assert (out / "video.mp4").is_file() and not (out / "person_ids").exists()

@@ -207,9 +207,11 @@ def _decoded(path: Path) -> list[np.ndarray]:
 @pytest.mark.skipif(not MODEL.is_file(), reason=f"YOLOX-Nano model not found at {MODEL}")
 def test_short_clip_runs_end_to_end_with_the_detector(tmp_path, monkeypatch):
     """The pipeline's single-decode video path (frames kept in memory) writes the same
-    masked video as ``masking.render_masked``, and so does its fallback (over budget)."""
+    masked video as ``masking.render_masked`` with the same masker and the background the
+    run wrote, and so does its fallback (over budget)."""
     from optincam import pipeline
-    from optincam.masking import BoxMasker, render_masked
+    from optincam.config import RunConfig
+    from optincam.masking import render_masked
 
     rec = make_pets_recording(PETS, tmp_path / "rec", 2, np.random.default_rng(0),
                               max_frames=30)
@@ -223,7 +225,9 @@ def test_short_clip_runs_end_to_end_with_the_detector(tmp_path, monkeypatch):
     ours = _decoded(tmp_path / "run" / "masked.mp4")
     assert len(ours) == 30
     render_masked(rec / "video.avi", load_recording(rec).frames,
-                  res.identities, tmp_path / "ref" / "masked.mp4", masker=BoxMasker())
+                  res.identities, tmp_path / "ref" / "masked.mp4",
+                  background=tmp_path / "run" / "background.png",
+                  masker=pipeline.make_masker(RunConfig()))
     ref = _decoded(tmp_path / "ref" / "masked.mp4")
     assert all(np.array_equal(a, b) for a, b in zip(ours, ref, strict=True))
     assert (tmp_path / "run" / "masked_frames.csv").read_text() == \

@@ -60,6 +60,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         config = replace(config, matcher=args.matcher)
     if args.debug_video:
         config = replace(config, masking=replace(config.masking, debug_video=True))
+    masking = {k: v for k, v in (("mode", args.masking), ("style", args.style),
+                                  ("background_image", args.background)) if v is not None}
+    if args.opt_out:
+        masking["opt_out"] = True
+    if masking:
+        config = replace(config, masking=replace(config.masking, **masking))
     result = run_recording(args.recording, args.calibration, args.out, online=args.online,
                            detector_path=args.detector, config=config,
                            write_video=not args.no_video, progress=Progress(args.quiet))
@@ -147,6 +153,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "(the paper's program, Eq. 2-5, with the calibration's c_th/u_th) "
                         "or rules (the assignment with privacy rules)")
     r.add_argument("--debug-video", action="store_true", help="also write debug.mp4")
+    r.add_argument("--masking", choices=("auto", "silhouette", "box"), default=None,
+                   help="reveal each shown person's silhouette (inside their box) or their "
+                        "whole box (default auto: silhouette where the model and "
+                        "ai-edge-litert are installed)")
+    r.add_argument("--style", choices=("background", "blur", "pixelate", "fill"),
+                   default=None, help="what hidden pixels show (default background)")
+    r.add_argument("--background", metavar="IMAGE", default=None,
+                   help="a clean image of the scene without people, for the hidden pixels "
+                        "(default: built from pixels no detected person covers)")
+    r.add_argument("--opt-out", action="store_true",
+                   help="mask the tagged people and show everyone else")
     r.add_argument("--no-video", action="store_true", help="skip masked.mp4")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=_cmd_run)

@@ -355,7 +355,10 @@ def evaluate_ground_positions(tracklets: Tracklets, gt: GroundTruth,
 def evaluate_run(run_dir: str | Path, gt_path: str | Path,
                  config: EvaluationConfig = EvaluationConfig()) -> dict:
     """All figures for a run folder against ``gt.csv`` (and ``tags_gt.csv`` beside it, if
-    present). Error arrays are returned under keys ending in ``errors_m`` for plotting."""
+    present). Error arrays are returned under keys ending in ``errors_m`` for plotting.
+    Where the recording beside ``gt.csv`` has ``person_ids/`` and the run ``masked.mp4``,
+    ``"pixels"`` holds the pixel leaks of the opt-in video
+    (:func:`optincam.evaluation.pixels.pixel_leaks`)."""
     run_dir, gt_path = Path(run_dir), Path(gt_path)
     gt = GroundTruth.from_csv(gt_path)
     identities = Identities.from_csv(run_dir / "identities.csv")
@@ -376,4 +379,8 @@ def evaluate_run(run_dir: str | Path, gt_path: str | Path,
         result["tag_tracks"] = evaluate_tag_tracks(
             TagTracks.from_csv(tracks_path), c["t_s"], c["tag_id"],
             np.column_stack([c["x_m"], c["y_m"], c["z_m"]]))
+    from optincam.evaluation.pixels import PERSON_IDS_DIR, pixel_leaks
+
+    if (gt_path.parent / PERSON_IDS_DIR).is_dir() and (run_dir / "masked.mp4").is_file():
+        result["pixels"] = pixel_leaks(run_dir, gt_path.parent)
     return result

@@ -55,8 +55,15 @@ def write_evaluation(result: dict, out_dir: str | Path) -> dict[str, Path]:
             ax.set_xlabel("m (clipped at 2)")
         else:
             ax.set_title(f"{title}: no data")
-    fig.suptitle(f"misidentification {ident['misidentification_rate']:.3%}, "
-                 f"leak rate {ident['leak_rate']:.3%}")
+    title = (f"misidentification {ident['misidentification_rate']:.3%}, "
+             f"leak rate {ident['leak_rate']:.3%}")
+    px = result.get("pixels")
+    if px is not None:
+        title += (f"; pixels: bystanders shown {px['leak_pixel_share']:.3%}, carriers "
+                  f"shown {px['carrier_pixel_share']:.1%}, leaked people "
+                  f"{len(px['people_leaked'])} ({len(px['people_leaked_by_masking'])} by "
+                  "masking)")
+    fig.suptitle(title)
     fig.tight_layout()
     png = out_dir / "evaluation.png"
     fig.savefig(png, dpi=90)

@@ -10,8 +10,10 @@ written: each output frame is built from the background and the revealed regions
 from __future__ import annotations
 
 import math
+import queue
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -21,14 +23,15 @@ import numpy as np
 
 from optincam.io.tables import Frames, Identities
 from optincam.masking.background import load_background, video_background
+from optincam.masking.styles import DEFAULT_STYLE, MaskStyle, hidden_image
 
 
 class Masker(Protocol):
     """Composites one opt-in frame."""
 
     def composite(self, frame_bgr: np.ndarray, background_bgr: np.ndarray,
-                  revealed_boxes: np.ndarray, hidden_boxes: np.ndarray | None = None
-                  ) -> np.ndarray:
+                  revealed_boxes: np.ndarray, hidden_boxes: np.ndarray | None = None,
+                  revealed_ids: np.ndarray | None = None) -> np.ndarray:
         """The opt-in frame.
 
         Args:
@@ -37,6 +40,8 @@ class Masker(Protocol):
             revealed_boxes: (M, 4) ``x1, y1, x2, y2`` boxes of the revealed people.
             hidden_boxes: (K, 4) boxes of the people who stay masked, or None; a masker
                 may use them to keep those people hidden where they overlap a revealed box.
+            revealed_ids: (M,) track ids of the revealed boxes, or None (a stateful masker
+                may follow people across frames with them).
 
         Returns:
             (H, W, 3) a new image: the background outside the opt-in regions.
@@ -104,8 +109,8 @@ class BoxMasker:
         return acc.cumsum(0).cumsum(1)[:H, :W] > 0
 
     def composite(self, frame_bgr: np.ndarray, background_bgr: np.ndarray,
-                  revealed_boxes: np.ndarray, hidden_boxes: np.ndarray | None = None
-                  ) -> np.ndarray:
+                  revealed_boxes: np.ndarray, hidden_boxes: np.ndarray | None = None,
+                  revealed_ids: np.ndarray | None = None) -> np.ndarray:
         """The background with the frame's pixels inside the dilated revealed boxes, less
         the masked people in front of them (see the class docstring)."""
         if frame_bgr.shape != background_bgr.shape:
@@ -143,20 +148,84 @@ class _Background(Protocol):
     def update(self, frame_bgr: np.ndarray) -> np.ndarray: ...
 
 
+#: An opt-out run hides every row whose carrier posterior (``identities.csv``'s
+#: ``confidence``, the likeliest tag's) reaches this, revealed or not: the mirror of the
+#: matcher's reveal threshold (``IdentifyConfig.reveal_posterior`` = 0.99 shows a row only
+#: when the wrong person is shown with at most 1 % probability; hiding from 1 % shows a
+#: tagged person with at most 1 % probability).
+OPT_OUT_HIDE_POSTERIOR = 0.01
+
+
+@dataclass(frozen=True)
+class RevealPlan:
+    """Who is shown in each frame, opt-in (the paper) or opt-out.
+
+    Opt-in shows the rows with a tag and hides everyone else (and every pixel no revealed
+    person covers). Opt-out shows the frame and hides the tagged: every row whose
+    ``confidence`` is at least ``hide_posterior`` or that has a tag, inside its dilated
+    box (boxes, not silhouettes: a tagged person's privacy fails closed too).
+
+    Attributes:
+        identities: The matching result.
+        opt_out: Mask the tagged and show everyone else.
+        hide_posterior: Opt-out's threshold (see :data:`OPT_OUT_HIDE_POSTERIOR`).
+    """
+
+    identities: Identities
+    opt_out: bool = False
+    hide_posterior: float = OPT_OUT_HIDE_POSTERIOR
+
+    def __post_init__(self) -> None:
+        ids = self.identities
+        shown = ids.revealed
+        if self.opt_out:
+            conf = np.nan_to_num(ids.confidence, nan=1.0)
+            shown = ~(ids.revealed | (conf >= self.hide_posterior))
+        order = np.argsort(ids.frame, kind="stable")
+        object.__setattr__(self, "_frame", ids.frame[order])
+        object.__setattr__(self, "_shown", shown[order])
+        object.__setattr__(self, "_xyxy", ids.xyxy[order])
+        object.__setattr__(self, "_track", ids.track_id[order])
+
+    def rows(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(shown (M, 4), shown track ids (M,), hidden (K, 4))`` boxes of a frame."""
+        a = np.searchsorted(self._frame, frame, side="left")
+        b = np.searchsorted(self._frame, frame, side="right")
+        s = self._shown[a:b]
+        xy, tr = self._xyxy[a:b], self._track[a:b]
+        return xy[s], tr[s], xy[~s]
+
+    def compose(self, frame_bgr: np.ndarray, hidden_bgr: np.ndarray, masker: Masker,
+                frame: int) -> tuple[np.ndarray, int]:
+        """The output frame and the number of people shown by their box or silhouette.
+
+        Args:
+            frame_bgr: (H, W, 3) the camera frame.
+            hidden_bgr: (H, W, 3) what hidden pixels show (background or a style's image).
+            masker: The opt-in compositor (opt-out uses its box dilation, if it has one).
+            frame: The frame index.
+        """
+        shown, tracks, hidden = self.rows(frame)
+        if not self.opt_out:
+            return masker.composite(frame_bgr, hidden_bgr, shown, hidden,
+                                    revealed_ids=tracks), len(shown)
+        box = getattr(masker, "box", masker)
+        box = box if isinstance(box, BoxMasker) else BoxMasker()
+        out = frame_bgr.copy()
+        m = box.mask(hidden, frame_bgr.shape)
+        out[m] = hidden_bgr[m]
+        return out, len(shown)
+
+
 def revealed_boxes_by_frame(identities: Identities, revealed: bool = True
                             ) -> Callable[[int], np.ndarray]:
     """A lookup ``frame -> (M, 4)`` of the revealed (or, with ``revealed=False``, the
     masked) identity boxes in that frame."""
-    rev = identities.revealed if revealed else ~identities.revealed
-    f = identities.frame[rev]
-    order = np.argsort(f, kind="stable")
-    f = f[order]
-    boxes = identities.xyxy[rev][order]
+    plan = RevealPlan(identities)
 
     def lookup(frame: int) -> np.ndarray:
-        a = np.searchsorted(f, frame, side="left")
-        b = np.searchsorted(f, frame, side="right")
-        return boxes[a:b]
+        shown, _, hidden = plan.rows(frame)
+        return shown if revealed else hidden
 
     return lookup
 
@@ -178,12 +247,132 @@ def open_writer(out_path: str | Path, fps: float, size_wh: tuple[int, int]
     return writer
 
 
+def decoded_frames(video_path: str | Path, n: int) -> Iterator[np.ndarray]:
+    """The first ``n`` frames of a video, decoded in order (fewer if it ends first).
+
+    Raises:
+        OSError: The video cannot be opened.
+    """
+    cap = cv2.VideoCapture(str(video_path))
+    if not cap.isOpened():
+        raise OSError(f"{video_path}: cannot open video")
+    try:
+        for _ in range(n):
+            ok, frame = cap.read()
+            if not ok:
+                return
+            yield frame
+    finally:
+        cap.release()
+
+
+_END = object()
+
+
+def write_masked(images: Iterable[np.ndarray], frames: Frames, out_path: str | Path,
+                 plan: RevealPlan, masker: Masker,
+                 background: np.ndarray | _Background | None,
+                 style: MaskStyle = DEFAULT_STYLE,
+                 progress: Callable[[int, int], Any] | None = None,
+                 queue_depth: int = 8) -> dict:
+    """Composite and encode the opt-in video (encoding in a writer thread).
+
+    Image ``i`` is the frame of row ``i`` of ``frames``. ``masked_frames.csv`` (``frame,
+    t_s`` of every frame written) goes beside ``out_path``.
+
+    Args:
+        images: The decoded frames, in order.
+        frames: Their times (``frames.csv``).
+        out_path: ``masked.mp4`` (``mp4v`` at the frames' median rate).
+        plan: Who is shown.
+        masker: The compositor (reset first when it has ``reset``).
+        background: An image, an object with ``update(frame) -> background`` (causal,
+            updated with every frame before it is composited), or None where the style
+            needs none.
+        style: What hidden pixels show.
+        progress: Called as ``progress(frames_done, frames_total)``.
+        queue_depth: Frames queued for the writer thread.
+
+    Returns:
+        ``frames_written``, ``frames_expected``, ``revealed_boxes``, ``render_s``,
+        ``fps``, ``video``, ``frames_csv`` and, for a silhouette masker,
+        ``segment_s``, ``boxes_segmented``, ``silhouettes_carried``.
+
+    Raises:
+        OSError: The video cannot be written.
+        ValueError: A background of the wrong size.
+    """
+    out_path = Path(out_path)
+    n_total = len(frames)
+    fps = frames.fps if n_total >= 2 else 10.0
+    if not (math.isfinite(fps) and fps > 0):
+        fps = 10.0
+    if hasattr(masker, "reset"):
+        masker.reset()
+    streaming = background if background is not None and hasattr(background, "update") \
+        else None
+    t1 = time.perf_counter()
+    q: queue.Queue = queue.Queue(maxsize=queue_depth)
+    errors: list[BaseException] = []
+    writer: cv2.VideoWriter | None = None
+    thread: threading.Thread | None = None
+    written = n_boxes = 0
+
+    def encode() -> None:
+        while (img := q.get()) is not _END:
+            if not errors:
+                try:
+                    writer.write(img)
+                except BaseException as e:  # noqa: BLE001 (raised by the caller)
+                    errors.append(e)
+
+    try:
+        for i, img in enumerate(images):
+            if i >= n_total:
+                break
+            bg = streaming.update(img) if streaming is not None else background
+            if bg is not None and bg.shape != img.shape:
+                raise ValueError(f"background {bg.shape} does not match the video's frames "
+                                 f"{img.shape}")
+            if writer is None:
+                writer = open_writer(out_path, fps, (img.shape[1], img.shape[0]))
+                thread = threading.Thread(target=encode, name="optincam-encode", daemon=True)
+                thread.start()
+            out, n = plan.compose(img, hidden_image(img, bg, style), masker,
+                                  int(frames.frame[i]))
+            n_boxes += n
+            q.put(out)
+            if errors:
+                raise errors[0]
+            written += 1
+            if progress is not None:
+                progress(written, n_total)
+    finally:
+        if thread is not None:
+            q.put(_END)
+            thread.join()
+        if writer is not None:
+            writer.release()
+    if errors:
+        raise errors[0]
+    side = out_path.parent / "masked_frames.csv"
+    Frames(frame=frames.frame[:written], t_s=frames.t_s[:written]).to_csv(side)
+    info = {"frames_written": written, "frames_expected": n_total, "revealed_boxes": n_boxes,
+            "render_s": time.perf_counter() - t1, "fps": fps, "video": str(out_path),
+            "frames_csv": str(side)}
+    for k in ("segment_s", "boxes_segmented", "silhouettes_carried"):
+        if hasattr(masker, k):
+            info[k] = getattr(masker, k)
+    return info
+
+
 def render_masked(video_path: str | Path, frames: Frames, identities: Identities,
                   out_path: str | Path,
                   background: np.ndarray | str | Path | _Background | None = None,
-                  masker: Masker = BoxMasker(),
-                  progress: Callable[[int, int], Any] | None = None) -> dict:
-    """Write the opt-in video.
+                  masker: Masker | None = None,
+                  progress: Callable[[int, int], Any] | None = None,
+                  style: MaskStyle = DEFAULT_STYLE, opt_out: bool = False) -> dict:
+    """Write the opt-in video, decoding ``video_path`` (see :func:`write_masked`).
 
     Frame ``i`` of the video is row ``i`` of ``frames``; its revealed boxes are the
     identity rows with ``frame == frames.frame[i]`` and a non-empty ``tag_id``.
@@ -192,73 +381,31 @@ def render_masked(video_path: str | Path, frames: Frames, identities: Identities
         video_path: The recording's video.
         frames: Its frame times (``frames.csv``).
         identities: Who is shown.
-        out_path: The output video (``masked.mp4``), written with ``mp4v`` at the median
-            frame rate of ``frames``; ``masked_frames.csv`` goes beside it.
+        out_path: The output video (``masked.mp4``).
         background: A background image (array or file), an object with
-            ``update(frame) -> background`` (e.g. ``RunningMedianBackground``, updated
-            with every frame before it is composited: causal), or None for the median of
-            up to 50 evenly spaced frames.
-        masker: The compositor.
+            ``update(frame) -> background`` (e.g. ``RunningMedianBackground``), or None
+            for the median of up to 50 evenly spaced frames (for the background style).
+        masker: The compositor (default :class:`BoxMasker`).
         progress: Called as ``progress(frames_done, frames_total)``.
+        style: What hidden pixels show.
+        opt_out: Hide the tagged, show everyone else (:class:`RevealPlan`).
 
     Returns:
-        Counts and timings: ``frames_written``, ``frames_expected``, ``revealed_boxes``,
-        ``background_s``, ``render_s``, ``fps``, ``video``, ``frames_csv``.
+        :func:`write_masked`'s summary and ``background_s``.
 
     Raises:
         OSError: The video cannot be read or written.
         ValueError: A background of the wrong size.
     """
-    out_path = Path(out_path)
     n_total = len(frames)
     t0 = time.perf_counter()
-    streaming: _Background | None = None
-    if background is None:
-        bg: np.ndarray | None = video_background(video_path, n_frames=n_total)
+    if background is None and style.uses_background:
+        background = video_background(video_path, n_frames=n_total)
     elif isinstance(background, (str, Path)):
-        bg = load_background(background)
-    elif isinstance(background, np.ndarray):
-        bg = background
-    else:
-        streaming, bg = background, None
+        background = load_background(background)
     t_bg = time.perf_counter() - t0
-    cap = cv2.VideoCapture(str(video_path))
-    if not cap.isOpened():
-        raise OSError(f"{video_path}: cannot open video")
-    fps = frames.fps if n_total >= 2 else 10.0
-    if not (math.isfinite(fps) and fps > 0):
-        fps = 10.0
-    lookup = revealed_boxes_by_frame(identities)
-    hidden = hidden_boxes_by_frame(identities)
-    writer: cv2.VideoWriter | None = None
-    written = 0
-    n_boxes = 0
-    t1 = time.perf_counter()
-    try:
-        for i in range(n_total):
-            ok, frame = cap.read()
-            if not ok:
-                break
-            if streaming is not None:
-                bg = streaming.update(frame)
-            assert bg is not None
-            if bg.shape != frame.shape:
-                raise ValueError(f"background {bg.shape} does not match the video's frames "
-                                 f"{frame.shape}")
-            if writer is None:
-                writer = open_writer(out_path, fps, (frame.shape[1], frame.shape[0]))
-            boxes = lookup(int(frames.frame[i]))
-            n_boxes += len(boxes)
-            writer.write(masker.composite(frame, bg, boxes, hidden(int(frames.frame[i]))))
-            written += 1
-            if progress is not None:
-                progress(written, n_total)
-    finally:
-        cap.release()
-        if writer is not None:
-            writer.release()
-    side = out_path.parent / "masked_frames.csv"
-    Frames(frame=frames.frame[:written], t_s=frames.t_s[:written]).to_csv(side)
-    return {"frames_written": written, "frames_expected": n_total, "revealed_boxes": n_boxes,
-            "background_s": t_bg, "render_s": time.perf_counter() - t1, "fps": fps,
-            "video": str(out_path), "frames_csv": str(side)}
+    info = write_masked(decoded_frames(video_path, n_total), frames, out_path,
+                        RevealPlan(identities, opt_out), masker or BoxMasker(), background,
+                        style, progress)
+    info["background_s"] = t_bg
+    return info

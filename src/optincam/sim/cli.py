@@ -26,7 +26,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                     "in front of a camera and a UWB anchor, some carrying tags. Writes a "
                     "recording folder (uwb.csv, frames.csv, camera.json, detections.csv, "
                     "video.mp4) with its truth (gt.csv, tags_gt.csv, "
-                    "calibration_true.json).")
+                    "calibration_true.json, person_ids/).")
     p.add_argument("--out", required=True, help="recording folder to write")
     p.add_argument("--people", type=int, default=12, help="number of people (default 12)")
     p.add_argument("--tags", type=int, default=2, help="number of tag carriers (default 2)")
@@ -38,7 +38,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         "walking alone in the same layout")
     p.add_argument("--clock-offset", type=float, default=0.0, metavar="S",
                    help="constant UWB clock offset, t_camera = t_uwb + S (default 0)")
-    p.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    p.add_argument("--no-video", action="store_true",
+                   help="skip video.mp4 (and person_ids/)")
+    p.add_argument("--no-person-ids", action="store_true",
+                   help="skip person_ids/ (per video frame, which person each pixel shows: "
+                        "the truth of the pixel leak evaluation)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a recording already in --out")
     p.set_defaults(func=run)
@@ -73,7 +77,7 @@ def _check(args: argparse.Namespace) -> str | None:
 
 #: The files of a recording folder (spec), which ``simulate`` would overwrite.
 RECORDING_FILES = ("uwb.csv", "frames.csv", "camera.json", "video.mp4", "detections.csv",
-                   "gt.csv", "calibration_walk")
+                   "gt.csv", "person_ids", "calibration_walk")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     layout = make_layout(cfg, rng)
     scene = simulate(cfg, rng, layout=layout)
-    scene.write(out, video=not args.no_video)
+    scene.write(out, video=not args.no_video, person_ids=not args.no_person_ids)
     s = scene.summary()
     print(f"simulated {s['people']} people, {s['tags']} tags, {s['frames']} frames, "
           f"{s['uwb_readings']} UWB readings ({s['nlos_fraction']:.1%} NLoS, "
@@ -103,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
     if args.calibration_walk is not None:
         walk = simulate_calibration_walk(cfg, rng, seconds=float(args.calibration_walk),
                                          layout=layout)
-        walk_dir = walk.write(out / "calibration_walk", video=not args.no_video)
+        walk_dir = walk.write(out / "calibration_walk", video=not args.no_video,
+                              person_ids=not args.no_person_ids)
         w = walk.summary()
         print(f"calibration walk: 1 carrier, {w['frames']} frames, {w['uwb_readings']} UWB "
               f"readings ({w['nlos_fraction']:.1%} NLoS) -> {walk_dir}")

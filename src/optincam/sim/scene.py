@@ -12,6 +12,7 @@ Every random draw comes from the ``rng`` passed in, so a seed gives identical fi
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar
@@ -211,24 +212,32 @@ class Scene:
                 "nlos_fraction": round(self.nlos_fraction, 4), "frames": len(self.frames),
                 "detections": len(self.detections), "gt_rows": len(self.gt)}
 
-    def write(self, folder: str | Path, video: bool = True) -> Path:
+    def write(self, folder: str | Path, video: bool = True, person_ids: bool = True) -> Path:
         """Write the recording folder.
 
         Files: ``uwb.csv``, ``frames.csv``, ``camera.json``, ``detections.csv``,
         ``gt.csv``, ``tags_gt.csv``, ``calibration_true.json``, ``scene.json`` (the
-        configuration and counts) and, with ``video``, ``video.mp4``.
+        configuration and counts) and, with ``video``, ``video.mp4`` and (with
+        ``person_ids``) the ``person_ids/`` folder: per video frame which person each
+        pixel shows (format: :mod:`optincam.evaluation.pixels`). A ``person_ids/`` folder
+        already in ``folder`` is removed first: it would not match the new files.
 
         Args:
             folder: Output folder (created).
             video: Also render ``video.mp4``.
+            person_ids: With ``video``, also write ``person_ids/`` (in the same pass).
 
         Returns:
             The folder.
         """
+        from optincam.evaluation.pixels import PERSON_IDS_DIR
         from optincam.sim.render import render_video
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
+        ids_dir = folder / PERSON_IDS_DIR
+        if ids_dir.exists():  # the old recording's: never beside new files
+            shutil.rmtree(ids_dir)
         self.uwb.to_csv(folder / "uwb.csv")
         self.frames.to_csv(folder / "frames.csv")
         self.camera.to_json(folder / "camera.json")
@@ -240,7 +249,8 @@ class Scene:
                 "area_corners_xy_m": self.layout.area.corners_xy_m.tolist()}
         write_text_atomic(folder / "scene.json", json.dumps(info, indent=2) + "\n")
         if video:
-            render_video(self, folder / "video.mp4")
+            render_video(self, folder / "video.mp4",
+                         person_ids=ids_dir if person_ids else None)
         return folder
 
 
