@@ -121,8 +121,9 @@ def main() -> int:
         print(f"{v}_carrier_mean: {car.mean() if len(car) else np.nan:.3f}")
         print(f"{v}_carrier_worst: {car.min() if len(car) else np.nan:.3f}")
         print(f"{v}_people_leaked_by_masking: {sum(r['by_masking'] for r in sel)}")
-        print(f"{v}_ms_per_revealed_person: {np.mean([r['ms'] for r in sel]):.1f}")
-        print(f"{v}_masking_fps: {np.mean([r['fps'] for r in sel]):.1f}")
+        shown = [r for r in sel if np.isfinite(r["carrier"])]  # scenes with a reveal
+        print(f"{v}_ms_per_revealed_person: {np.mean([r['ms'] for r in shown]):.1f}")
+        print(f"{v}_masking_fps: {np.mean([r['fps'] for r in shown]):.1f}")
     return 0
 
 
