@@ -17,7 +17,9 @@ Printed per scene and variant: the bystanders' informative pixels shown (``leak`
 carriers' informative pixels shown in the frames they are revealed (``carrier``), the
 bystanders with a frame above 5 % shown by masking (not by a misidentification), the
 segmenter's milliseconds per revealed person (one LiteRT thread) and the masking stage's
-frames per second. Then ``name: value`` lines: pooled and worst scene per variant.
+frames per second. Then ``name: value`` lines: the whole offline run's frames per second
+with box and with silhouette masking on the first scene (``run_fps_*``), and per variant
+the mean and worst scene.
 
 Usage::
 
@@ -77,6 +79,7 @@ def main() -> int:
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="optincam_mask_"))
     root.mkdir(parents=True, exist_ok=True)
     rows = []
+    run_fps: dict = {}
     config = RunConfig()
     config = replace(config, masking=replace(config.masking, mode="box"))
     try:
@@ -86,6 +89,13 @@ def main() -> int:
             rec = scene(seed, (lo, hi), args.seconds, root)
             run = run_recording(rec, rec / "calibration_true.json", root / f"{rec.name}_run",
                                 config=config)
+            if seed == 0:  # the whole run's speed with each masking, on the first scene
+                sil = run_recording(rec, rec / "calibration_true.json",
+                                    root / f"{rec.name}_run_silhouette",
+                                    config=replace(config, masking=replace(
+                                        config.masking, mode="silhouette")))
+                run_fps = {"box": run.summary["fps_total"],
+                           "silhouette": sil.summary["fps_total"]}
             recording = load_recording(rec)
             ids = Identities.from_csv(run.out_dir / "identities.csv")
             for v in VARIANTS:
@@ -111,6 +121,8 @@ def main() -> int:
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
+    for k, v in run_fps.items():
+        print(f"run_fps_{k}: {v}")
     for v in VARIANTS:
         sel = [r for r in rows if r["variant"] == v]
         leak = np.array([r["leak"] for r in sel])

@@ -467,3 +467,63 @@ def test_a_video_shorter_than_frames_csv_is_named_in_run_json(recording, tmp_pat
     notes = json.loads((out / "run.json").read_text())["warnings"]
     assert any("video ends after 5 frames" in n for n in notes), notes
     assert "video ends after 5 frames" in capsys.readouterr().err
+
+
+def _video(path):
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        out.append(f.astype(np.int16))
+    cap.release()
+    return out
+
+
+def test_masking_options_from_the_command_line(recording, tmp_path):
+    """--masking box / --style fill / --background IMAGE / --opt-out reach the run: the
+    resolved configuration in run.json says so, fill paints every hidden pixel, a given
+    background is what hidden pixels show, and opt-out shows the frame where nobody is
+    tagged."""
+    import json
+
+    cal = str(recording / "calibration_true.json")
+    base = ["run", str(recording), "--calibration", cal, "--quiet"]
+    assert main(base + ["--out", str(tmp_path / "fill"), "--masking", "box",
+                        "--style", "fill"]) == 0
+    s = json.loads((tmp_path / "fill" / "run.json").read_text())
+    assert s["config"]["masking"]["style"] == "fill" and s["video"]["masking_mode"] == "box"
+    assert not (tmp_path / "fill" / "background.png").exists()
+    ids = Identities.from_csv(tmp_path / "fill" / "identities.csv")
+    frames = _video(tmp_path / "fill" / "masked.mp4")
+    empty = [i for i in range(len(frames)) if not ids.revealed[ids.frame == i].any()]
+    assert empty, "the scene has no frame without a revealed person"
+    assert all(np.abs(frames[i] - 128).max() < 12 for i in empty[:5])  # mid grey, codec
+
+    image = np.zeros_like(frames[0], np.uint8)
+    image[:, :, 1] = 200
+    cv2.imwrite(str(tmp_path / "green.png"), image)
+    assert main(base + ["--out", str(tmp_path / "bg"), "--masking", "box",
+                        "--background", str(tmp_path / "green.png")]) == 0
+    f = _video(tmp_path / "bg" / "masked.mp4")[empty[0]]
+    assert np.abs(f - image.astype(np.int16)).max() < 12
+
+    assert main(base + ["--out", str(tmp_path / "out"), "--opt-out"]) == 0
+    s = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert s["config"]["masking"]["opt_out"] is True
+    original = _video(recording / "video.mp4")
+    masked = _video(tmp_path / "out" / "masked.mp4")
+    ids = Identities.from_csv(tmp_path / "out" / "identities.csv")
+    hide = ids.revealed | (ids.confidence >= 0.01)
+    assert hide.any() and not hide.all()
+    for i in range(0, len(masked), 10):
+        keep = np.ones(masked[i].shape[:2], bool)   # outside the hidden boxes (dilated)
+        for x1, y1, x2, y2 in ids.xyxy[(ids.frame == i) & hide]:
+            w, h = x2 - x1, y2 - y1
+            keep[max(int(y1 - 0.1 * h - 8), 0):int(y2 + 0.1 * h + 8),
+                 max(int(x1 - 0.1 * w - 8), 0):int(x2 + 0.1 * w + 8)] = False
+        assert np.percentile(np.abs(masked[i] - original[i])[keep], 99.9) < 30
+        inside = ~keep
+        if inside.any():   # the hidden boxes show the background, not the person
+            assert np.abs(masked[i] - original[i])[inside].mean() > 1

@@ -83,6 +83,17 @@ def test_masked_person_in_front_is_hidden_by_pixels():
     assert boxed[35, 46, 0] == 0
 
 
+def test_masked_people_away_from_the_silhouette_are_not_segmented():
+    """A masked box that overlaps the revealed box only where its silhouette is not (the
+    ellipse's corner) changes nothing, so the model is not run on it."""
+    seg = DiscSegmenter()
+    frame, bg = images()
+    corner = np.array([[56.0, 84, 90, 119]])   # overlaps the box's corner only
+    out = masker(seg).composite(frame, bg, np.array([[20.0, 10, 60, 90]]), corner)
+    assert seg.calls == 1
+    assert (out[..., 0] == 200).sum() > 0.7 * 40 * 80
+
+
 def test_person_behind_hide_contest_keep():
     """A masked person behind the revealed one: ``hide`` removes the pixels both
     silhouettes claim, ``contest`` only those where the masked one's logit is higher,
@@ -99,12 +110,12 @@ def test_person_behind_hide_contest_keep():
     assert seg.calls == 2 and out[both[1], both[0], 0] == 0
     assert out[50, 30, 0] == 200                          # the rest of the person stays
 
-    class Graded(DiscSegmenter):                          # logit: 2 for the revealed box
+    class Graded(DiscSegmenter):                          # logit: 2 for the box at x 20
         def segment(self, frame_bgr, boxes):
             out = super().segment(frame_bgr, boxes)
-            return [BoxMask(m.region, m.mask, np.where(m.mask, 2.0 if k == 0 else 1.0,
+            return [BoxMask(m.region, m.mask, np.where(m.mask, 2.0 if b[0] == 20 else 1.0,
                                                        -1.0).astype(np.float32))
-                    for k, m in enumerate(out)]
+                    for b, m in zip(np.asarray(boxes).reshape(-1, 4), out, strict=True)]
 
     out = masker(Graded(), behind="contest").composite(frame, bg, rev, behind)
     assert out[both[1], both[0], 0] == 200                # the revealed one claims it more

@@ -279,12 +279,12 @@ class SilhouetteMasker:
         if self.behind == "keep":
             near = front
         t0 = time.perf_counter()
-        masks = self.segmenter.segment(frame_bgr, np.concatenate([rev, hid[near]]))
+        masks = self.segmenter.segment(frame_bgr, rev)
         self.segment_s += time.perf_counter() - t0
         self.boxes_segmented += len(masks)
         rev_logit = np.full((H, W), -np.inf, np.float32)
         seen = set()
-        for k, (r, m) in enumerate(zip(regions, masks[:len(rev)], strict=True)):
+        for k, (r, m) in enumerate(zip(regions, masks, strict=True)):
             sil = self._in_region(m, r, self.dilate_px)
             logit = self._logit_in_region(m, r)
             if ids is not None:
@@ -300,11 +300,18 @@ class SilhouetteMasker:
         if ids is not None:
             for t in set(self._last) - seen:
                 del self._last[t]
-        others = self.box.regions(hid[near], frame_bgr.shape, keep_empty=True)
-        for r, m, ahead in zip(others, masks[len(rev):], front[near], strict=True):
+        # a masked person matters only where their region meets a shown pixel: only
+        # those are segmented (the same result, fewer model calls)
+        others = self.box.regions(hid, frame_bgr.shape, keep_empty=True)
+        touch = near & np.array([r[2] > r[0] and r[3] > r[1] and
+                                 bool(show[r[1]:r[3], r[0]:r[2]].any()) for r in others],
+                                bool)
+        t0 = time.perf_counter()
+        hmasks = self.segmenter.segment(frame_bgr, hid[touch]) if touch.any() else []
+        self.segment_s += time.perf_counter() - t0
+        self.boxes_segmented += len(hmasks)
+        for r, m, ahead in zip(others[touch], hmasks, front[touch], strict=True):
             x0, y0, x1, y1 = r.tolist()
-            if x1 <= x0 or y1 <= y0:
-                continue
             if ahead or self.behind == "hide":
                 show[y0:y1, x0:x1] &= ~self._in_region(m, r, self.occluder_dilate_px)
             else:
