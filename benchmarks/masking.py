@@ -50,11 +50,55 @@ from optincam.sim import SceneConfig, make_layout, simulate
 VARIANTS = ("box", "silhouette", "silhouette_contest", "silhouette_keep")
 
 
-def masker(name: str):  # noqa: ANN201
+class OracleSegmenter:
+    """The true silhouettes (``--oracle``): for each box, the pixels of the ``gt.csv``
+    person whose box overlaps it most (IoU), from the recording's ``person_ids/``. Set
+    ``frame`` before each frame is composited."""
+
+    def __init__(self, rec: Path) -> None:
+        from optincam.evaluation.pixels import read_person_ids
+        from optincam.io.tables import GroundTruth
+
+        self.ids = read_person_ids(rec / "person_ids")
+        self.value = dict(zip(self.ids.person_id.tolist(), self.ids.value.tolist(),
+                              strict=True))
+        self.gt = GroundTruth.from_csv(rec / "gt.csv")
+        self.frame = 0
+
+    def segment(self, frame_bgr, boxes):  # noqa: ANN001, ANN201
+        from optincam.geometry.boxes import box_iou
+        from optincam.masking.silhouette import BoxMask
+
+        img = self.ids.image(self.frame)
+        sel = self.gt.frame == self.frame
+        gtb, pid = self.gt.xyxy[sel], self.gt.person_id[sel]
+        H, W = img.shape
+        out = []
+        for b in np.asarray(boxes, float).reshape(-1, 4):
+            x0, y0 = int(max(np.floor(b[0]), 0)), int(max(np.floor(b[1]), 0))
+            x1, y1 = int(min(np.ceil(b[2]), W)), int(min(np.ceil(b[3]), H))
+            if len(gtb) == 0 or x1 <= x0 or y1 <= y0:
+                out.append(BoxMask((x0, y0, x0, y0), np.zeros((0, 0), bool)))
+                continue
+            k = int(np.argmax(box_iou(b[None], gtb)[0]))
+            out.append(BoxMask((x0, y0, x1, y1),
+                               img[y0:y1, x0:x1] == self.value[str(pid[k])]))
+        return out
+
+
+def _framed(images, oracle):  # noqa: ANN001, ANN202
+    for i, img in enumerate(images):
+        oracle.frame = i
+        yield img
+
+
+def masker(name: str, oracle: OracleSegmenter | None = None):  # noqa: ANN201
     box = BoxMasker(dilate_frac=RunConfig().masking.dilate_frac,
                     dilate_px=RunConfig().masking.dilate_px)
     if name == "box":
         return box
+    if name == "silhouette_oracle":
+        return SilhouetteMasker(oracle, box=box)
     behind = {"silhouette": "hide", "silhouette_contest": "contest",
               "silhouette_keep": "keep"}[name]
     return SilhouetteMasker(default_segmenter(), box=box, behind=behind)
@@ -74,6 +118,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--people", default="12,23", help="range of crowd sizes (inclusive)")
     ap.add_argument("--keep", help="keep the scenes and runs in this folder")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also the default silhouette masker with the true silhouettes "
+                         "(silhouette_oracle: the ceiling of a perfect segmenter)")
     args = ap.parse_args()
     lo, hi = (int(v) for v in args.people.split(","))
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="optincam_mask_"))
@@ -98,15 +145,27 @@ def main() -> int:
                            "silhouette": sil.summary["fps_total"]}
             recording = load_recording(rec)
             ids = Identities.from_csv(run.out_dir / "identities.csv")
-            for v in VARIANTS:
+            for v in VARIANTS + (("silhouette_oracle",) if args.oracle else ()):
                 out = root / f"{rec.name}_{v}"
                 out.mkdir(exist_ok=True)
                 shutil.copy(run.out_dir / "identities.csv", out / "identities.csv")
                 shutil.copy(run.out_dir / "background.png", out / "background.png")
                 t0 = time.perf_counter()
-                info = render_masked(recording.video_path, recording.frames, ids,
-                                     out / "masked.mp4", background=out / "background.png",
-                                     masker=masker(v))
+                oracle = OracleSegmenter(rec) if v == "silhouette_oracle" else None
+                m = masker(v, oracle)
+                if oracle is None:
+                    info = render_masked(recording.video_path, recording.frames, ids,
+                                         out / "masked.mp4",
+                                         background=out / "background.png", masker=m)
+                else:
+                    import cv2
+
+                    from optincam.masking.masker import RevealPlan, decoded_frames, write_masked
+
+                    info = write_masked(
+                        _framed(decoded_frames(recording.video_path, len(recording.frames)),
+                                oracle), recording.frames, out / "masked.mp4",
+                        RevealPlan(ids), m, cv2.imread(str(out / "background.png")))
                 wall = time.perf_counter() - t0
                 px = pixel_leaks(out, rec)
                 n_rev = max(info["revealed_boxes"], 1)
@@ -123,7 +182,7 @@ def main() -> int:
             shutil.rmtree(root, ignore_errors=True)
     for k, v in run_fps.items():
         print(f"run_fps_{k}: {v}")
-    for v in VARIANTS:
+    for v in VARIANTS + (("silhouette_oracle",) if args.oracle else ()):
         sel = [r for r in rows if r["variant"] == v]
         leak = np.array([r["leak"] for r in sel])
         car = np.array([r["carrier"] for r in sel])

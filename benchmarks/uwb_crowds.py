@@ -20,7 +20,7 @@ never in ``run`` or ``calibrate``).
 
     .venv/bin/python benchmarks/uwb_crowds.py [--scenes v01_p8t1,...] [--cal-dir DIR]
         [--window 1.0] [--workers 2] [--set gate_probability=0.99 ...]
-        [--true-labels] [--velocity-var 0.25]
+        [--true-labels] [--velocity-var 0.25] [--fit-process-noise --cal-dir DIR2]
 
 ``--set``, ``--true-labels`` and ``--velocity-var`` change the filtered and smoothed
 tracks only (oracles and settings to compare; ``--set robust_probability=null`` is the
@@ -87,7 +87,10 @@ def scene_tracks(args: tuple[str, Path, float, dict, dict]) -> dict:
     scene = DATA / name
     cal_path = cal_dir / name / "calibration.json"
     if not cal_path.exists():
-        calibrate_recording(scene / "calib", cal_path)
+        from optincam.calibration.calibrate import CalibrationConfig
+
+        calibrate_recording(scene / "calib", cal_path, config=CalibrationConfig(
+            fit_process_noise=bool(oracle_opts.get("fit_process_noise"))))
     walk = Calibration.from_json(cal_path)
     oracle = Calibration.from_json(scene / "oracle_calibration.json")
     cal = oracle.with_(ukf=walk.ukf, nlos_model=walk.nlos_model)
@@ -137,6 +140,9 @@ def main() -> None:
                     help="oracle: the filter switches R by the readings' nlos column")
     ap.add_argument("--velocity-var", type=float, default=None,
                     help="replace the calibration's process noise (ukf.velocity_var)")
+    ap.add_argument("--fit-process-noise", action="store_true",
+                    help="calibrate with CalibrationConfig.fit_process_noise (the process "
+                         "noise fitted on the walk; use its own --cal-dir)")
     args = ap.parse_args()
     import json
 
@@ -144,7 +150,8 @@ def main() -> None:
     names = (args.scenes.split(",") if args.scenes else
              sorted(p.name for p in DATA.iterdir() if (p / "eval").is_dir()))
     with ProcessPoolExecutor(args.workers) as ex:
-        oracle_opts = {"true_labels": args.true_labels, "velocity_var": args.velocity_var}
+        oracle_opts = {"true_labels": args.true_labels, "velocity_var": args.velocity_var,
+                       "fit_process_noise": args.fit_process_noise}
         rows = list(ex.map(scene_tracks, [(n, args.cal_dir, args.window, overrides,
                                            oracle_opts) for n in names]))
     labels = ("raw", "median", "filtered", "smoothed")

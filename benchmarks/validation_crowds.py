@@ -54,6 +54,8 @@ def scene_names(data: Path) -> list[str]:
 ABLATIONS = {
     "no_nlos": lambda: CalibrationConfig(train_nlos=False),
     "no_tuning": lambda: CalibrationConfig(tune_noise=False),
+    # not an ablation: the process noise fitted on the walk (CalibrationConfig)
+    "fitted_q": lambda: CalibrationConfig(fit_process_noise=True),
 }
 
 #: A hand-measured anchor pose (``hand``: the self-calibration's noise and detector, the

@@ -62,7 +62,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +79,7 @@ from optincam.calibration.camera_track import (
     walker_rows,
 )
 from optincam.calibration.error_model import fit_error_model
+from optincam.calibration.motion import ProcessNoiseFit, walker_process_noise
 from optincam.calibration.noise import NoiseTuningConfig, NoiseTuningResult, tune_noise
 from optincam.calibration.pose import (
     PoseFit,
@@ -177,6 +178,14 @@ class CalibrationConfig:
         min_nlos_class_size: Fewest readings of each class to train a detector (default 5).
         train_nlos: Train the NLoS detector (default True).
         tune_noise: Tune R_LoS / R_NLoS (default True; else the defaults are written).
+        fit_process_noise: Fit the tag filter's process noise (``ukf.velocity_var``) on
+            the walker's camera track (:mod:`optincam.calibration.motion`). Default False
+            (the paper's 4.0): on validation_crowds the fitted value (0.48-0.89) brings the
+            filtered tag track from 1.02 to 0.90 of a running median's error, but the
+            carrier model, more confident with the filter's smaller covariances, shows
+            the wrong person more often offline (worst scene 7.5 % -> 10.7 %,
+            ``benchmarks/validation_crowds.py --calibrations self,fitted_q``); privacy
+            decides.
         c_th: Matching cost threshold to write (paper: 1.5).
         u_th: Matching uncertainty threshold to write (paper: 1.5).
         tracker: UWB tracker settings of the tuning passes.
@@ -212,6 +221,7 @@ class CalibrationConfig:
     min_nlos_class_size: int = 5
     train_nlos: bool = True
     tune_noise: bool = True
+    fit_process_noise: bool = False
     c_th: float = 1.5
     u_th: float = 1.5
     tracker: UwbTrackerConfig = field(default_factory=UwbTrackerConfig)
@@ -292,6 +302,7 @@ class CalibrationReport:
     timings_s: dict[str, float]
 
     head_width_m: float = math.nan
+    process_noise: ProcessNoiseFit | None = None
 
     @property
     def n_inliers(self) -> int:
@@ -511,6 +522,17 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
     # the walker's ground positions as a run makes them (steps 3 and 4)
     rows = walker_ground(tracklets, heads, calib, cfg.ground)
 
+    # ---- step 3a: the process noise, from how the walker moves on camera
+    t0 = time.perf_counter()
+    motion = None
+    if cfg.fit_process_noise:
+        tu = np.sort(uwb.t_s[np.isfinite(uwb.t_s)])
+        dt_uwb = float(np.median(np.diff(tu))) if len(tu) > 1 else float("nan")
+        motion = walker_process_noise(rows.t_s, rows.xy_world_m, rows.ground_cov_m2, dt_uwb)
+        if motion is not None:
+            calib = calib.with_(ukf=replace(calib.ukf, velocity_var=motion.velocity_var))
+    timings["process_noise"] = time.perf_counter() - t0
+
     # ---- step 3: R_LoS / R_NLoS by CMA-ES
     t0 = time.perf_counter()
     noise = None
@@ -543,6 +565,7 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
         pose_sd=pose.param_sd if pose.param_sd is not None else np.full(10, np.nan),
         mahalanobis=pose.mahalanobis, uwb_sigma=pose.uwb_sigma,
         nlos_detector=detector_nlos, nlos_note=note, nlos_model_path=model_path, noise=noise,
+        process_noise=motion,
         seconds=time.perf_counter() - t_start, timings_s=timings)
     return calib, report
 
@@ -729,4 +752,10 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
              if em is not None else "\n  error model (matcher): too few residuals; defaults")
     extra += (f"\n  NLoS range bias {written.ukf.nlos_range_bias_m:.3f} m (the walk's outliers' "
               f"median excess range over its inliers'; subtracted from NLoS readings)")
+    pn = report.process_noise
+    extra += (f"\n  process noise velocity_var {written.ukf.velocity_var:.3f} (the walker's "
+              f"velocity diffuses {pn.rate_m2_s3:.3f} m^2/s^3 on camera, at the UWB interval "
+              f"{pn.dt_uwb_s:.3f} s; camera covariances x{pn.cov_scale:.2f})"
+              if pn is not None else
+              f"\n  process noise velocity_var {written.ukf.velocity_var:.3f} (not fitted)")
     return written, report.summary() + extra + f"\n  wrote {out_path}"
