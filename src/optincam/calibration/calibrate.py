@@ -524,13 +524,11 @@ def calibrate(recording: Recording, camera: CameraModel | None = None,
 
     # ---- step 3a: the process noise, from how the walker moves on camera
     t0 = time.perf_counter()
-    motion = None
-    if cfg.fit_process_noise:
-        tu = np.sort(uwb.t_s[np.isfinite(uwb.t_s)])
-        dt_uwb = float(np.median(np.diff(tu))) if len(tu) > 1 else float("nan")
-        motion = walker_process_noise(rows.t_s, rows.xy_world_m, rows.ground_cov_m2, dt_uwb)
-        if motion is not None:
-            calib = calib.with_(ukf=replace(calib.ukf, velocity_var=motion.velocity_var))
+    tu = np.sort(uwb.t_s[np.isfinite(uwb.t_s)])
+    dt_uwb = float(np.median(np.diff(tu))) if len(tu) > 1 else float("nan")
+    motion = walker_process_noise(rows.t_s, rows.xy_world_m, rows.ground_cov_m2, dt_uwb)
+    if motion is not None and cfg.fit_process_noise:
+        calib = calib.with_(ukf=replace(calib.ukf, velocity_var=motion.velocity_var))
     timings["process_noise"] = time.perf_counter() - t0
 
     # ---- step 3: R_LoS / R_NLoS by CMA-ES
@@ -753,9 +751,10 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
     extra += (f"\n  NLoS range bias {written.ukf.nlos_range_bias_m:.3f} m (the walk's outliers' "
               f"median excess range over its inliers'; subtracted from NLoS readings)")
     pn = report.process_noise
-    extra += (f"\n  process noise velocity_var {written.ukf.velocity_var:.3f} (the walker's "
-              f"velocity diffuses {pn.rate_m2_s3:.3f} m^2/s^3 on camera, at the UWB interval "
-              f"{pn.dt_uwb_s:.3f} s; camera covariances x{pn.cov_scale:.2f})"
-              if pn is not None else
-              f"\n  process noise velocity_var {written.ukf.velocity_var:.3f} (not fitted)")
+    extra += f"\n  process noise velocity_var {written.ukf.velocity_var:.3f}"
+    if pn is not None:
+        extra += (f" (the walker's velocity diffuses {pn.rate_m2_s3:.3f} m^2/s^3 on camera: "
+                  f"{pn.velocity_var:.3f} at the UWB interval {pn.dt_uwb_s:.3f} s"
+                  + ("" if (config or CalibrationConfig()).fit_process_noise else
+                     ", not applied (CalibrationConfig.fit_process_noise)") + ")")
     return written, report.summary() + extra + f"\n  wrote {out_path}"
