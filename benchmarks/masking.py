@@ -92,7 +92,8 @@ def _framed(images, oracle):  # noqa: ANN001, ANN202
         yield img
 
 
-def masker(name: str, oracle: OracleSegmenter | None = None):  # noqa: ANN201
+def masker(name: str, oracle: OracleSegmenter | None = None,  # noqa: ANN201
+           model: str | None = None):
     box = BoxMasker(dilate_frac=RunConfig().masking.dilate_frac,
                     dilate_px=RunConfig().masking.dilate_px)
     if name == "box":
@@ -101,7 +102,7 @@ def masker(name: str, oracle: OracleSegmenter | None = None):  # noqa: ANN201
         return SilhouetteMasker(oracle, box=box)
     behind = {"silhouette": "hide", "silhouette_contest": "contest",
               "silhouette_keep": "keep"}[name]
-    return SilhouetteMasker(default_segmenter(), box=box, behind=behind)
+    return SilhouetteMasker(default_segmenter(model), box=box, behind=behind)
 
 
 def scene(seed: int, people: tuple[int, int], seconds: float, root: Path) -> Path:
@@ -118,11 +119,16 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--people", default="12,23", help="range of crowd sizes (inclusive)")
     ap.add_argument("--keep", help="keep the scenes and runs in this folder")
+    ap.add_argument("--model", help="the segmenter's .tflite (default pose_landmark_lite)")
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help=f"masking variants to run (default {','.join(VARIANTS)})")
     ap.add_argument("--oracle", action="store_true",
                     help="also the default silhouette masker with the true silhouettes "
                          "(silhouette_oracle: the ceiling of a perfect segmenter)")
     args = ap.parse_args()
     lo, hi = (int(v) for v in args.people.split(","))
+    variants = tuple(args.variants.split(",")) + (("silhouette_oracle",) if args.oracle
+                                                  else ())
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="optincam_mask_"))
     root.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -145,14 +151,14 @@ def main() -> int:
                            "silhouette": sil.summary["fps_total"]}
             recording = load_recording(rec)
             ids = Identities.from_csv(run.out_dir / "identities.csv")
-            for v in VARIANTS + (("silhouette_oracle",) if args.oracle else ()):
+            for v in variants:
                 out = root / f"{rec.name}_{v}"
                 out.mkdir(exist_ok=True)
                 shutil.copy(run.out_dir / "identities.csv", out / "identities.csv")
                 shutil.copy(run.out_dir / "background.png", out / "background.png")
                 t0 = time.perf_counter()
                 oracle = OracleSegmenter(rec) if v == "silhouette_oracle" else None
-                m = masker(v, oracle)
+                m = masker(v, oracle, args.model)
                 if oracle is None:
                     info = render_masked(recording.video_path, recording.frames, ids,
                                          out / "masked.mp4",
@@ -182,7 +188,7 @@ def main() -> int:
             shutil.rmtree(root, ignore_errors=True)
     for k, v in run_fps.items():
         print(f"run_fps_{k}: {v}")
-    for v in VARIANTS + (("silhouette_oracle",) if args.oracle else ()):
+    for v in variants:
         sel = [r for r in rows if r["variant"] == v]
         leak = np.array([r["leak"] for r in sel])
         car = np.array([r["carrier"] for r in sel])

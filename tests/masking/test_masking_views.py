@@ -63,3 +63,21 @@ def test_birdseye_plot(tmp_path):
     out = plot_birdseye(tags, tr, ids, tmp_path / "plots" / "birdseye.png", title="x")
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 100
+
+
+def test_debug_frames_carry_a_legend_of_their_colours():
+    """Every colour the debug video draws with is in its legend, which darkens only the
+    top-left corner."""
+    from optincam.masking import debug
+
+    img = np.full((540, 960, 3), 180, np.uint8)
+    debug.draw_legend(img)
+    colours = {c for c, _ in debug.LEGEND}
+    assert {debug.RED, debug.GREY, debug.MAGENTA, debug.ORANGE} <= colours
+    for c in (debug.RED, debug.GREY, debug.MAGENTA, debug.ORANGE):
+        assert (img[:200, :400] == c).all(axis=2).any(), c   # a swatch of each
+    assert (img[300:, :] == 180).all() and (img[:, 600:] == 180).all()
+    assert img[:120, :300].mean() < 120
+    small = np.full((120, 160, 3), 180, np.uint8)
+    debug.draw_legend(small)          # too narrow: the panel would cover the picture
+    assert (small == 180).all()

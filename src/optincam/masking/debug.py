@@ -4,7 +4,7 @@ Per frame: the person and head boxes of identified carriers in red with their ta
 other tracked people in grey, every tag's estimated position at the frame time projected
 into the image as a magenta point (``(x, y, tag z)`` through ``CameraModel.project``), and
 an orange line from each tag's point to its carrier's head box (or the top of the person
-box when there is no head box).
+box when there is no head box), and a legend of these colours in the top-left corner.
 """
 
 from __future__ import annotations
@@ -69,6 +69,36 @@ def _pt(x: float, y: float) -> tuple[int, int]:
     return int(round(x)), int(round(y))
 
 
+#: The legend drawn in the top-left corner of every debug frame: (colour, text).
+LEGEND = ((RED, "shown: carrier of the tag named"), (GREY, "masked person"),
+          (MAGENTA, "tag position (UWB)"), (ORANGE, "tag -> its carrier's head"),
+          ((255, 255, 255), "NOT privacy-safe: everyone is visible"))
+
+
+#: Narrowest image (pixels) that gets a legend: the panel is about 250 px wide.
+LEGEND_MIN_WIDTH = 480
+
+
+def draw_legend(img: np.ndarray) -> None:
+    """Draw :data:`LEGEND` on ``img`` (in place): a dark panel, a swatch and a line of
+    text per entry, scaled to the image height; nothing on images narrower than
+    :data:`LEGEND_MIN_WIDTH` (the panel would cover them)."""
+    if img.shape[1] < LEGEND_MIN_WIDTH:
+        return
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    scale = max(0.35, img.shape[0] / 1400)
+    line = int(round(22 * scale / 0.45))
+    w = int(round(330 * scale / 0.45))
+    y0 = 6
+    panel = img[y0:y0 + line * len(LEGEND) + 8, 6:6 + w]
+    panel[:] = (0.35 * panel).astype(img.dtype)
+    for k, (colour, text) in enumerate(LEGEND):
+        y = y0 + 6 + k * line
+        cv2.rectangle(img, (12, y + 2), (12 + line - 8, y + line - 6), colour, -1)
+        cv2.putText(img, text, (12 + line, y + line - 8), font, scale, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+
+
 def render_debug(video_path: str | Path, frames: Frames, identities: Identities,
                  tracklets: Tracklets, tag_tracks: TagTracks, camera: CameraModel,
                  out_path: str | Path, progress: Callable[[int, int], Any] | None = None
@@ -114,6 +144,7 @@ def render_debug(video_path: str | Path, frames: Frames, identities: Identities,
                 break
             if writer is None:
                 writer = open_writer(out_path, frames.fps, (img.shape[1], img.shape[0]))
+            draw_legend(img)  # first: the annotations stay on top of it
             a = np.searchsorted(id_frames, frames.frame[i], side="left")
             b = np.searchsorted(id_frames, frames.frame[i], side="right")
             rows = id_order[a:b]
