@@ -141,7 +141,7 @@ class OnlineConfig:
             the simulator at delay 0, with ``MatchingConfig.chain_min_lead``: with the
             video recall 0.206 -> 0.262 with fewer of the revealed boxes wrong (pooled
             0.49% -> 0.34%, worst case pooled 1.23% -> 0.84%), without it 0.161 ->
-            0.203 (0.37% -> 0.33%; docs/RESULTS.md). Left off in session 3, when it
+            0.203 (0.37% -> 0.33%; docs/RESULTS.md at 39cc3c2). Left off in session 3, when it
             raised the worst case (before ``away_window_s`` and the later rules).
         contest_margin: The Kalman person tracker's ``contest_margin`` online (offline
             runs use ``person_tracking.kalman.contest_margin``; both 4.0 by default, see
@@ -151,7 +151,7 @@ class OnlineConfig:
             off. With 16.3 (``benchmarks/configs/rescue_online.json``) held-out simulator
             recall online rose 0.182 -> 0.215, but on the real PETS video (YOLOX-Nano
             boxes, eight simulated tag layouts) recall fell a little and more of the
-            revealed boxes were the wrong person (docs/RESULTS.md): the simulator's box
+            revealed boxes were the wrong person (docs/RESULTS.md at 39cc3c2): the simulator's box
             jumps are not the real detector's. Off.
     """
 

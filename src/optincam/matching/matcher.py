@@ -174,7 +174,7 @@ class MatchingConfig:
             and a ground position) for a pair to be admissible. Default 20 (2 s at 10
             fps). With 10, online recall rose a little on the simulator but one held-out
             23-person scene revealed the wrong person offline
-            (``benchmarks/configs/min_common_10.json``; docs/RESULTS.md).
+            (``benchmarks/configs/min_common_10.json``; docs/RESULTS.md at 39cc3c2).
         default_ground_var_m2: Per-axis variance (m^2) of a tracklet ground position that
             comes without a covariance. Default 0.1 (0.32 m standard deviation).
         max_interp_gap_s: Longest interval between two tag outputs across which the tag
@@ -223,7 +223,7 @@ class MatchingConfig:
             carrier's (a contested cut: the tracker could not tell them apart either),
             the tag cannot say which one is the carrier's from the link: each must then
             reach ``min_evidence`` on its own. Default True (on the development scenes it
-            raised offline recall and lowered misidentification, see docs/RESULTS.md);
+            raised offline recall and lowered misidentification, see docs/RESULTS.md at 39cc3c2);
             False: every link in the gate counts (before session 5).
         chain_both_ways: Offline, the chain evidence of a fragment is that of the best
             chain through it (the fragments before and after it), so the short first
@@ -234,7 +234,7 @@ class MatchingConfig:
         scale_sd: Offline: prior standard deviation of a per-pair depth scale of the
             head-width ground positions fitted in the costs (``costs.fit_scales``).
             Default 0: no fit (measured: it lets wrong pairs fit as well as true ones,
-            see docs/RESULTS.md).
+            see docs/RESULTS.md at 39cc3c2).
         velocity_sd_mps: Beyond the paper: each moment also compares velocities. The
             tag's and the tracklet's ground velocities are finite differences of their
             positions over ``+-velocity_half_s`` (offline; online the ``2
@@ -245,14 +245,14 @@ class MatchingConfig:
             meaning). A moment without both velocities keeps ``D_pos``. Two people
             side by side are told apart by where they go, and a biased UWB position
             (NLoS) biases its velocity much less. Default 0.4 m/s; None: positions
-            only (see docs/RESULTS.md for both).
+            only (see docs/RESULTS.md at 39cc3c2 for both).
         velocity_half_s: Half-width of the velocity difference. Default 1.0 s.
         online_velocity: Use the velocity term online too: True, False, or ``"auto"``
             (default): only when the tag states are fixed-lag smoothed over at least
             ``velocity_half_s`` (an output delay of that much or more), where it
             raised online recall on the simulator; at shorter delays it cost recall
             but lowered misidentification (``benchmarks/identification.py`` with
-            ``benchmarks/configs/online_velocity_always.json``; docs/RESULTS.md).
+            ``benchmarks/configs/online_velocity_always.json``; docs/RESULTS.md at 39cc3c2).
         chain_jump_m, chain_speed_mps: A fragment continues another in a chain only if
             it starts within ``chain_jump_m + chain_speed_mps * gap`` of where the other
             ended (ground positions). Defaults 1.0 m and 1.5 m/s; inf: no gate.
@@ -263,7 +263,7 @@ class MatchingConfig:
             appeared or back under a new track id after a cut). Offline every tracklet
             is compared over the whole recording, so this is not needed (but see
             ``rival_span_s``).
-            Default True (privacy first; it costs online recall, see docs/RESULTS.md).
+            Default True (privacy first; it costs online recall, see docs/RESULTS.md at 39cc3c2).
         rival_span_s: Offline: a ``tracklet_rival`` counts at every frame from this long
             before its track's first row to this long after its last, not only at the
             frames where it has a row. A rival's track has no row where the person was
@@ -282,14 +282,14 @@ class MatchingConfig:
             is no ``tracklet_rival``: it cannot be the carrier, however near it came
             for a while. Default 1.5; None: every tracklet can be a rival (measured:
             held-out offline recall 0.596 without, 0.616 with, misidentification at
-            most 1.17% and 0.92%; docs/RESULTS.md).
+            most 1.17% and 0.92%; docs/RESULTS.md at 39cc3c2).
         away_window_s: Online: mask a revealed row (``tag_away``) while its tracklet's
             moments with the tag over the last ``away_window_s`` up to the frame have a
             mean distance above ``away_factor * c_th`` (the tag is not near this person
             now: a track that switched to the person beside the carrier is masked within
             a few frames). Default 1.0 s (held out at delay 0: recall 0.174 -> 0.160,
             misidentified boxes 0.70% -> 0.50% of those revealed, the worst case 5.2% ->
-            1.6%; docs/RESULTS.md); offline see ``away_factor_offline``. None: off
+            1.6%; docs/RESULTS.md at 39cc3c2); offline see ``away_factor_offline``. None: off
             (online and offline).
         away_factor: See ``away_window_s``. Default 1.0.
         away_factor_offline: Offline: mask a revealed row (``tag_away``) where its
@@ -300,7 +300,7 @@ class MatchingConfig:
             the real PETS video (``benchmarks/pets_layouts.py``, eight tag layouts) the
             revealed boxes of another person offline halved for about a point of recall;
             on the simulator, whose tracks switch far less, about a point of recall.
-            1.0 and 1.25 masked more of both (docs/RESULTS.md). Default 1.5; None: off
+            1.0 and 1.25 masked more of both (docs/RESULTS.md at 39cc3c2). Default 1.5; None: off
             (as before session 6).
         stale_u_factor: For ``tag_stale``, a tag reading counts (the tag is still being
             read and its carrier checked) if it came from a measurement and its
@@ -355,7 +355,7 @@ class MatchingConfig:
             with no one else in the frame adding nothing) reaches this: a track that
             stayed distinguishably closer to the tag than the other people seen, however
             short or marginal its fit. Default 15 (with 5 misidentification rose on
-            development scenes; see docs/RESULTS.md); None: evidence only.
+            development scenes; see docs/RESULTS.md at 39cc3c2); None: evidence only.
         lead_admit_cap: The cap of the alternative for ``lead_admit``. Default 3.0
             (a person 3 Mahalanobis units from the tag is told apart at once).
         moment_period_s: Moments are the frames of a grid of this period
@@ -378,7 +378,7 @@ class MatchingConfig:
             (through an overlapping link a bystander's weak track that ended where the
             carrier's began borrowed its evidence and was shown). Default 1.5 s (offline
             recall up on the development and held-out scenes, misidentification
-            unchanged; docs/RESULTS.md); 0: the paper's rule.
+            unchanged; docs/RESULTS.md at 39cc3c2); 0: the paper's rule.
         chain_min_lead: A pair below ``min_evidence`` on its own that reaches it only
             through its chain (``chain_gap_s``) is a variable only where the fragment's
             own lead over everyone else present (:func:`alternative_lead`, as for
@@ -394,7 +394,7 @@ class MatchingConfig:
             None: off. With 0, held out without the video, offline recall 0.617 ->
             0.595 for 133 -> 120 wrong boxes of about 39,000 revealed (worst case 1.03%
             -> 0.68%; the hazard is real, ``tests/matching/test_matching_online.py``),
-            where the misidentification goal is met without it (docs/RESULTS.md). When
+            where the misidentification goal is met without it (docs/RESULTS.md at 39cc3c2). When
             set, the carrier model's rows that are sure only through a link between
             tracklets (``carrier_hmm.link_window_s``) need the same lead.
         carrier_hmm: Offline, the carrier model of :mod:`~optincam.matching.carrier_hmm`

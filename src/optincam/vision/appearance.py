@@ -42,7 +42,7 @@ class AppearanceConfig:
             (``KalmanTrackerParams.appearance_weight``). Off: on the held-out simulator
             scenes it added almost no offline recall (0.6725 -> 0.6762), at 30 fps one
             23-person scene then revealed a bystander (4.5% of that case's boxes), and on
-            the real PETS video one layout lost recall (docs/RESULTS.md, session 10).
+            the real PETS video one layout lost recall (docs/RESULTS.md at 39cc3c2, session 10).
         track_online: The same for online runs (causal: frame ``f``'s association sees
             only frame ``f``'s image). On: online recall rose on the held-out scenes, at
             30 fps and on PETS, with misidentification within 2% pooled in every case.
@@ -53,7 +53,7 @@ class AppearanceConfig:
             with the tracker's own looks (``track``) its links added online recall on the
             simulator's development scenes without more misidentification (without
             ``track`` it had added little recall and more scenes above 2% misidentified,
-            session 9; docs/RESULTS.md).
+            session 9; docs/RESULTS.md at 39cc3c2).
         check: Mask revealed rows whose look departs from their track's
             (:func:`appearance_check`), offline and online, where there is a video.
         check_threshold: Largest Bhattacharyya distance between a row's (windowed) look

@@ -112,7 +112,7 @@ class KalmanTrackerParams:
             simulator offline recall rose but more of the extra revealed boxes were the
             wrong person than the 2% goal allows, online recall rose with few; on the
             real PETS video online it helped nothing and revealed more wrong boxes
-            (docs/RESULTS.md).
+            (docs/RESULTS.md at 39cc3c2).
         appearance_weight: Weight of the Bhattacharyya distance between a track's look
             (a running mean of its detections' body colour histograms) and a detection's
             in the association cost (added to ``d^2 + log det S`` inside the gate, so it
