@@ -7,6 +7,7 @@ message naming the file, line and problem, and exit code 2.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -177,6 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     from optincam.vision import cli as camera_cli
 
     camera_cli.add_parser(sub)
+
+    from optincam.io.devices import cli as uwb_cli
+
+    uwb_cli.add_parser(sub)
     return p
 
 
@@ -184,6 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = _terminate_on_sigterm()
     try:
         return int(args.func(args) or 0)
     except InputFileError as e:
@@ -192,9 +198,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"optincam {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk, a file over a size limit, a device gone
+        where = "" if e.filename is not None or getattr(args, "out", None) is None else \
+            f" (writing into {args.out}; nothing of this run was kept)"
+        print(f"optincam {args.command}: error: cannot read or write: {e}{where}",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 143
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every ``finally`` and cleanup runs (a
+    run's staging folder is removed, as on Ctrl-C)."""
+
+
+def _terminate_on_sigterm():  # noqa: ANN202
+    """Turn SIGTERM into :class:`Terminated` (main thread only); the previous handler."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):  # noqa: ANN001, ANN202, ARG001
+        raise Terminated()
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,10 @@ more.
 from __future__ import annotations
 
 import os
+import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -79,6 +82,28 @@ class Segmenter(Protocol):
         ...
 
 
+@contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """Send the process's standard error (file descriptor 2, where native libraries
+    write) to the null device for the block; Python's ``sys.stderr`` is flushed first."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no real descriptor 2 (e.g. captured): leave it
+        yield
+        return
+    try:
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 2)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(null)
+    finally:
+        os.close(saved)
+
+
 def crop_transform(box: np.ndarray, crop_scale: float, size: int) -> tuple[np.ndarray, float]:
     """The (2, 3) affine map from frame pixels to the model's square crop of ``box``.
 
@@ -125,7 +150,8 @@ class PoseLiteSegmenter:
         self.model_path = p
         self.crop_scale = float(crop_scale)
         self._it = Interpreter(model_path=str(p), num_threads=int(num_threads))
-        self._it.allocate_tensors()
+        with _quiet_stderr():  # LiteRT's C++ "INFO: Created ... delegate" line
+            self._it.allocate_tensors()
         inp = self._it.get_input_details()[0]
         shape = tuple(int(v) for v in inp["shape"])
         if len(shape) != 4 or shape[0] != 1 or shape[1] != shape[2] or shape[3] != 3:
