@@ -527,3 +527,27 @@ def test_masking_options_from_the_command_line(recording, tmp_path):
         inside = ~keep
         if inside.any():   # the hidden boxes show the background, not the person
             assert np.abs(masked[i] - original[i])[inside].mean() > 1
+
+
+def test_progress_logs_cleanly_when_not_on_a_terminal(capsys):
+    """In a log each progress report is a line of its own (no carriage returns), a stage
+    gets at most one line per 10 s besides its end; on a terminal the line is rewritten."""
+    from optincam.cli.main import Progress
+
+    log = Progress(tty=False)
+    for f in (0.1, 0.2, 0.3, 1.0):
+        log("masking", f)
+    err = capsys.readouterr().err
+    assert "\r" not in err and err.count("\n") == 2 and "100.0%" in err
+    term = Progress(tty=True)
+    term("masking", 0.1)
+    term("masking", 1.0)
+    err = capsys.readouterr().err
+    assert err.count("\r") == 1 and err.endswith("\n")
+
+
+def test_top_level_help_is_plain_text(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "``" not in out and "optincam: demo, simulate" in out

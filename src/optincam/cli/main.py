@@ -1,4 +1,4 @@
-"""``optincam``: demo, simulate, calibrate, run, evaluate, camera.
+"""optincam: demo, simulate, calibrate, run, evaluate, camera, uwb.
 
 Each command is a thin wrapper over library functions; bad input ends with a one-line
 message naming the file, line and problem, and exit code 2.
@@ -20,8 +20,9 @@ from optincam.io.errors import InputFileError
 class Progress:
     """Prints stage progress to stderr, at most a few times per second per stage."""
 
-    def __init__(self, quiet: bool = False) -> None:
+    def __init__(self, quiet: bool = False, tty: bool | None = None) -> None:
         self.quiet = quiet
+        self.tty = sys.stderr.isatty() if tty is None else tty
         self._last: dict[str, float] = {}
         self._t0 = time.perf_counter()
 
@@ -29,10 +30,13 @@ class Progress:
         if self.quiet:
             return
         now = time.perf_counter()
-        if fraction < 1.0 and now - self._last.get(stage, 0.0) < 0.5:
+        # on a terminal the line is rewritten twice a second; in a log (not a terminal)
+        # a stage gets a line every 10 s and one when it ends, each a line of its own
+        every = 0.5 if self.tty else 10.0
+        if fraction < 1.0 and now - self._last.get(stage, float("-inf")) < every:
             return
         self._last[stage] = now
-        end = "\n" if fraction >= 1.0 else "\r"
+        end = "\n" if fraction >= 1.0 or not self.tty else "\r"
         print(f"  [{now - self._t0:6.1f} s] {stage}: {100 * fraction:5.1f}%", end=end,
               file=sys.stderr, flush=True)
 
