@@ -321,7 +321,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         nlos = load_nlos_detector(calib)
         if recording.video_path is not None:
             check_video(recording.video_path, calib.camera.image_size)
-        notes = []
+        notes = list(calib.warnings)  # the defaults taken for keys calibration.json lacks
         differ = camera_differences(recording.camera, calib.camera)
         if differ:
             notes.append(f"{Path(recording_dir) / 'camera.json'}: differs from the "
@@ -334,6 +334,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = out_dir / f".optincam-run-{os.getpid()}"
+    remove_stale_stages(out_dir)
     if stage.exists():
         shutil.rmtree(stage)
     stage.mkdir()
@@ -367,6 +368,66 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         raise
     shutil.rmtree(stage, ignore_errors=True)
     return replace(result, out_dir=out_dir)
+
+
+#: Fewer tracked person rows per frame than this means the detector found (almost) nobody:
+#: one person in 20 frames, where the paper's and PETS' scenes hold 3-23 people a frame.
+MIN_PEOPLE_PER_FRAME = 0.05
+
+
+def meaningless_run_notes(recording: Recording, calib: Calibration, tag_tracks: TagTracks,
+                          tracklets: Tracklets) -> list[str]:
+    """Warnings where a run's output is likely meaningless: the detector found (almost)
+    nobody, or a tag's positions never fall inside the camera's image (it can never be
+    revealed: the anchor pose or the clock offset is probably wrong)."""
+    notes = []
+    n_frames = max(len(recording.frames), 1)
+    per_frame = len(tracklets) / n_frames
+    if per_frame < MIN_PEOPLE_PER_FRAME:
+        source = "detections.csv" if recording.detections is not None else "the detector"
+        notes.append(f"{source} found almost nobody ({len(tracklets)} tracked person boxes "
+                     f"in {len(recording.frames)} frames): nobody can be revealed; check the "
+                     f"detector (--detector) or the recording's detections.csv")
+    states = tag_tracks.with_state()
+    w, h = calib.camera.image_size
+    for tag in states.tag_ids:
+        xyz = states.xyz_world_m[states.tag_id == tag]
+        xyz = xyz[np.isfinite(xyz).all(axis=1)]
+        if not len(xyz):
+            continue
+        uv, _ = calib.camera.project(xyz)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        if not inside.any():
+            notes.append(f"tag {tag} is never in the camera's view ({len(xyz)} positions, "
+                         f"none inside the image): it can never be revealed; check the "
+                         f"anchor pose and clock offset in the calibration")
+    return notes
+
+
+def remove_stale_stages(out_dir: Path) -> list[Path]:
+    """Remove the staging folders (``.optincam-run-PID``) of runs whose process is gone (a
+    run killed with no chance to clean up); those of live processes stay. Returns the
+    folders removed."""
+    gone = []
+    for d in out_dir.glob(".optincam-run-*"):
+        try:
+            pid = int(d.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if pid == os.getpid() or not _alive(pid):
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(d)
+    return gone
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 #: The packages whose versions ``run.json`` records (no pins: figures can move with them).
@@ -482,6 +543,8 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
                 linked = link_tracklets(tracklets, hist, config, online)
             tracklets, n_links = linked.tracklets, len(linked.links)
     tracklets.to_csv(out_dir / "tracklets.csv")
+    for note in meaningless_run_notes(recording, calib, tag_tracks, tracklets):
+        warnings.warn(note, stacklevel=1)
     with timer.stage("matching"):
         identities = make_identities(tag_tracks, tracklets, calib, config, online)
     if hist is not None and ap.check:

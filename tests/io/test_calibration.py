@@ -29,7 +29,7 @@ def test_camera_json_round_trip(tmp_path):
     ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, 2]]}, "'R' is not a rotation matrix"),
     ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "reflection"),
     ({"K": [[500, 0], [0, 500]]}, "'K' must have shape"),
-    ({"t": [0, "a", 1]}, "numeric"),
+    ({"t": [0, "a", 1]}, "must hold numbers only"),
     ({"dist": [0, 0, 0]}, "'dist' must have 4 or 5 values"),
 ])
 def test_camera_json_rejects_bad_values(tmp_path, change, fragment):

@@ -211,15 +211,11 @@ class CameraModel:
 
     @classmethod
     def from_json(cls, path: str | Path) -> CameraModel:
-        """Read ``camera.json``."""
-        path = Path(path)
-        if not path.is_file():
-            raise InputFileError(path, "camera file not found")
-        try:
-            d = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise InputFileError(path, f"invalid JSON: {e.msg}", e.lineno) from None
-        return cls.from_dict(d, path)
+        """Read ``camera.json`` (:func:`optincam.io.jsonio.read_camera`: damaged bytes,
+        wrong structure and strings or booleans for numbers are errors naming the file)."""
+        from optincam.io.jsonio import read_camera
+
+        return read_camera(path)
 
     def to_json(self, path: str | Path) -> Path:
         """Write ``camera.json``."""

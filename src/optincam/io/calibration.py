@@ -1,7 +1,24 @@
 """``calibration.json``: camera, anchor pose, tag height, head width, UKF noise, matching.
 
-Only ``camera`` and ``anchor`` are required; every other key takes the default documented
-on :class:`Calibration` and its parts.
+Keys (spec, "calibration.json"; a user may write the file by hand):
+
+* ``camera`` and ``anchor``: required (nothing could stand in for them): missing, an
+  :class:`InputFileError` naming the file and the key.
+* ``version``: missing reads as version 1 (the only one).
+* ``nlos_model``: null or missing means no NLoS switching (spec: ``R_los`` throughout).
+* ``tag_height_m``, ``head_width_m``, ``clock_offset_s``, ``ukf`` (``R_los``, ``velocity_var``,
+  ``height_var``; ``R_nlos`` where an ``nlos_model`` is given: without one it is never
+  used) and ``matching`` (``c_th``, ``u_th``): the spec lists them and marks none of them
+  optional, but it lists none as required either ("must never require more than is
+  listed as required"). A missing one (or null) takes the default documented on
+  :class:`Calibration` and its parts, *not silently*: each default taken is named in
+  :attr:`Calibration.warnings`, which ``optincam run`` writes into ``run.json``'s
+  ``warnings`` (and prints).
+* optincam's own keys beyond the spec (``ukf.nlos_range_bias_m``, ``error_model``):
+  optional, their defaults taken silently.
+
+A present key of the wrong type or value (a string or ``true`` for a number, a list for
+an object, NaN, a non-positive variance) is an :class:`InputFileError` naming the key.
 """
 
 from __future__ import annotations
@@ -17,6 +34,7 @@ from optincam.geometry.anchor import AnchorPose, check_rotation
 from optincam.geometry.camera import CameraModel
 from optincam.io.csvio import write_text_atomic
 from optincam.io.errors import InputFileError
+from optincam.io.jsonio import camera_from_dict, numbers_only, read_json
 
 CALIBRATION_VERSION = 1
 
@@ -146,6 +164,9 @@ class ErrorModel:
         bad = sorted(set(d) - known)
         if bad:
             raise ValueError(f"error_model: unknown key(s) {', '.join(bad)}")
+        for k, v in d.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"error_model.{k} must be a number, got {v!r}")
         return cls(**{k: float(v) for k, v in d.items()})
 
     def to_dict(self) -> dict:
@@ -171,6 +192,9 @@ class Calibration:
             ``error_model``; None where the file has none: the matcher then takes
             :class:`ErrorModel`'s documented defaults).
         source: The file this was read from, if any.
+        warnings: One message per default taken for a key the spec lists but the file
+            lacks (module docstring), naming the file, the key and the default;
+            ``optincam run`` records them in ``run.json``. Empty for a complete file.
     """
 
     camera: CameraModel
@@ -183,6 +207,7 @@ class Calibration:
     matching: MatchingParams = field(default_factory=MatchingParams)
     error_model: ErrorModel | None = None
     source: Path | None = None
+    warnings: tuple[str, ...] = field(default=(), compare=False, repr=False)
 
     def to_dict(self, relative_to: Path | None = None) -> dict:
         """The spec's JSON form; ``nlos_model`` relative to ``relative_to`` when given."""
@@ -228,60 +253,71 @@ class Calibration:
         if not isinstance(d, dict):
             raise InputFileError(source, "calibration must be a JSON object")
         version = d.get("version", CALIBRATION_VERSION)
-        if version != CALIBRATION_VERSION:
+        if isinstance(version, bool) or version != CALIBRATION_VERSION:
             raise InputFileError(source, f"unsupported calibration version {version!r} "
                                          f"(this optincam reads version {CALIBRATION_VERSION})")
         for key in ("camera", "anchor"):
             if key not in d:
                 raise InputFileError(source, f"missing key '{key}'")
-        camera = CameraModel.from_dict(d["camera"], f"{source} (key 'camera')")
+        camera = camera_from_dict(d["camera"], source, "camera")
         a = d["anchor"]
         if not isinstance(a, dict) or "position_m" not in a or "rotation" not in a:
             raise InputFileError(source, "'anchor' needs 'position_m' and 'rotation'")
+        for key in ("position_m", "rotation"):
+            if not numbers_only(a[key]):
+                raise InputFileError(source, f"'anchor.{key}' must hold numbers only, got "
+                                             f"{a[key]!r:.60}")
         try:
             pos = np.asarray(a["position_m"], float)
             rot = np.asarray(a["rotation"], float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise InputFileError(source, "'anchor' values must be numeric") from None
         if pos.shape != (3,) or not np.isfinite(pos).all():
             raise InputFileError(source, "'anchor.position_m' must be 3 finite numbers")
-        why = check_rotation(rot)
+        with np.errstate(all="ignore"):  # huge values: not a rotation, without a warning
+            why = check_rotation(rot)
         if why:
             raise InputFileError(source, f"'anchor.rotation' is not a rotation matrix: {why}")
         anchor = AnchorPose(pos, rot)
+        notes: list[str] = []
 
-        def number(key: str, default: float, positive: bool = True) -> float:
-            v = d.get(key, default)
-            if v is None:
-                return default
-            try:
-                x = float(v)
-            except (TypeError, ValueError):
-                raise InputFileError(source, f"'{key}' must be a number, got {v!r}") from None
+        def default_taken(key: str, value: object) -> None:
+            if isinstance(value, tuple):
+                value = "[" + ", ".join(f"{x:.6g}" for x in value) + "]"
+            elif isinstance(value, float):
+                value = f"{value:g}"
+            notes.append(f"{source}: no '{key}': the default {value} is used")
+
+        def number(v: object, key: str, positive: bool = True) -> float:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise InputFileError(source, f"'{key}' must be a number, got {v!r}")
+            x = float(v)
             if not math.isfinite(x) or (positive and x <= 0):
                 raise InputFileError(source, f"'{key}' must be a {'positive ' if positive else ''}"
                                              f"finite number, got {v!r}")
             return x
 
-        defaults = cls.__dataclass_fields__
-        try:
-            u = d.get("ukf") or {}
-            du = UkfNoise()
-            ukf = UkfNoise(R_los=tuple(u.get("R_los", du.R_los)),
-                           R_nlos=tuple(u.get("R_nlos", du.R_nlos)),
-                           velocity_var=u.get("velocity_var", du.velocity_var),
-                           height_var=u.get("height_var", du.height_var),
-                           nlos_range_bias_m=u.get("nlos_range_bias_m",
-                                                   du.nlos_range_bias_m))
-            m = d.get("matching") or {}
-            dm = MatchingParams()
-            matching = MatchingParams(c_th=m.get("c_th", dm.c_th), u_th=m.get("u_th", dm.u_th))
-            em = d.get("error_model")
-            if em is not None and not isinstance(em, dict):
-                raise ValueError("'error_model' must be an object or null")
-            error_model = ErrorModel.from_dict(em) if em is not None else None
-        except (TypeError, ValueError) as e:
-            raise InputFileError(source, str(e)) from None
+        def listed(sec: dict, prefix: str, key: str, default: object) -> object:
+            """A key the spec lists: missing or null takes ``default``, named in a note."""
+            v = sec.get(key)
+            if v is None:
+                default_taken(prefix + key, default)
+            return v
+
+        def section(key: str) -> dict:
+            v = d.get(key)
+            if v is None:
+                return {}
+            if not isinstance(v, dict):
+                raise InputFileError(source, f"'{key}' must be an object, got {v!r:.60}")
+            return v
+
+        def variances(v: object, key: str) -> tuple[float, float, float]:
+            if not isinstance(v, list) or len(v) != 3:
+                raise InputFileError(source, f"'{key}' must be 3 positive variances, got "
+                                             f"{v!r:.60}")
+            return tuple(number(x, key) for x in v)  # type: ignore[return-value]
+
         model = d.get("nlos_model")
         model_path = None
         if model is not None:
@@ -290,23 +326,50 @@ class Calibration:
             model_path = Path(model)
             if not model_path.is_absolute():
                 model_path = (source.parent / model_path).resolve()
+
+        defaults = cls.__dataclass_fields__
+        values: dict[str, float] = {}
+        for key, positive in (("tag_height_m", True), ("head_width_m", True),
+                              ("clock_offset_s", False)):
+            default = defaults[key].default
+            v = listed(d, "", key, default)
+            values[key] = default if v is None else number(v, key, positive)
+
+        u, du = section("ukf"), UkfNoise()
+        ukf_args: dict[str, object] = {}
+        for key in ("R_los", "R_nlos"):
+            v = u.get(key) if key == "R_nlos" and model_path is None else \
+                listed(u, "ukf.", key, getattr(du, key))  # R_nlos unused without a model
+            ukf_args[key] = getattr(du, key) if v is None else variances(v, f"ukf.{key}")
+        for key in ("velocity_var", "height_var"):
+            v = listed(u, "ukf.", key, getattr(du, key))
+            ukf_args[key] = getattr(du, key) if v is None else number(v, f"ukf.{key}")
+        bias = u.get("nlos_range_bias_m")  # optincam's own key: optional
+        ukf_args["nlos_range_bias_m"] = du.nlos_range_bias_m if bias is None else \
+            number(bias, "ukf.nlos_range_bias_m", positive=False)
+        m, dm = section("matching"), MatchingParams()
+        match_args: dict[str, float] = {}
+        for key in ("c_th", "u_th"):
+            v = listed(m, "matching.", key, getattr(dm, key))
+            match_args[key] = getattr(dm, key) if v is None else number(v, f"matching.{key}")
+        try:
+            ukf = UkfNoise(**ukf_args)  # type: ignore[arg-type]
+            matching = MatchingParams(**match_args)
+            em = d.get("error_model")
+            if em is not None and not isinstance(em, dict):
+                raise ValueError("'error_model' must be an object or null")
+            error_model = ErrorModel.from_dict(em) if em is not None else None
+        except (TypeError, ValueError) as e:
+            raise InputFileError(source, str(e)) from None
         return cls(
-            camera=camera, anchor=anchor,
-            tag_height_m=number("tag_height_m", defaults["tag_height_m"].default),
-            head_width_m=number("head_width_m", defaults["head_width_m"].default),
-            clock_offset_s=number("clock_offset_s", 0.0, positive=False),
+            camera=camera, anchor=anchor, tag_height_m=values["tag_height_m"],
+            head_width_m=values["head_width_m"], clock_offset_s=values["clock_offset_s"],
             ukf=ukf, nlos_model=model_path, matching=matching, error_model=error_model,
-            source=source,
+            source=source, warnings=tuple(notes),
         )
 
     @classmethod
     def from_json(cls, path: str | Path) -> Calibration:
-        """Read ``calibration.json``."""
+        """Read ``calibration.json`` (defaults taken for missing keys: :attr:`warnings`)."""
         path = Path(path)
-        if not path.is_file():
-            raise InputFileError(path, "calibration file not found")
-        try:
-            d = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise InputFileError(path, f"invalid JSON: {e.msg}", e.lineno) from None
-        return cls.from_dict(d, path)
+        return cls.from_dict(read_json(path, "calibration"), path)

@@ -3,13 +3,29 @@
 Every table in the spec goes through :func:`read_csv_columns`, which checks the header and
 every value and raises :class:`~optincam.io.errors.InputFileError` naming the file, the
 line (the header is line 1) and the problem. Unknown columns are kept, not rejected.
+
+Numbers are plain ASCII decimals (``-1.5``, ``2e-3``, ``inf``, ``nan``), with spaces or
+tabs around them: Python's ``float`` also takes ``1_000``, non-ASCII digits and control
+characters as blanks, which a damaged byte can turn a number into (``82.7185`` ->
+``82_7185``, ``1.5`` -> ``\x0b.5``), so they are refused, not read as another value. A record
+that runs over several lines (a quoted field holding a line end: an unclosed ``"``) is
+refused too: it would swallow the rows after it.
+
+A last line without a line end is read like any other (RFC 4180 allows it and the spec
+asks for no line end; editors save files so). A file cut short while being written is
+therefore refused only where the cut shows: a last row with too few fields (its error says
+that the file may have been cut short), or a value that no longer parses; a cut inside
+the last field of the last line that leaves a valid number (``82.7185`` -> ``82.7``)
+cannot be told from a shorter number.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
+import re
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -31,6 +47,22 @@ def _current_umask() -> int:
 _UMASK = _current_umask()
 
 _NAN_TOKENS = {"", "nan", "NaN", "NAN", "na", "NA", "null", "None"}
+
+#: A number as the spec's files write it (ASCII, no digit separators), spaces or tabs
+#: around it.
+_NUMBER = re.compile(r"[ \t]*[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf(?:inity)?|nan)"
+                     r"[ \t]*", re.IGNORECASE | re.ASCII)
+#: What float() takes but a number cell must not hold: digit separators, non-ASCII (digits
+#: of other scripts, Unicode spaces), control characters (float() strips them as blanks).
+_NOT_IN_NUMBERS = re.compile(r"[^\t -^`-~]")  # "_" is the one between "^" and "`"
+
+#: Integers from this on are not all exact as floats (the cells are parsed as floats).
+_INT_LIMIT = 2**53
+
+
+def is_number(text: str) -> bool:
+    """Whether a cell is a number in the spec's files (what the readers parse as one)."""
+    return _NUMBER.fullmatch(text) is not None
 
 
 @dataclass(frozen=True)
@@ -78,24 +110,23 @@ class CsvTable:
 
 def _parse_float(path: Path, name: str, cells: list[str], lines: np.ndarray,
                  allow_nan: bool) -> np.ndarray:
-    try:
-        values = np.array(cells, dtype=float) if cells else np.zeros(0)
-        fast_ok = True
-    except ValueError:
-        fast_ok = False
+    fast_ok = _NOT_IN_NUMBERS.search("".join(cells)) is None  # else float() is too lenient
+    if fast_ok:
+        try:
+            values = np.array(cells, dtype=float) if cells else np.zeros(0)
+        except ValueError:
+            fast_ok = False
     if not fast_ok:
         values = np.empty(len(cells))
         for i, cell in enumerate(cells):
-            s = cell.strip()
+            s = cell.strip(" \t")
             if s in _NAN_TOKENS:
                 values[i] = math.nan
                 continue
-            try:
-                values[i] = float(s)
-            except ValueError:
+            if not is_number(s):
                 raise InputFileError(
-                    path, f"column '{name}': {cell!r} is not a number", int(lines[i])
-                ) from None
+                    path, f"column '{name}': {cell!r} is not a number", int(lines[i]))
+            values[i] = float(s)
     if not allow_nan:
         bad = ~np.isfinite(values)
         if bad.any():
@@ -110,6 +141,11 @@ def _parse_float(path: Path, name: str, cells: list[str], lines: np.ndarray,
 
 def _parse_int(path: Path, name: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
     values = _parse_float(path, name, cells, lines, allow_nan=False)
+    big = np.abs(values) >= _INT_LIMIT
+    if big.any():
+        i = int(np.argmax(big))
+        raise InputFileError(path, f"column '{name}': {cells[i]!r} is too large for an "
+                                   "integer", int(lines[i]))
     frac = values != np.round(values)
     if frac.any():
         i = int(np.argmax(frac))
@@ -137,14 +173,30 @@ def read_csv_columns(path: str | Path, schema: Sequence[Column], *,
     path = Path(path)
     if not path.is_file():
         raise InputFileError(path, f"{what} file not found")
+    raw = path.read_bytes()
     try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            rows = list(csv.reader(f))
+        text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        raise InputFileError(path, f"not a UTF-8 text file ({e.reason})") from None
+        raise InputFileError(path, f"not a UTF-8 text file ({e.reason} at byte {e.start})",
+                             raw.count(b"\n", 0, e.start) + 1) from None
+    # Records with the line each starts on; blank lines dropped.
+    reader = csv.reader(io.StringIO(text, newline=""))
+    start = 1
+    try:
+        if '"' in text:  # a quoted field may hold a line end: one record, several lines
+            rows = []
+            for r in reader:
+                if reader.line_num != start:
+                    raise InputFileError(path, f"a quoted field runs over lines {start}-"
+                                               f"{reader.line_num} (an unclosed '\"'?)",
+                                         start)
+                rows.append(r)
+                start = reader.line_num + 1
+        else:  # one record per line
+            rows = list(reader)
     except csv.Error as e:
-        raise InputFileError(path, f"not a valid CSV file ({e})") from None
-    # Drop blank lines but remember line numbers.
+        raise InputFileError(path, f"not a valid CSV file ({e})",
+                             reader.line_num or None) from None
     numbered = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)]
     if not numbered:
         raise InputFileError(path, f"empty file: expected a header and {what} rows")
@@ -169,7 +221,10 @@ def read_csv_columns(path: str | Path, schema: Sequence[Column], *,
     ncol = len(header)
     for line, r in body:
         if len(r) != ncol:
-            raise InputFileError(path, f"row has {len(r)} fields, header has {ncol}", line)
+            cut = line == body[-1][0] and len(r) < ncol and not text.endswith(("\n", "\r"))
+            raise InputFileError(path, f"row has {len(r)} fields, header has {ncol}" + (
+                " (the last line has no line end: the file may have been cut short)"
+                if cut else ""), line)
     lines = np.array([line for line, _ in body], dtype=np.int64)
     by_name = {h: [r[k] for _, r in body] for k, h in enumerate(header)}
     n = len(body)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from optincam.geometry.camera import CameraModel
 from optincam.io.errors import InputFileError
+from optincam.io.jsonio import read_camera
 from optincam.io.tables import Detections, Frames, UwbReadings
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -71,7 +72,7 @@ def load_recording(folder: str | Path, *, need_video: bool = False) -> Recording
         raise InputFileError(folder, "recording folder not found")
     uwb = UwbReadings.from_csv(folder / "uwb.csv")
     frames = Frames.from_csv(folder / "frames.csv")
-    camera = CameraModel.from_json(folder / "camera.json")
+    camera = read_camera(folder / "camera.json")
     video = find_video(folder)
     det_path = folder / "detections.csv"
     detections = Detections.from_csv(det_path) if det_path.is_file() else None

@@ -15,7 +15,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from optincam.io.csvio import Column, read_csv_columns, write_csv_columns
+from optincam.io.csvio import Column, is_number, read_csv_columns, write_csv_columns
 from optincam.io.errors import InputFileError
 
 T = TypeVar("T", bound="Table")
@@ -96,14 +96,6 @@ class Table:
 
 
 # --------------------------------------------------------------------------- uwb.csv
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 @dataclass(frozen=True)
@@ -223,7 +215,7 @@ class UwbReadings(Table):
             if v.dtype.kind == "f":
                 continue
             cells = np.asarray(v, object).astype(str)
-            num = np.array([_is_number(x) for x in cells.tolist()])
+            num = np.array([is_number(x) for x in cells.tolist()])
             blank = np.isin(cells, ("", "nan", "NaN"))
             if num.any() and not (num | blank).all():
                 i = int(np.argmax(~(num | blank)))
