@@ -186,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
     from optincam.io.devices import cli as uwb_cli
 
     uwb_cli.add_parser(sub)
+
+    from optincam.io import importer_cli
+
+    importer_cli.add_parser(sub)
     return p
 
 
