@@ -105,9 +105,11 @@ def run(rec: Path, out: Path, kind: str) -> tuple[str, str]:
     """Run ``optincam run`` on ``rec`` into ``out``; the outcome and the last stderr line."""
     cmd = [OPTINCAM, "run", str(rec), "--calibration",
            str(rec / "calibration_true.json"), "--out", str(out), "--quiet"]
-    limit = None
-    if kind == "disk_full":
-        def limit() -> None:  # noqa: E306
+    def limit() -> None:
+        # SIGINT as a terminal delivers it (a background job of a non-interactive shell
+        # inherits it ignored, and Python keeps ignoring it)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        if kind == "disk_full":
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a kill
             resource.setrlimit(resource.RLIMIT_FSIZE, (256 * 1024, 256 * 1024))
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -64,7 +64,13 @@ def test_uwb_faults_complete_without_new_wrong_reveals(recording, clean, tmp_pat
     assert not list(out.glob(".optincam-run-*"))
 
 
-def _run(rec, out, preexec=None):
+def _interruptible():
+    """SIGINT as a terminal delivers it: a process started in the background of a
+    non-interactive shell (CI) inherits SIGINT ignored, and Python then keeps ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _run(rec, out, preexec=_interruptible):
     return subprocess.Popen([OPTINCAM, "run", str(rec), "--calibration",
                              str(rec / "calibration_true.json"), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -91,6 +97,7 @@ def test_a_full_disk_is_a_clear_error_and_keeps_nothing(recording, tmp_path):
     import resource
 
     def limit():
+        _interruptible()
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
 
