@@ -74,6 +74,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     result = run_recording(args.recording, args.calibration, args.out, online=args.online,
                            detector_path=args.detector, config=config,
                            write_video=not args.no_video, progress=Progress(args.quiet))
+    if args.events:
+        from optincam.io.events import write_events
+
+        write_events(result.identities, args.events)
     s = result.summary
     for note in s.get("warnings", []):
         print(f"optincam run: warning: {note}", file=sys.stderr)
@@ -83,7 +87,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"run ({s['mode']}): {c['frames']} frames, {c['tags']} tags, {c['tracklets']} "
           f"tracklets{links}, {c['revealed_tracklets']} revealed; "
           f"{s['timings_s']['total']:.2f} s "
-          f"({s['fps_total']} fps) -> {result.out_dir}")
+          f"({s['fps_total']} fps) -> {result.out_dir}",
+          file=sys.stderr if args.events == "-" else sys.stdout)  # stdout: the events
     return 0
 
 
@@ -169,6 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: built from pixels no detected person covers)")
     r.add_argument("--opt-out", action="store_true",
                    help="mask the tagged people and show everyone else")
+    r.add_argument("--events", metavar="FILE|-", default=None,
+                   help="also write every identity row as a JSON line (frame, t_s, "
+                        "track_id, revealed, tag_id, confidence, xyxy) to FILE, or to "
+                        "standard output with -")
     r.add_argument("--no-video", action="store_true", help="skip masked.mp4")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=_cmd_run)
@@ -190,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     from optincam.io import importer_cli
 
     importer_cli.add_parser(sub)
+
     return p
 
 
