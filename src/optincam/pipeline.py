@@ -27,7 +27,7 @@ from optincam import __version__
 from optincam.config import RunConfig, to_dict
 from optincam.io.calibration import Calibration
 from optincam.io.csvio import write_text_atomic
-from optincam.io.errors import InputFileError
+from optincam.io.errors import DetectorError, InputFileError
 from optincam.io.recording import Recording, file_sha256, load_recording
 from optincam.io.tables import Detections, Frames, Identities, TagTracks, Tracklets
 
@@ -798,7 +798,11 @@ def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
     t0 = time.perf_counter()
     for row, f, img in _prefetched(read_video_frames(video_path, frames)):
         t1 = time.perf_counter()
-        d = detector.detect(img, f)
+        try:
+            d = detector.detect(img, f)
+        except Exception as e:  # noqa: BLE001 (any detector's failure, named)
+            raise DetectorError(f"the detector failed on frame {f} (row {row} of "
+                                f"frames.csv): {type(e).__name__}: {e}") from e
         t_det += time.perf_counter() - t1
         if len(d):
             parts.append(d)

@@ -155,3 +155,28 @@ def test_runs_that_cannot_show_anyone_say_so_in_run_json(recording, tmp_path):
                  "--no-video"]) == 0
     notes = json.loads((out2 / "run.json").read_text())["warnings"]
     assert not any("almost nobody" in n or "never in the camera" in n for n in notes)
+
+
+def test_a_detector_raising_on_one_frame_stops_the_run_naming_the_frame(
+        recording, tmp_path, monkeypatch, capsys):
+    """The run stops with exit 2 and a message naming the frame (a frame silently left
+    without detections would lose whoever it showed), and keeps nothing."""
+    from optincam.io.tables import Detections
+    from optincam.vision import detectors
+
+    class Flaky:
+        def detect(self, image, frame):
+            if frame == 7:
+                raise RuntimeError("CUDA out of memory")
+            return Detections.empty()
+
+    monkeypatch.setattr(detectors, "load_detector", lambda *a, **k: Flaky())
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    (rec / "detections.csv").unlink()  # so that the run runs its detector on the video
+    out = tmp_path / "run"
+    assert main(["run", str(rec), "--calibration", str(rec / "calibration_true.json"),
+                 "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "the detector failed on frame 7" in err and "CUDA out of memory" in err
+    assert not out.exists() or not any(out.iterdir())

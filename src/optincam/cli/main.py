@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from optincam import __version__
-from optincam.io.errors import InputFileError
+from optincam.io.errors import DetectorError, InputFileError
 
 
 class Progress:
@@ -214,6 +214,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"optincam {args.command}: error: {e}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError) as e:
+        print(f"optincam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except DetectorError as e:
         print(f"optincam {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a full disk, a file over a size limit, a device gone

@@ -27,3 +27,8 @@ class InputFileError(ValueError):
     def __reduce__(self) -> tuple:
         """Picklable (errors cross process pools) with its path, problem and line."""
         return (type(self), (self.path, self.problem, self.line))
+
+
+class DetectorError(RuntimeError):
+    """The person detector raised on a frame: the run stops (a frame without detections
+    would silently lose whoever it showed), naming the frame."""
