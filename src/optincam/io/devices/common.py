@@ -107,6 +107,15 @@ def fail(path: Path, problem: str, line: int | None = None,
     return InputFileError(path, problem, line)
 
 
+def decode_text(path: Path, data: bytes) -> str:
+    """``data`` as UTF-8 text; a byte that is not UTF-8 is an error naming its line."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise fail(path, f"not a text log: byte offset {e.start} is not UTF-8",
+                   data.count(b"\n", 0, e.start) + 1) from None
+
+
 def text_lines(text: str) -> list[str]:
     """The lines of ``text``, split at ``\\n`` only (as line numbers count them), ``\\r`` cut."""
     return [s.rstrip("\r") for s in text.split("\n")]
@@ -121,6 +130,8 @@ def parse_host_time(text: str) -> float | None:
     from datetime import datetime, time, timezone
 
     t = text.strip().strip("[]")
+    if not t.isascii() or "_" in t:  # float() and fromisoformat() read 1_2.5 as 12.5
+        return None
     try:
         v = float(t)
     except ValueError:

@@ -120,7 +120,7 @@ def split_binary(path: Path, data: bytes) -> Iterator[tuple[Packet, int]]:
 
 
 _HOST_TIME = re.compile(r"^([^\s,]*[.:][^\s,]*)[\s,]+(.*)$")
-_NOT_HEX = re.compile(r"[^0-9A-Fa-f\s]")
+_NOT_HEX = re.compile(r"[^0-9A-Fa-f\s]", re.ASCII)  # U+2028 etc. are no separators
 
 
 def hex_line_packet(path: Path, text: str, line: int, host_t_s: float = NAN
@@ -136,7 +136,7 @@ def hex_line_packet(path: Path, text: str, line: int, host_t_s: float = NAN
     if bad:
         raise fail(path, f"not a hex UCI packet line: {bad.group(0)!r} is not a hex digit",
                    line)
-    digits = re.sub(r"\s", "", text)
+    digits = re.sub(r"\s", "", text, flags=re.ASCII)
     if len(digits) % 2:
         raise fail(path, f"odd number of hex digits ({len(digits)}): a byte is cut", line)
     b = bytes.fromhex(digits)

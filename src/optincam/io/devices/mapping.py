@@ -33,10 +33,19 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
+import sys
 from pathlib import Path
 from typing import Any
 
-from optincam.io.devices.common import NAN, Measurement, ReadOptions, apply_aoa_mode, fail
+from optincam.io.devices.common import (
+    NAN,
+    Measurement,
+    ReadOptions,
+    apply_aoa_mode,
+    decode_text,
+    fail,
+)
 from optincam.io.devices.common import parse_host_time as _iso_time
 from optincam.io.errors import InputFileError
 
@@ -44,6 +53,10 @@ __all__ = ["Mapping", "read"]
 
 CORE = ("tag_id", "range_m", "azimuth_deg", "elevation_deg", "status")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "iso": None}
+#: A number as a text cell may spell it: ASCII decimal, or inf / nan (no ``1_0``, no
+#: non-ASCII digits, which Python's float() would also read).
+_NUMBER = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf(?:inity)?|nan)",
+                     re.IGNORECASE)
 
 
 class Mapping:
@@ -52,11 +65,15 @@ class Mapping:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
-            d = json.loads(self.path.read_text(encoding="utf-8"))
+            text = decode_text(self.path, self.path.read_bytes())
         except FileNotFoundError:
             raise InputFileError(self.path, "mapping file not found") from None
+        try:
+            d = json.loads(text)
         except json.JSONDecodeError as e:
             raise InputFileError(self.path, f"not JSON: {e.msg}", e.lineno) from None
+        except (ValueError, RecursionError) as e:  # a 5000-digit number, [[[[...
+            raise InputFileError(self.path, f"not JSON: {e}") from None
         if not isinstance(d, dict):
             raise self.error("must be a JSON object")
         cols = d.get("columns")
@@ -77,8 +94,12 @@ class Mapping:
         if dup:
             raise self.error(f"'columns' maps several source columns to {sorted(dup)}")
         self.scale: dict[str, float] = {}
-        for k, v in (d.get("scale") or {}).items():
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
+        scale = d.get("scale") or {}
+        if not isinstance(scale, dict):
+            raise self.error("'scale' must map source column names to factors")
+        for k, v in scale.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
+                    not abs(v) <= sys.float_info.max:  # NaN, inf, an int beyond float
                 raise self.error(f"'scale' of {k!r} must be a number")
             self.scale[k] = float(v)
         self.angles = d.get("angles", "deg")
@@ -93,7 +114,7 @@ class Mapping:
             if spec is None:
                 continue
             if not isinstance(spec, dict) or not isinstance(spec.get("column"), str) or \
-                    spec.get("unit") not in TIME_UNITS:
+                    not isinstance(spec.get("unit"), str) or spec["unit"] not in TIME_UNITS:
                 raise self.error(f"{clock!r} must be {{\"column\": NAME, \"unit\": one of "
                                  f"{', '.join(TIME_UNITS)}}}")
             self.times[clock] = (spec["column"], TIME_UNITS[spec["unit"]])
@@ -111,32 +132,41 @@ class Mapping:
 
 def _rows(path: Path, kind: str) -> list[tuple[int, dict[str, Any]]]:
     """(line, {column: value}) of each data row."""
-    text = path.read_text(encoding="utf-8")
+    text = decode_text(path, path.read_bytes())
+    # lines end at \n, \r\n or \r (not at \f, \x1c, \x85, U+2028 as str.splitlines has it)
+    lines = re.split(r"\r\n|\r|\n", text)
     out: list[tuple[int, dict[str, Any]]] = []
     if kind == "jsonl":
-        for i, line in enumerate(text.splitlines(), start=1):
+        for i, line in enumerate(lines, start=1):
             if not line.strip():
                 continue
             try:
                 obj = json.loads(line)
             except json.JSONDecodeError as e:
                 raise fail(path, f"not a JSON object: {e.msg} (column {e.colno})", i) from None
+            except (ValueError, RecursionError) as e:  # a 5000-digit number, [[[[...
+                raise fail(path, f"not a JSON object: {e}", i) from None
             if not isinstance(obj, dict):
                 raise fail(path, "not a JSON object", i)
             out.append((i, obj))
         return out
-    reader = csv.reader(text.splitlines())
-    header = next(reader, None)
-    if header is None:
-        raise fail(path, "empty file: no header")
-    header = [h.strip() for h in header]
-    for row in reader:
-        i = reader.line_num
-        if not any(c.strip() for c in row):
-            continue
-        if len(row) != len(header):
-            raise fail(path, f"{len(row)} fields, the header has {len(header)}", i)
-        out.append((i, dict(zip(header, row, strict=True))))
+    if lines and lines[-1] == "":
+        lines.pop()
+    reader = csv.reader(lines)
+    try:
+        header = next(reader, None)
+        if header is None:
+            raise fail(path, "empty file: no header")
+        header = [h.strip() for h in header]
+        for row in reader:
+            i = reader.line_num
+            if not any(c.strip() for c in row):
+                continue
+            if len(row) != len(header):
+                raise fail(path, f"{len(row)} fields, the header has {len(header)}", i)
+            out.append((i, dict(zip(header, row, strict=True))))
+    except csv.Error as e:  # a field over csv's size limit, a lone \r in a field
+        raise fail(path, f"not CSV: {e}", reader.line_num or 1) from None
     return out
 
 
@@ -145,14 +175,15 @@ def _num(path: Path, col: str, v: Any, line: int, allow_empty: bool) -> float:
         if allow_empty:
             return NAN
         raise fail(path, f"column '{col}': empty value", line)
-    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-        raise fail(path, f"column '{col}': {v!r} is not a number", line)
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)) or \
+            (isinstance(v, str) and not _NUMBER.fullmatch(v.strip(" \t"))):
+        raise fail(path, f"column '{col}': {v!r:.40} is not a number", line)
     try:
         x = float(v)
-    except ValueError:
-        raise fail(path, f"column '{col}': {v!r} is not a number", line) from None
-    if not math.isfinite(x) and not allow_empty:
-        raise fail(path, f"column '{col}': {v!r} is not finite", line)
+    except OverflowError:  # a JSON integer beyond float's range
+        raise fail(path, f"column '{col}': {v!r:.40} is not finite", line) from None
+    if math.isinf(x) or (x != x and not allow_empty):  # NaN: not reported, where allowed
+        raise fail(path, f"column '{col}': {v!r:.40} is not finite", line)
     return x
 
 

@@ -35,6 +35,7 @@ from optincam.io.devices.common import (
     NAN,
     Measurement,
     ReadOptions,
+    decode_text,
     fail,
     parse_host_time,
     text_lines,
@@ -50,10 +51,7 @@ def read(path: str | Path, options: ReadOptions | None = None) -> list[Measureme
     """The measurements of an NXP demo log (see the module doc)."""
     path = Path(path)
     options = options or ReadOptions()
-    try:
-        lines = text_lines(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise fail(path, f"not a text log: byte offset {e.start} is not UTF-8") from None
+    lines = text_lines(decode_text(path, path.read_bytes()))
     hits = [(i, m) for i, line in enumerate(lines, start=1) if (m := _RX.match(line))]
     if any(m.group("mod") == "TMLUWB" for _, m in hits):
         hits = [(i, m) for i, m in hits if m.group("mod") == "TMLUWB"]

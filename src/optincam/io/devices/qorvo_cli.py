@@ -35,6 +35,7 @@ the firmware prints at start. Host time: a timestamp the capture tool wrote befo
 from __future__ import annotations
 
 import bisect
+import math
 import re
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from optincam.io.devices.common import (
     Measurement,
     ReadOptions,
     apply_aoa_mode,
+    decode_text,
     fail,
     parse_host_time,
     text_lines,
@@ -51,8 +53,8 @@ from optincam.io.devices.common import (
 __all__ = ["read"]
 
 START = "SESSION_INFO_NTF:"
-_HEAD = re.compile(r"^\s*\{\s*session_handle=(\d+),\s*sequence_number=(\d+),\s*"
-                   r"block_index=(\d+),\s*n_measurements=(\d+)")
+_HEAD = re.compile(r"^\s*\{\s*session_handle=([0-9]+),\s*sequence_number=([0-9]+),\s*"
+                   r"block_index=([0-9]+),\s*n_measurements=([0-9]+)")
 _MEAS = re.compile(r"\[\s*(mac_address=(?:[^\[\]]|\[[^\[\]]*\])*)\]")  # [cm], [dBm] inside
 _DURATION = re.compile(r"RANGING_DURATION\s*\[ms\]\s*:\s*([0-9.]+)")
 _FLOATS = {"distance[cm]": "distance_cm", "loc_az": "loc_az", "loc_el": "loc_el",
@@ -60,11 +62,19 @@ _FLOATS = {"distance[cm]": "distance_cm", "loc_az": "loc_az", "loc_el": "loc_el"
            "rmt_el": "rmt_el", "RSSI[dBm]": "rssi_dbm"}
 
 
+#: A number as printf writes it (nan: not measured); not Python's float() syntax, which
+#: also reads ``1_0`` as 10 and non-ASCII digits.
+_NUMBER = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|nan)",
+                     re.IGNORECASE)
+
+
 def _number(path: Path, key: str, value: str, line: int) -> float:
-    try:
-        return float(value)
-    except ValueError:
-        raise fail(path, f"{key}={value!r} is not a number", line) from None
+    if not _NUMBER.fullmatch(value):
+        raise fail(path, f"{key}={value!r:.40} is not a number", line)
+    x = float(value)
+    if math.isinf(x):
+        raise fail(path, f"{key}={value!r:.40} is not finite", line)
+    return x
 
 
 def _measurement(path: Path, body: str, line: int, sensor_t: float, host_t: float,
@@ -111,9 +121,20 @@ def _record(path: Path, text: str, starts: list[int], lines: list[int], block_ms
     if head is None:
         raise fail(path, "SESSION_INFO_NTF without '{session_handle=.., sequence_number=.., "
                    "block_index=.., n_measurements=..'", lines[0])
+    if "session_handle=" in text[head.end():]:  # "}" and line end lost between two
+        raise fail(path, "SESSION_INFO_NTF runs into the next one (a second "
+                   "'session_handle=' before its closing '}')", lines[0])
+    if any(len(g) > 10 for g in head.groups()):  # the firmware prints u32 values
+        raise fail(path, "SESSION_INFO_NTF: a header value of more than 10 digits (the "
+                   "firmware prints 32-bit counters)", lines[0])
     session, seq, block, n = (int(g) for g in head.groups())
     sensor_t = block * block_ms / 1000.0 if block_ms == block_ms else NAN
     found = list(_MEAS.finditer(text, head.end()))
+    for a, b in zip(found, found[1:], strict=False):
+        between = text[a.end():b.start()]
+        if between.strip(" \t\r\n;,"):  # e.g. the head of a next record, damaged
+            raise fail(path, f"SESSION_INFO_NTF: {between.strip()[:40]!r} between two "
+                       "measurements", line_at(a.end()))
     if len(found) != n:
         raise fail(path, f"SESSION_INFO_NTF says n_measurements={n} but holds {len(found)} "
                    "measurement(s)", lines[0])
@@ -130,10 +151,7 @@ def read(path: str | Path, options: ReadOptions | None = None) -> list[Measureme
     """The measurements of a ``qorvo-cli`` log (see the module doc)."""
     path = Path(path)
     options = options or ReadOptions()
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise fail(path, f"not a text log: byte offset {e.start} is not UTF-8") from None
+    text = decode_text(path, path.read_bytes())
     lines = text_lines(text)  # a lone \r (the firmware's "\r\n\r [") ends no line
     block_ms = NAN if options.block_ms is None else float(options.block_ms)
     out: list[Measurement] = []
