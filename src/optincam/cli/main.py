@@ -200,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     importer_cli.add_parser(sub)
 
+    from optincam import batch_cli
+
+    batch_cli.add_parser(sub)
     return p
 
 
