@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     n = online.summary["counts"]["frames"]
     t = online.summary["timings_s"]
     print(f"pets_end_to_end_fps: {n / wall:.2f}")
+    print(f"e2e_fps_online: {n / wall:.2f}")  # issue 26's name for the same figure
     for k in STAGES:
         if k in t:
             print(f"pets_online_{k}_s: {t[k]:.3f}")
