@@ -94,8 +94,8 @@ def _framed(images, oracle):  # noqa: ANN001, ANN202
 
 def masker(name: str, oracle: OracleSegmenter | None = None,  # noqa: ANN201
            model: str | None = None):
-    box = BoxMasker(dilate_frac=RunConfig().masking.dilate_frac,
-                    dilate_px=RunConfig().masking.dilate_px)
+    m = RunConfig().masking
+    box = BoxMasker(dilate_frac=m.dilate_frac, dilate_px=m.dilate_px)
     if name == "box":
         return box
     if name == "silhouette_oracle":

@@ -46,19 +46,12 @@ from optincam.evaluation.pixels import (
     SHOWN_MAX_DIFF,
     read_person_ids,
 )
+from optincam.masking.masker import decoded_frames
 from optincam.sim import SceneConfig, simulate
 
 
 def _decode(path: Path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        out.append(f)
-    cap.release()
-    return out
+    return list(decoded_frames(path))
 
 
 def _encode_decode(frames: list[np.ndarray], path: Path, fps: float) -> list[np.ndarray]:

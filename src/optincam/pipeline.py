@@ -33,7 +33,6 @@ from optincam.io.tables import Detections, Frames, Identities, TagTracks, Trackl
 
 if TYPE_CHECKING:
     from optincam.geometry.camera import CameraModel
-    from optincam.masking.masker import Masker
     from optincam.vision.detectors import Detector
     from optincam.vision.linking import LinkResult
     from optincam.vision.tracking import PersonTrackerConfig
@@ -557,6 +556,8 @@ def _run_stages(recording: Recording, calib: Calibration, nlos, out_dir: Path,  
     video_info: dict = {}
     if want_video:
         with timer.stage("masking"):
+            from optincam.masking.stage import write_masked_video
+
             video_info = write_masked_video(recording, identities, out_dir / "masked.mp4",
                                             config, store, progress)
         store = None  # the frames are no longer needed
@@ -734,36 +735,6 @@ class FrameStore:
         """True when every decoded frame is kept (masking needs no second decode)."""
         return self.frames is not None and self.rows_seen > 0
 
-    def background(self, band_rows: int = 32) -> np.ndarray:
-        """The per-pixel median of the sampled frames: the same image as
-        ``masking.background.video_background`` (the ``n // 2``-th order statistic of the
-        ``n`` samples, 0-based), found bit by bit from the top: the answer is the largest
-        value ``v`` with at most ``n // 2`` samples below it. Eight vectorised passes of
-        comparisons per band of rows, 3-5 times faster than partitioning across frames.
-
-        Raises:
-            OSError: No frame was decoded.
-        """
-        rows = [self.samples[r] for r in sorted(self.samples)]
-        if not rows:
-            raise OSError("no video frame could be decoded")
-        k = len(rows) // 2
-        if rows[0].dtype != np.uint8:
-            from optincam.masking.background import median_background
-
-            return median_background(rows)
-        count_dtype = np.uint8 if len(rows) < 256 else np.uint32
-        out = np.empty_like(rows[0])
-        for y0 in range(0, out.shape[0], band_rows):
-            band = np.stack([f[y0:y0 + band_rows] for f in rows])
-            value = np.zeros(band.shape[1:], np.uint8)
-            for bit in range(7, -1, -1):
-                cand = value | np.uint8(1 << bit)
-                below = (band < cand).sum(axis=0, dtype=count_dtype)
-                value = np.where(below <= k, cand, value)
-            out[y0:y0 + band_rows] = value
-        return out
-
 
 def decode_into(store: FrameStore, video_path: Path, frames: Frames) -> None:
     """Decode the video (in a reader thread) into ``store``."""
@@ -814,119 +785,3 @@ def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
         details["detect_s"] = t_det
         details["decode_wait_s"] = time.perf_counter() - t0 - t_det
     return Detections.concat(parts) if parts else Detections.empty()
-
-
-def make_masker(config: RunConfig) -> Masker:
-    """The compositor ``config.masking`` asks for (``auto`` with silhouettes unavailable:
-    the box masker, with a warning that ``run.json`` records).
-
-    Raises:
-        ValueError: ``mode`` is ``silhouette`` and the segmenter cannot be built.
-    """
-    from optincam.masking import BoxMasker
-    from optincam.masking.silhouette import (
-        SilhouetteMasker,
-        default_segmenter,
-        segmenter_unavailable_reason,
-    )
-
-    m = config.masking
-    box = BoxMasker(dilate_frac=m.dilate_frac, dilate_px=m.dilate_px)
-    if m.mode == "box" or m.opt_out:
-        return box
-    why = segmenter_unavailable_reason(m.silhouette_model)
-    if why is not None:
-        if m.mode == "silhouette":
-            raise ValueError(f"masking.mode silhouette: {why}")
-        warnings.warn(f"silhouette masking unavailable ({why}): whole boxes are revealed",
-                      stacklevel=2)
-        return box
-    return SilhouetteMasker(default_segmenter(m.silhouette_model), box=box)
-
-
-def write_masked_video(recording: Recording, identities: Identities, out_path: Path,
-                       config: RunConfig, store: FrameStore | None = None,
-                       progress: Progress | None = None) -> dict:
-    """Stage 4: ``masked.mp4`` (and ``background.png``), decoding the video at most once
-    more.
-
-    Frames kept by detection (``store``) are used as they are; otherwise the video is
-    decoded into a new store first. All frames in memory: they are composited from
-    memory; otherwise the video is decoded once more while compositing. The background
-    (for the ``background`` style) is the user's image or the kept samples' median, and
-    is written to ``background.png`` beside the video.
-
-    Returns:
-        :func:`optincam.masking.masker.write_masked`'s summary, ``background_s``,
-        ``decode_s``, ``frames_in_memory`` and ``masking_mode``.
-    """
-    from optincam.masking.masker import RevealPlan, decoded_frames, write_masked
-    from optincam.masking.styles import MaskStyle
-
-    assert recording.video_path is not None
-    m = config.masking
-    masker = make_masker(config)
-    style = MaskStyle(m.style)
-    t0 = time.perf_counter()
-    notes: dict = {}
-    decoded_here = store is None or store.rows_seen == 0
-    if decoded_here:
-        store = FrameStore(len(recording.frames), m.background_frames)
-        decode_into(store, recording.video_path, recording.frames)
-    t_decode = time.perf_counter() - t0 if decoded_here else 0.0
-    background = None
-    if style.uses_background:
-        if m.background_image is not None:
-            from optincam.masking.background import load_background
-
-            background = load_background(m.background_image)
-        else:
-            background, filled = clean_background(store, recording.frames, identities)
-            notes["background_filled_share"] = round(filled, 4)
-        write_image_atomic(out_path.parent / "background.png", background)
-    t_bg = time.perf_counter() - t0
-    images = store.frames if store.complete else \
-        decoded_frames(recording.video_path, len(recording.frames))
-    info = write_masked(images, recording.frames, out_path,
-                        RevealPlan(identities, m.opt_out), masker, background, style,
-                        None if progress is None else
-                        (lambda done, total: progress("masking", done / max(total, 1))))
-    # names within the run folder: the files are written into a staging folder first
-    info.update(video=out_path.name, frames_csv=Path(info["frames_csv"]).name)
-    info.update(background_s=t_bg, decode_s=t_decode, frames_in_memory=int(store.complete),
-                masking_mode="silhouette" if hasattr(masker, "segmenter") else "box", **notes)
-    return info
-
-
-def clean_background(store: FrameStore, frames: Frames, identities: Identities
-                     ) -> tuple[np.ndarray, float]:
-    """The background from the kept samples' pixels no tracked person covers
-    (:func:`optincam.masking.background.occupancy_median_background`; every identity
-    row's box, revealed or not, is a person), and the share of its pixels that had too few
-    free samples and were filled from their surroundings.
-    """
-    from optincam.masking.background import occupancy_median_background
-
-    rows = sorted(store.samples)
-    if not rows:
-        raise OSError("no video frame could be decoded")
-    order = np.argsort(identities.frame, kind="stable")
-    f = identities.frame[order]
-    xyxy = identities.xyxy[order]
-    boxes = []
-    for r in rows:
-        fr = int(frames.frame[r])
-        a, b = np.searchsorted(f, fr, "left"), np.searchsorted(f, fr, "right")
-        boxes.append(xyxy[a:b])
-    bg = occupancy_median_background([store.samples[r] for r in rows], boxes)
-    return bg.image, float(bg.filled.mean())
-
-
-def write_image_atomic(path: Path, image: np.ndarray) -> None:
-    """Write an image (format by suffix) through a temporary file in the same folder."""
-    import cv2
-
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    if not cv2.imwrite(str(tmp), image):
-        raise OSError(f"{path}: cannot write the image")
-    tmp.replace(path)

@@ -243,14 +243,7 @@ def test_masked_video_hides_unrevealed_people(recording, tmp_path):
     assert main(["run", str(recording), "--calibration",
                  str(recording / "calibration_true.json"), "--out", str(run), "--quiet"]) == 0
     ids = Identities.from_csv(run / "identities.csv")
-    cap = cv2.VideoCapture(str(run / "masked.mp4"))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(f.astype(np.int16))
-    cap.release()
+    frames = _video(run / "masked.mp4")
     bg = np.median(np.stack(frames[::3]), axis=0)
     for i in range(0, len(frames), 10):
         mask = np.ones(frames[i].shape[:2], bool)
@@ -470,15 +463,10 @@ def test_a_video_shorter_than_frames_csv_is_named_in_run_json(recording, tmp_pat
 
 
 def _video(path):
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        out.append(f.astype(np.int16))
-    cap.release()
-    return out
+    """Every frame of a video, as int16 (differences do not wrap)."""
+    from optincam.masking.masker import decoded_frames
+
+    return [f.astype(np.int16) for f in decoded_frames(path)]
 
 
 def test_masking_options_from_the_command_line(recording, tmp_path):

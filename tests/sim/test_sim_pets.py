@@ -212,6 +212,7 @@ def test_short_clip_runs_end_to_end_with_the_detector(tmp_path, monkeypatch):
     from optincam import pipeline
     from optincam.config import RunConfig
     from optincam.masking import render_masked
+    from optincam.masking.stage import make_masker
 
     rec = make_pets_recording(PETS, tmp_path / "rec", 2, np.random.default_rng(0),
                               max_frames=30)
@@ -227,7 +228,7 @@ def test_short_clip_runs_end_to_end_with_the_detector(tmp_path, monkeypatch):
     render_masked(rec / "video.avi", load_recording(rec).frames,
                   res.identities, tmp_path / "ref" / "masked.mp4",
                   background=tmp_path / "run" / "background.png",
-                  masker=pipeline.make_masker(RunConfig()))
+                  masker=make_masker(RunConfig()))
     ref = _decoded(tmp_path / "ref" / "masked.mp4")
     assert all(np.array_equal(a, b) for a, b in zip(ours, ref, strict=True))
     assert (tmp_path / "run" / "masked_frames.csv").read_text() == \

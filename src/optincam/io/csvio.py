@@ -60,6 +60,22 @@ _NOT_IN_NUMBERS = re.compile(r"[^\t -^`-~]")  # "_" is the one between "^" and "
 _INT_LIMIT = 2**53
 
 
+def read_utf8(path: Path, what: str) -> str:
+    """A text file's contents (UTF-8; a BOM is dropped).
+
+    Raises:
+        InputFileError: Missing file, or bytes that are not UTF-8 (with their line).
+    """
+    if not path.is_file():
+        raise InputFileError(path, f"{what} file not found")
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise InputFileError(path, f"not a UTF-8 text file ({e.reason} at byte {e.start})",
+                             raw.count(b"\n", 0, e.start) + 1) from None
+
+
 def is_number(text: str) -> bool:
     """Whether a cell is a number in the spec's files (what the readers parse as one)."""
     return _NUMBER.fullmatch(text) is not None
@@ -171,14 +187,7 @@ def read_csv_columns(path: str | Path, schema: Sequence[Column], *,
         InputFileError: Missing file, empty file, missing column, ragged row, bad value.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputFileError(path, f"{what} file not found")
-    raw = path.read_bytes()
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise InputFileError(path, f"not a UTF-8 text file ({e.reason} at byte {e.start})",
-                             raw.count(b"\n", 0, e.start) + 1) from None
+    text = read_utf8(path, what)
     # Records with the line each starts on; blank lines dropped.
     reader = csv.reader(io.StringIO(text, newline=""))
     start = 1

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from optincam.geometry.camera import CameraModel
+from optincam.io.csvio import read_utf8
 from optincam.io.errors import InputFileError
 
 CAMERA_KEYS = ("image_size", "K", "dist", "R", "t")
@@ -32,14 +33,7 @@ def read_json(path: str | Path, what: str) -> Any:
         InputFileError: Missing file, not UTF-8, not JSON (with the line), nested too deeply.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputFileError(path, f"{what} file not found")
-    raw = path.read_bytes()
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise InputFileError(path, f"not a UTF-8 text file ({e.reason} at byte {e.start})",
-                             raw.count(b"\n", 0, e.start) + 1) from None
+    text = read_utf8(path, what)
     try:
         return json.loads(text, parse_int=_parse_int)
     except json.JSONDecodeError as e:

@@ -217,24 +217,6 @@ class RevealPlan:
         return out, len(shown)
 
 
-def revealed_boxes_by_frame(identities: Identities, revealed: bool = True
-                            ) -> Callable[[int], np.ndarray]:
-    """A lookup ``frame -> (M, 4)`` of the revealed (or, with ``revealed=False``, the
-    masked) identity boxes in that frame."""
-    plan = RevealPlan(identities)
-
-    def lookup(frame: int) -> np.ndarray:
-        shown, _, hidden = plan.rows(frame)
-        return shown if revealed else hidden
-
-    return lookup
-
-
-def hidden_boxes_by_frame(identities: Identities) -> Callable[[int], np.ndarray]:
-    """A lookup ``frame -> (K, 4)`` of the masked identity boxes in that frame."""
-    return revealed_boxes_by_frame(identities, revealed=False)
-
-
 def open_writer(out_path: str | Path, fps: float, size_wh: tuple[int, int]
                 ) -> cv2.VideoWriter:
     """An ``mp4v`` writer (raises OSError if OpenCV cannot open it)."""
@@ -247,8 +229,9 @@ def open_writer(out_path: str | Path, fps: float, size_wh: tuple[int, int]
     return writer
 
 
-def decoded_frames(video_path: str | Path, n: int) -> Iterator[np.ndarray]:
-    """The first ``n`` frames of a video, decoded in order (fewer if it ends first).
+def decoded_frames(video_path: str | Path, n: int | None = None) -> Iterator[np.ndarray]:
+    """The first ``n`` frames of a video (None: all), decoded in order (fewer if it ends
+    first).
 
     Raises:
         OSError: The video cannot be opened.
@@ -257,11 +240,13 @@ def decoded_frames(video_path: str | Path, n: int) -> Iterator[np.ndarray]:
     if not cap.isOpened():
         raise OSError(f"{video_path}: cannot open video")
     try:
-        for _ in range(n):
+        k = 0
+        while n is None or k < n:
             ok, frame = cap.read()
             if not ok:
                 return
             yield frame
+            k += 1
     finally:
         cap.release()
 

@@ -104,6 +104,19 @@ def _quiet_stderr() -> Iterator[None]:
         os.close(saved)
 
 
+def _cut(src: np.ndarray, src_region: tuple[int, int, int, int], region: np.ndarray,
+         fill: object) -> np.ndarray:
+    """``src`` (covering ``src_region`` of the frame) cut to ``region`` (its shape, ``x0,
+    y0, x1, y1`` end exclusive), ``fill`` where ``src`` does not reach."""
+    x0, y0, x1, y1 = region.tolist()
+    out = np.full((max(y1 - y0, 0), max(x1 - x0, 0)), fill, src.dtype)
+    mx0, my0, mx1, my1 = src_region
+    ix0, iy0, ix1, iy1 = max(x0, mx0), max(y0, my0), min(x1, mx1), min(y1, my1)
+    if ix1 > ix0 and iy1 > iy0 and src.size:
+        out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = src[iy0 - my0:iy1 - my0, ix0 - mx0:ix1 - mx0]
+    return out
+
+
 def crop_transform(box: np.ndarray, crop_scale: float, size: int) -> tuple[np.ndarray, float]:
     """The (2, 3) affine map from frame pixels to the model's square crop of ``box``.
 
@@ -223,7 +236,6 @@ def default_segmenter(model_path: str | Path | None = None) -> PoseLiteSegmenter
 
 @dataclass
 class _Carried:
-    region: tuple[int, int, int, int]
     mask: np.ndarray
     area_per_px: float
     age: int
@@ -386,35 +398,20 @@ class SilhouetteMasker:
     def _logit_in_region(m: BoxMask, r: np.ndarray) -> np.ndarray:
         """The silhouette's logits (``+1 / -1`` for a mask without) cut to region ``r``;
         ``-inf`` where the mask's region does not reach."""
-        x0, y0, x1, y1 = r.tolist()
-        out = np.full((max(y1 - y0, 0), max(x1 - x0, 0)), -np.inf, np.float32)
-        mx0, my0, mx1, my1 = m.region
-        ix0, iy0, ix1, iy1 = max(x0, mx0), max(y0, my0), min(x1, mx1), min(y1, my1)
-        if ix1 <= ix0 or iy1 <= iy0 or m.mask.size == 0:
-            return out
         src = m.logit if m.logit is not None else \
             np.where(m.mask, np.float32(1), np.float32(-1))
-        out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = src[iy0 - my0:iy1 - my0, ix0 - mx0:ix1 - mx0]
-        return out
+        return _cut(src, m.region, r, np.float32(-np.inf))
 
     @staticmethod
     def _in_region(m: BoxMask, r: np.ndarray, grow: int) -> np.ndarray:
         """The silhouette ``m`` dilated by ``grow`` px, cut to region ``r`` (its shape)."""
-        x0, y0, x1, y1 = r.tolist()
-        out = np.zeros((max(y1 - y0, 0), max(x1 - x0, 0)), bool)
-        mx0, my0, mx1, my1 = m.region
-        ix0, iy0, ix1, iy1 = max(x0, mx0 - grow), max(y0, my0 - grow), min(x1, mx1 + grow), \
-            min(y1, my1 + grow)
-        if ix1 <= ix0 or iy1 <= iy0 or m.mask.size == 0:
-            return out
-        src = m.mask
-        if grow > 0:
+        src, (mx0, my0, mx1, my1) = m.mask, m.region
+        if grow > 0 and src.size:
             src = np.pad(src, grow)
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
             src = cv2.dilate(src.view(np.uint8), k).astype(bool)
-            mx0, my0 = mx0 - grow, my0 - grow
-        out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = src[iy0 - my0:iy1 - my0, ix0 - mx0:ix1 - mx0]
-        return out
+            mx0, my0, mx1, my1 = mx0 - grow, my0 - grow, mx1 + grow, my1 + grow
+        return _cut(src, (mx0, my0, mx1, my1), r, False)
 
     def _carry(self, track: int, r: np.ndarray, sil: np.ndarray) -> np.ndarray:
         """The track's silhouette for this frame: ``sil``, or the last accepted one scaled
@@ -429,5 +426,5 @@ class SilhouetteMasker:
                                   interpolation=cv2.INTER_NEAREST).astype(bool)
             return sil
         if sil.size:
-            self._last[track] = _Carried(tuple(r.tolist()), sil.copy(), share, 0)
+            self._last[track] = _Carried(sil.copy(), share, 0)
         return sil

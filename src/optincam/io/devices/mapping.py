@@ -38,6 +38,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from optincam.io.csvio import is_number
 from optincam.io.devices.common import (
     NAN,
     Measurement,
@@ -53,12 +54,6 @@ __all__ = ["Mapping", "read"]
 
 CORE = ("tag_id", "range_m", "azimuth_deg", "elevation_deg", "status")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "iso": None}
-#: A number as a text cell may spell it: ASCII decimal, or inf / nan (no ``1_0``, no
-#: non-ASCII digits, which Python's float() would also read).
-_NUMBER = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf(?:inity)?|nan)",
-                     re.IGNORECASE)
-
-
 class Mapping:
     """A parsed mapping file (see the module doc)."""
 
@@ -176,7 +171,7 @@ def _num(path: Path, col: str, v: Any, line: int, allow_empty: bool) -> float:
             return NAN
         raise fail(path, f"column '{col}': empty value", line)
     if isinstance(v, bool) or not isinstance(v, (int, float, str)) or \
-            (isinstance(v, str) and not _NUMBER.fullmatch(v.strip(" \t"))):
+            (isinstance(v, str) and not is_number(v)):
         raise fail(path, f"column '{col}': {v!r:.40} is not a number", line)
     try:
         x = float(v)
