@@ -179,6 +179,40 @@ class OnlineConfig:
                              f"{self.rescue_gate_chi2}")  # >= gate_chi2: KalmanTrackerParams
 
 
+@dataclass(frozen=True)
+class LiveConfig:
+    """``optincam live``'s own settings (the pipeline's are a :class:`RunConfig`).
+
+    Attributes:
+        history_s: How far back each decision looks: the tracklets, tag tracks and the
+            carrier model are recomputed over the last ``history_s`` at every tick. 30 s:
+            longer than the online matching window (``OnlineConfig.window_s``, 20 s) plus
+            the refine lag (2 s), so the carrier model sees as much of a track as the
+            rules matcher's window does; the cost grows with it (over 20 s of a 12-person
+            10 fps scene one tick's stages took about 0.15 s here).
+        tick_s: How often the due frames are decided, seconds: a frame leaves the session
+            between ``delay_s`` and ``delay_s + tick_s`` after it was taken. 0.5 s: twice
+            a second keeps the recomputation near a tenth of one core at the default
+            history (measured as above) and the added latency under a walking step.
+        segment_s: Length of each masked video segment, seconds: a crash loses at most
+            the segment being written. 10 s: a few hundred kilobytes per segment at the
+            simulator's resolution, few enough files for an hour (360).
+    """
+
+    history_s: float = 30.0
+    tick_s: float = 0.5
+    segment_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("history_s", "tick_s", "segment_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"live.{name} must be finite and positive, got {v}")
+        if self.tick_s > self.history_s:
+            raise ValueError(f"live.tick_s ({self.tick_s:g} s) must not exceed "
+                             f"live.history_s ({self.history_s:g} s)")
+
+
 #: The matchers ``RunConfig.matcher`` names.
 MATCHERS = ("model", "paper", "rules")
 

@@ -29,7 +29,7 @@ from optincam.io.calibration import Calibration
 from optincam.io.csvio import write_text_atomic
 from optincam.io.errors import DetectorError, InputFileError
 from optincam.io.recording import Recording, file_sha256, load_recording
-from optincam.io.tables import Detections, Frames, Identities, TagTracks, Tracklets
+from optincam.io.tables import Detections, Frames, Identities, TagTracks, Tracklets, UwbReadings
 
 if TYPE_CHECKING:
     from optincam.geometry.camera import CameraModel
@@ -94,6 +94,12 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
     extra columns are fixed-lag, over the output delay only (causal with that delay), and
     the refined ones over ``config.online.refine_lag_s`` (used by the matcher only once
     that lag has passed)."""
+    return track_readings(recording.uwb, calibration, config, nlos, online)
+
+
+def track_readings(readings: UwbReadings, calibration: Calibration, config: RunConfig,
+                   nlos=None, online: bool = False) -> TagTracks:  # noqa: ANN001
+    """:func:`make_tag_tracks` of a table of readings (``optincam live``'s window)."""
     from optincam.uwb import track_tags
 
     uwb = config.uwb
@@ -101,7 +107,7 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
         delay, refine = config.online.delay_s, config.online.refine_lag_s
         uwb = replace(uwb, smoother_lag_s=delay,
                       refine_lag_s=refine if refine is not None and refine > delay else None)
-    return track_tags(recording.uwb, calibration, uwb, nlos)
+    return track_tags(readings, calibration, uwb, nlos)
 
 
 def person_tracker_config(config: RunConfig, online: bool) -> PersonTrackerConfig:

@@ -1,4 +1,4 @@
-"""optincam: demo, simulate, calibrate, run, evaluate, camera, uwb.
+"""optincam: demo, simulate, calibrate, run, evaluate, camera, uwb, live.
 
 Each command is a thin wrapper over library functions; bad input ends with a one-line
 message naming the file, line and problem, and exit code 2.
@@ -203,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     from optincam import batch_cli
 
     batch_cli.add_parser(sub)
+
+    from optincam.live import cli as live_cli
+
+    live_cli.add_parser(sub)
     return p
 
 

@@ -386,29 +386,18 @@ def track_detections(detections: Detections, frames: Frames,
     Returns:
         Tracklets sorted by frame then track id (ground positions not yet made).
     """
-    tracker = PersonTracker(config, frame_rate_hz=_frame_rate(frames, config))
     saved = SavedDetections(detections)
-    keys, rows = [], []
     paired = [_pair_persons(saved.detect(None, f), config.pairing)
               for f in frames.frame.tolist()]
-    learn = config.pairing.learn_proportions
-    props = BodyProportions(config.pairing)
-    if learn and config.backfill:  # offline: the whole recording's proportions
+    props = None
+    if config.pairing.learn_proportions and config.backfill:  # offline: the whole recording's
+        props = BodyProportions(config.pairing)
         for pp in paired:
             props.add(pp)
-    confirmed_at: dict[int, float] = {}
-    image_iter = None
-    if images is not None and config.method == "kalman" \
-            and config.kalman.appearance_weight is not None:
-        appearance = appearance if appearance is not None else AppearanceConfig()
-        image_iter = iter(images)
+    builder = TrackletBuilder(config, _frame_rate(frames, config), appearance, props)
+    image_iter = iter(images) if images is not None and builder.uses_looks else None
     for f, t, pp in zip(frames.frame.tolist(), frames.t_s.tolist(), paired, strict=True):
-        if learn:
-            if not config.backfill:  # causal: the frames so far
-                props.add(pp)
-            pp = props.resynthesise(pp)
-        xyxy, sc, heads, syn = pp.xyxy, pp.score, pp.head_xyxy, pp.synthetic.astype(float)
-        looks = None
+        image = None
         if image_iter is not None:
             nxt = next(image_iter, None)
             if nxt is None:  # the video ended early (read_video_frames warned): motion
@@ -417,30 +406,102 @@ def track_detections(detections: Detections, frames: Frames,
                 if int(nxt[0]) != int(f):
                     raise ValueError(f"images out of step with the frames: image of frame "
                                      f"{nxt[0]} given for frame {f}")
-                looks = body_histograms(nxt[1], xyxy, appearance)
-        res = tracker._step(t, xyxy, sc, syn, heads, looks)
-        if len(tracker.key_to_id) > len(confirmed_at):
-            for k in list(tracker.key_to_id)[len(confirmed_at):]:
-                confirmed_at[int(k)] = float(t)
+                image = nxt[1]
+        builder.update(f, t, pp, image)
+    return builder.tracklets(frames)
+
+
+class TrackletBuilder:
+    """Frame-by-frame tracking whose rows become tracklets on demand: the loop of
+    :func:`track_detections`, and ``optincam live``'s tracker (one :meth:`update` per
+    frame, :meth:`tracklets` whenever the decisions are due, :meth:`forget` to bound the
+    rows kept).
+
+    With ``config.backfill`` False (online) a row carries its track's id only once the
+    track was confirmed within ``config.causal_delay_s`` of the row, and gaps are filled
+    only that far back: :meth:`tracklets` over the frames up to ``T`` gives, for every row
+    at most ``T - causal_delay_s``, what it gives over any longer input.
+
+    Args:
+        config: Tracking parameters.
+        frame_rate_hz: The frame rate (the OC-SORT tracker's buffer).
+        appearance: Histogram settings for the tracker's looks (defaults when None).
+        proportions: Person-to-head box proportions learnt beforehand (offline: the whole
+            recording's); None: learnt from the frames so far, where
+            ``config.pairing.learn_proportions``.
+    """
+
+    def __init__(self, config: PersonTrackerConfig, frame_rate_hz: float,
+                 appearance: AppearanceConfig | None = None,
+                 proportions: BodyProportions | None = None) -> None:
+        self.config = config
+        self.tracker = PersonTracker(config, frame_rate_hz=frame_rate_hz)
+        self.appearance = appearance if appearance is not None else AppearanceConfig()
+        self._learn = config.pairing.learn_proportions
+        self._causal_props = proportions is None
+        self._props = proportions if proportions is not None else BodyProportions(
+            config.pairing)
+        self._keys: list[np.ndarray] = []
+        self._rows: list[Tracklets] = []
+        self._confirmed_at: dict[int, float] = {}
+
+    @property
+    def uses_looks(self) -> bool:
+        """Whether :meth:`update` uses the frame's image (the Kalman tracker with an
+        ``appearance_weight``)."""
+        c = self.config
+        return c.method == "kalman" and c.kalman.appearance_weight is not None
+
+    def update(self, frame: int, t_s: float, persons: PairedPersons | Detections,
+               image: np.ndarray | None = None) -> None:
+        """Track one frame: its paired persons (or raw detections, paired here) and, for
+        the looks, its (H, W, 3) BGR image (None: motion alone)."""
+        pp = persons if isinstance(persons, PairedPersons) else \
+            _pair_persons(persons, self.config.pairing)
+        if self._learn:
+            if self._causal_props:
+                self._props.add(pp)
+            pp = self._props.resynthesise(pp)
+        xyxy, sc, heads, syn = pp.xyxy, pp.score, pp.head_xyxy, pp.synthetic.astype(float)
+        looks = body_histograms(image, xyxy, self.appearance) \
+            if image is not None and self.uses_looks else None
+        res = self.tracker._step(t_s, xyxy, sc, syn, heads, looks)
+        key_to_id = self.tracker.key_to_id
+        if len(key_to_id) > len(self._confirmed_at):
+            for k in list(key_to_id)[len(self._confirmed_at):]:
+                self._confirmed_at[int(k)] = float(t_s)
         m = res.key >= 0
         if m.any():
-            keys.append(res.key[m])
-            rows.append(_rows(f, t, res.track_id[m], xyxy[m], sc[m], heads[m], syn[m]))
-    if not rows:
-        return _empty_tracklets()
-    out = Tracklets.concat(rows)
-    key = np.concatenate(keys)
-    final = np.array([tracker.key_to_id.get(int(k), -1) for k in key], np.int64)
-    if not config.backfill:
-        # causal: a row carries its id only once known, within causal_delay_s
-        known = np.array([confirmed_at.get(int(k), math.inf) for k in key])
-        final = np.where(known <= out.t_s + config.causal_delay_s + 1e-9, final, -1)
-    out = _with_ids(out, final).select(final >= 0)
-    if config.interpolate_gaps_s > 0 and (config.backfill or config.causal_delay_s > 0):
-        limit = None if config.backfill else config.causal_delay_s
-        out = interpolate_gaps(out, frames, config.interpolate_gaps_s, limit)
-    order = np.lexsort((out.track_id, out.frame))
-    return out.select(order)
+            self._keys.append(res.key[m])
+            self._rows.append(_rows(frame, t_s, res.track_id[m], xyxy[m], sc[m], heads[m],
+                                    syn[m]))
+
+    def forget(self, before_t_s: float) -> None:
+        """Drop the rows of frames before ``before_t_s`` (their tracks go on)."""
+        keep = [i for i, r in enumerate(self._rows) if r.t_s[0] >= before_t_s]
+        self._rows = [self._rows[i] for i in keep]
+        self._keys = [self._keys[i] for i in keep]
+
+    def tracklets(self, frames: Frames) -> Tracklets:
+        """The rows so far as tracklets with their final ids (``frames``: those the rows
+        are in, for gap filling), sorted by frame then track id."""
+        config = self.config
+        if not self._rows:
+            return _empty_tracklets()
+        out = Tracklets.concat(self._rows)
+        key = np.concatenate(self._keys)
+        key_to_id = self.tracker.key_to_id
+        final = np.array([key_to_id.get(int(k), -1) for k in key], np.int64)
+        if not config.backfill:
+            # causal: a row carries its id only once known, within causal_delay_s
+            known = np.array([self._confirmed_at.get(int(k), math.inf) for k in key])
+            final = np.where(known <= out.t_s + config.causal_delay_s + 1e-9, final, -1)
+        out = _with_ids(out, final).select(final >= 0)
+        if config.interpolate_gaps_s > 0 and (config.backfill or config.causal_delay_s > 0):
+            limit = None if config.backfill else config.causal_delay_s
+            out = interpolate_gaps(out, frames, config.interpolate_gaps_s, limit)
+        order = np.lexsort((out.track_id, out.frame))
+        return out.select(order)
 
 
 def interpolate_gaps(tracklets: Tracklets, frames: Frames, max_gap_s: float,

@@ -1,0 +1,196 @@
+"""Frames in for ``optincam live``: a camera, a network stream or a video file, read in a
+thread and stamped on arrival.
+
+A camera (``0``, ``1``, ... or ``/dev/videoN``) or a stream (``rtsp://``, ``http://``) is
+read as fast as it delivers; each frame is stamped with the session clock when it
+arrives. Only the newest frame waits for the pipeline: when a newer one arrives before the
+pipeline took the last, the older is dropped and counted (``dropped``), so a slow
+pipeline shows fewer frames, never older ones.
+
+A video file is a replay: each frame keeps its presentation time in the file (seconds
+from its first frame, variable frame rates included). ``pace=True`` releases a frame when
+the session clock reaches its time (a camera played back at real rate, dropping as a
+camera would); ``pace=False`` hands over every frame, waiting for the pipeline (a
+recording re-run as fast as it goes, nothing dropped).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from optincam.io.errors import InputFileError
+
+#: How long a camera or stream may deliver nothing before the source gives up, seconds
+#: (a camera that is unplugged or a stream that stalls: the session ends with an error
+#: rather than waiting for ever; several seconds covers a stream's reconnection).
+STALL_TIMEOUT_S = 10.0
+
+
+@dataclass(frozen=True)
+class CapturedFrame:
+    """One frame as the pipeline receives it.
+
+    Attributes:
+        index: Frame number in arrival order (0, 1, ...; dropped frames keep theirs).
+        t_s: Session-clock time (device) or presentation time (file), seconds.
+        image: (H, W, 3) uint8 BGR.
+    """
+
+    index: int
+    t_s: float
+    image: np.ndarray
+
+
+def is_device(spec: str) -> bool:
+    """Whether ``spec`` names a camera or a stream (else a video file)."""
+    return spec.isdigit() or spec.startswith("/dev/video") or "://" in spec
+
+
+class FrameSource:
+    """Frames of a camera, a stream or a video file, read in a thread (module docstring).
+
+    Args:
+        spec: ``0`` (camera index), ``/dev/videoN``, ``rtsp://...`` / ``http://...``, or
+            a video file.
+        clock: The session clock, seconds (stamps device frames; paces file replays).
+        pace: A file is released at its frames' times (True) or handed over frame by frame
+            as the pipeline takes them (False). Devices are always live.
+
+    Raises:
+        InputFileError: A video file that does not exist or cannot be opened.
+        OSError: A camera or stream that cannot be opened.
+    """
+
+    def __init__(self, spec: str, clock: Callable[[], float], *, pace: bool = True) -> None:
+        import cv2
+
+        self.spec = spec
+        self.device = is_device(spec)
+        self.clock = clock
+        self.pace = pace or self.device
+        if not self.device and not Path(spec).is_file():
+            raise InputFileError(spec, "video file not found")
+        src: int | str = int(spec) if spec.isdigit() else spec
+        self._cap = cv2.VideoCapture(src)
+        if not self._cap.isOpened():
+            if self.device:
+                raise OSError(f"{spec}: cannot open the camera or stream")
+            raise InputFileError(spec, "cannot open the video (not a video OpenCV reads)")
+        fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        self.nominal_fps = fps if 0 < fps < 1000 else None
+        self.dropped = 0
+        self.captured = 0
+        self._slot: CapturedFrame | None = None
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._done = False
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ control
+    def start(self) -> None:
+        """Start the reader thread."""
+        self._thread = threading.Thread(target=self._run, name="optincam-frames",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and release the camera or file (idempotent)."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self._cap.release()
+
+    @property
+    def finished(self) -> bool:
+        """The file ended (or the source failed) and its last frame was taken."""
+        with self._cond:
+            return self._done and self._slot is None
+
+    @property
+    def error(self) -> BaseException | None:
+        """What stopped the reader thread, if anything went wrong."""
+        return self._error
+
+    def read(self, timeout_s: float = 0.5) -> CapturedFrame | None:
+        """The newest frame not yet taken, waiting up to ``timeout_s`` (None: none came).
+
+        Raises:
+            OSError: The camera or stream failed (stalled, unplugged).
+        """
+        with self._cond:
+            if self._slot is None and not self._done:
+                self._cond.wait(timeout_s)
+            fr, self._slot = self._slot, None
+            self._cond.notify_all()
+        if fr is None and self._error is not None:
+            raise self._error
+        return fr
+
+    # ------------------------------------------------------------------ thread
+    def _put(self, fr: CapturedFrame) -> bool:
+        """Hand ``fr`` over: live, replacing an untaken frame; unpaced, waiting until the
+        last was taken. False where the source is stopping."""
+        with self._cond:
+            if not self.pace:
+                while self._slot is not None and not self._stop.is_set():
+                    self._cond.wait(0.1)
+            elif self._slot is not None:
+                self.dropped += 1
+            if self._stop.is_set():
+                return False
+            self._slot = fr
+            self.captured += 1
+            self._cond.notify_all()
+        return True
+
+    def _wait_until(self, t_s: float) -> None:
+        while not self._stop.is_set():
+            left = t_s - self.clock()
+            if left <= 0:
+                return
+            self._stop.wait(min(left, 0.05))
+
+    def _run(self) -> None:
+        import cv2
+
+        index = 0
+        last_ok = time.monotonic()
+        t_first: float | None = None
+        try:
+            while not self._stop.is_set():
+                ok, image = self._cap.read()
+                if not ok:
+                    if not self.device:
+                        break  # the end of the file
+                    if time.monotonic() - last_ok > STALL_TIMEOUT_S:
+                        raise OSError(f"{self.spec}: no frame for {STALL_TIMEOUT_S:g} s "
+                                      "(camera unplugged or stream stalled)")
+                    self._stop.wait(0.01)
+                    continue
+                last_ok = time.monotonic()
+                if self.device:
+                    t = self.clock()
+                else:
+                    pos = float(self._cap.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+                    t_first = pos if t_first is None else t_first
+                    t = round(pos - t_first, 6)  # as frames.csv writes times
+                    if self.pace:
+                        self._wait_until(t)
+                if not self._put(CapturedFrame(index, float(t), image)):
+                    break
+                index += 1
+        except BaseException as e:  # noqa: BLE001 (re-raised by read())
+            self._error = e
+        finally:
+            with self._cond:
+                self._done = True
+                self._cond.notify_all()

@@ -1,0 +1,250 @@
+"""``optincam live``: capture, the online pipeline, segments, events and the live view, in
+one loop (:func:`run_live`).
+
+The main thread takes the newest frame (:class:`~optincam.live.frames.FrameSource`),
+the readings that arrived (:class:`~optincam.live.uwb_source.UwbSource`), and gives them
+to the :class:`~optincam.live.session.LiveSession`; each frame it decides is written to
+the current segment, sent to the live view and, as JSON lines, to the events stream.
+``live.json`` (the resolved configuration, counts, the time per stage) is rewritten at
+each segment's end and when the session stops, so a crash leaves it as of the last
+complete segment.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from optincam.config import LiveConfig, RunConfig, to_dict
+from optincam.io.calibration import Calibration
+from optincam.io.csvio import write_text_atomic
+from optincam.live.frames import FrameSource, is_device
+
+__all__ = ["LiveInputs", "run_live"]
+
+
+@dataclass(frozen=True)
+class LiveInputs:
+    """What ``optincam live`` reads.
+
+    Attributes:
+        camera: ``0`` / ``/dev/videoN`` / ``rtsp://...`` / a video file.
+        uwb: ``serial:PORT?format=F[&baud=B]`` / ``FILE[?format=F]``
+            (:func:`optincam.live.uwb_source.parse_uwb_spec`).
+        calibration: ``calibration.json``.
+        detector: ONNX detector (None: the default YOLOX-Nano).
+        detections: Saved detections of a replayed video (``detections.csv``, by frame
+            number) instead of a detector.
+        pace: Replay files at real rate (True) or as fast as the pipeline goes (False;
+            every input must then be a file).
+        duration_s: Stop after this much session time (None: at the end of the input or
+            when stopped).
+    """
+
+    camera: str
+    uwb: str
+    calibration: str | Path
+    detector: str | Path | None = None
+    detections: str | Path | None = None
+    pace: bool = True
+    duration_s: float | None = None
+
+
+@dataclass
+class _Clock:
+    """The session clock: real time since the start, or (unpaced replay) the time of the
+    latest frame taken."""
+
+    follow_frames: bool
+    t0: float = field(default_factory=time.monotonic)
+    frame_t: float = 0.0
+
+    def __call__(self) -> float:
+        return self.frame_t if self.follow_frames else time.monotonic() - self.t0
+
+
+def _detector(inputs: LiveInputs):  # noqa: ANN202 (a Detector)
+    from optincam.io.tables import Detections
+    from optincam.vision.detectors import SavedDetections, load_detector
+
+    if inputs.detections is not None:
+        return SavedDetections(Detections.from_csv(inputs.detections))
+    return load_detector(inputs.detector or "yolox_nano")
+
+
+def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None = None,
+             live: LiveConfig | None = None, *, serve: tuple[str, int] | None = None,
+             events: str | Path | None = None, stop: threading.Event | None = None,
+             on_view: Callable[[str], None] | None = None,
+             say: Callable[[str], None] | None = None) -> dict:
+    """Run a live session until the input ends, ``duration_s`` passes or ``stop`` is set.
+
+    Args:
+        inputs: The camera, the UWB device and the calibration.
+        out_dir: Output folder (``segments/``, ``identities.csv``, ``live.json``,
+            ``uwb_raw.log`` for a serial device).
+        config: The pipeline's settings (``online.delay_s``: the output delay).
+        live: The session's settings.
+        serve: ``(host, port)`` of the live view (None: no view).
+        events: A JSON-lines file (or ``-``: standard output) for every decided row.
+        stop: Set it to end the session cleanly (the CLI sets it on Ctrl-C / SIGTERM).
+        on_view: Called with the live view's address once it serves.
+        say: Progress lines.
+
+    Returns:
+        The summary written to ``live.json``.
+    """
+    from optincam.live.segments import SegmentWriter
+    from optincam.live.session import LiveSession
+    from optincam.live.uwb_source import UwbSource
+    from optincam.masking.stage import make_masker
+    from optincam.masking.styles import MaskStyle
+    from optincam.pipeline import load_nlos_detector
+
+    config = config or RunConfig()
+    live = live or LiveConfig()
+    stop = stop or threading.Event()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    devices = is_device(inputs.camera) or inputs.uwb.startswith("serial:")
+    if not inputs.pace and devices:
+        raise ValueError("--pace none replays files as fast as the pipeline goes: the "
+                         "camera and the UWB input must both be files")
+    calib = Calibration.from_json(inputs.calibration)
+    m = config.masking
+    background = None
+    if m.background_image is not None:
+        from optincam.masking.background import load_background
+
+        background = load_background(m.background_image)
+    clock = _Clock(follow_frames=not inputs.pace)
+    frames = FrameSource(inputs.camera, clock, pace=inputs.pace)
+    uwb = UwbSource(inputs.uwb, clock, raw_log=out / "uwb_raw.log"
+                    if inputs.uwb.startswith("serial:") else None)
+    session = LiveSession(calib, _detector(inputs), make_masker(config), MaskStyle(m.style),
+                          config, live, frames.nominal_fps, background,
+                          load_nlos_detector(calib))
+    writer = SegmentWriter(out, live.segment_s, frames.nominal_fps or 10.0)
+    view = None
+    if serve is not None:
+        from optincam.live.view import LiveView
+
+        view = LiveView(*serve)
+    summary: dict = {}
+    ev = _open_events(events)
+
+    def write_summary(status: str) -> None:
+        summary.clear()
+        summary.update(_summary(status, inputs, config, live, calib, frames, uwb, session,
+                                writer, clock))
+        write_text_atomic(out / "live.json", json.dumps(summary, indent=2, default=str))
+
+    status = "running"
+    try:
+        uwb.start()
+        frames.start()
+        clock.t0 = time.monotonic()
+        if view is not None:
+            view.start()
+            if on_view is not None:
+                on_view(view.url)
+        segments_done = 0
+        while not stop.is_set():
+            if inputs.duration_s is not None and clock() >= inputs.duration_s:
+                break
+            fr = frames.read(timeout_s=0.2)
+            if fr is None:
+                if frames.finished:
+                    break
+                continue
+            if not inputs.pace:
+                clock.frame_t = fr.t_s
+            session.add_readings(uwb.poll())
+            _deliver(session.add_frame(fr.index, fr.t_s, fr.image), writer, view, ev,
+                     session, frames)
+            if writer.n_segments > segments_done:
+                segments_done = writer.n_segments
+                write_summary("running")
+                if say is not None:
+                    say(f"segment {segments_done} written ({writer.frames_written} frames, "
+                        f"{frames.dropped} dropped)")
+        status = "stopped" if stop.is_set() else "ended"
+        session.add_readings(uwb.poll())
+        _deliver(session.finish(), writer, view, ev, session, frames)
+    except BaseException:
+        status = "failed"
+        raise
+    finally:
+        frames.stop()
+        uwb.stop()
+        if view is not None:
+            view.stop()
+        if ev is not None and ev.name != "<stdout>":
+            ev.close()
+        if status != "failed":
+            writer.close(out)
+        else:
+            writer.close_segment()  # the frames decided so far are kept
+        write_summary(status)
+    return summary
+
+
+def _deliver(emitted: list, writer, view, ev: TextIO | None,  # noqa: ANN001
+             session, frames: FrameSource) -> None:  # noqa: ANN001
+    from optincam.io.events import identity_events
+
+    for e in emitted:
+        writer.write(e.image, e.t_s, e.index, e.identities)
+        if ev is not None:
+            for item in identity_events(e.identities):
+                ev.write(json.dumps(item, allow_nan=False) + "\n")
+            ev.flush()
+        if view is not None:
+            st = dict(e.state)
+            st.update(fps=round(session.fps, 2), dropped_frames=frames.dropped,
+                      delay_s=session.delay_s,
+                      anchor_xy_m=[float(v) for v in session.calibration.anchor.position_m[:2]],
+                      camera_xy_m=[float(v) for v in
+                                   session.calibration.camera.centre_world_m[:2]])
+            view.publish(e.image, st)
+
+
+def _open_events(events: str | Path | None) -> TextIO | None:
+    import sys
+
+    if events is None:
+        return None
+    if str(events) == "-":
+        return sys.stdout
+    return open(events, "w", encoding="utf-8")  # noqa: SIM115 (closed by run_live)
+
+
+def _summary(status: str, inputs: LiveInputs, config: RunConfig, live: LiveConfig,
+             calib: Calibration, frames: FrameSource, uwb, session, writer,  # noqa: ANN001
+             clock: _Clock) -> dict:
+    from optincam import __version__
+
+    elapsed = clock()
+    return {
+        "optincam_version": __version__,
+        "status": status,
+        "inputs": {"camera": inputs.camera, "uwb": inputs.uwb,
+                   "calibration": str(inputs.calibration),
+                   "detector": str(inputs.detections or inputs.detector or "yolox_nano"),
+                   "pace": "realtime" if inputs.pace else "none"},
+        "config": to_dict(config), "live": to_dict(live), "calibration": calib.to_dict(),
+        "counts": {"frames_captured": frames.captured, "frames_dropped": frames.dropped,
+                   "frames_processed": session.frames_in,
+                   "frames_written": writer.frames_written,
+                   "segments": writer.n_segments, "ticks": session.ticks,
+                   **{f"uwb_{k}": v for k, v in uwb.stats.items()}},
+        "uwb_warnings": list(uwb.warnings),
+        "session_s": round(elapsed, 3),
+        "fps_processed": round(session.fps, 2),
+        "timings_s": {k: round(v, 4) for k, v in session.seconds.items()},
+    }
