@@ -1,12 +1,16 @@
 """The masked video of ``optincam live``, written in segments.
 
 Each segment is ``segments/masked_NNNNNN.mp4`` with, beside it, its frames' times
-(``masked_NNNNNN_frames.csv``, the spec's ``frames.csv`` columns: a live camera drops
+(``masked_NNNNNN_frames.csv``, the spec's ``frames.csv`` of that video: ``frame`` is the
+frame's number in the segment, ``t_s`` its time on the session clock; a live camera drops
 frames, so the times say when each written frame was taken) and its identity rows
-(``identities_NNNNNN.csv``, the spec's ``identities.csv``). A segment is written under a
-temporary name and renamed when it is complete, its CSVs first, the video last: a crash
-loses at most the segment being written, and every ``masked_*.mp4`` present is whole and
-has its two CSVs. At the end, ``identities.csv`` in the output folder holds all the rows.
+(``identities_NNNNNN.csv``, the spec's ``identities.csv``, with the segment's frame
+numbers): each segment is a self-contained masked video with its decisions. A segment is
+written under a temporary name and renamed when it is complete, its CSVs first, the video
+last: a crash loses at most the segment being written, and every ``masked_*.mp4`` present
+is whole and has its two CSVs. At the end, ``identities.csv`` in the output folder holds
+all the rows, numbered by the session's frame numbers (the capture order, dropped frames
+included, so gaps mean drops).
 """
 
 from __future__ import annotations
@@ -80,10 +84,14 @@ class SegmentWriter:
         k = self.n_segments
         self._writer.release()
         self._writer = None
-        Frames(frame=np.asarray(self._index, np.int64), t_s=np.asarray(self._times)).to_csv(
+        n = len(self._index)
+        Frames(frame=np.arange(n), t_s=np.asarray(self._times)).to_csv(
             self._name("masked", k, "_frames.csv"))
         ids = Identities.concat(self._ids) if self._ids else _no_identities()
-        ids.to_csv(self._name("identities", k, ".csv"))
+        local = np.searchsorted(np.asarray(self._index), ids.frame)  # session -> segment
+        Identities(frame=local, t_s=ids.t_s, track_id=ids.track_id, xyxy=ids.xyxy,
+                   tag_id=ids.tag_id, confidence=ids.confidence, extra=dict(ids.extra)
+                   ).to_csv(self._name("identities", k, ".csv"))
         self._all_ids.append(ids)
         video = self._name("masked", k, ".mp4")
         self._name(".masked", k, ".part.mp4").replace(video)

@@ -1,0 +1,121 @@
+"""FrameSource (file replay paced and unpaced, stale frames dropped) and SegmentWriter
+(whole segments with their CSVs; a crash loses only the open one)."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from optincam.io.errors import InputFileError
+from optincam.io.tables import Frames, Identities
+from optincam.live.frames import FrameSource, is_device
+from optincam.live.segments import SegmentWriter, segment_files
+
+
+def _video(path, n=20, fps=10.0, size=(64, 48)):
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    for i in range(n):
+        img = np.zeros((size[1], size[0], 3), np.uint8)
+        img[:, :, 1] = 8 * i  # the frame number, readable after compression
+        w.write(img)
+    w.release()
+    return path
+
+
+def _number(img) -> int:
+    return int(round(float(np.median(img[:, :, 1])) / 8))
+
+
+def test_unpaced_file_gives_every_frame_with_its_time(tmp_path):
+    src = FrameSource(str(_video(tmp_path / "v.mp4")), clock=lambda: 0.0, pace=False)
+    src.start()
+    got = []
+    while (fr := src.read(2.0)) is not None or not src.finished:
+        if fr is not None:
+            got.append(fr)
+            time.sleep(0.01)  # a slow consumer: unpaced, nothing is dropped
+    src.stop()
+    assert [f.index for f in got] == list(range(20))
+    assert [_number(f.image) for f in got] == list(range(20))
+    np.testing.assert_allclose([f.t_s for f in got], np.arange(20) * 0.1, atol=1e-6)
+    assert src.dropped == 0
+
+
+def test_paced_replay_drops_stale_frames_and_keeps_the_newest(tmp_path):
+    t0 = time.monotonic()
+    src = FrameSource(str(_video(tmp_path / "v.mp4", n=30)), lambda: time.monotonic() - t0,
+                      pace=True)
+    src.start()
+    got = []
+    while (fr := src.read(2.0)) is not None or not src.finished:
+        if fr is not None:
+            got.append(fr)
+            time.sleep(0.35)  # slower than the 10 fps the file plays at
+    src.stop()
+    idx = [f.index for f in got]
+    assert idx == sorted(idx) and len(idx) < 30
+    assert src.dropped == 30 - len(got) and src.captured == 30
+    # each frame taken was the newest one released by then (at most one step behind)
+    for f in got[1:]:
+        assert f.t_s >= f.index * 0.1 - 1e-6
+    assert [_number(f.image) for f in got] == idx
+
+
+def test_missing_video_is_an_input_error(tmp_path):
+    with pytest.raises(InputFileError, match="not found"):
+        FrameSource(str(tmp_path / "none.mp4"), clock=lambda: 0.0)
+    (tmp_path / "bad.mp4").write_bytes(b"not a video")
+    with pytest.raises(InputFileError, match="cannot open"):
+        FrameSource(str(tmp_path / "bad.mp4"), clock=lambda: 0.0)
+    assert is_device("0") and is_device("rtsp://h/s") and not is_device("a/video.mp4")
+
+
+def _ids(index: int, t: float) -> Identities:
+    return Identities(frame=np.array([index]), t_s=np.array([t]), track_id=np.array([1]),
+                      xyxy=np.array([[1.0, 2.0, 10.0, 20.0]]),
+                      tag_id=np.array(["A" if index % 2 else ""]), confidence=np.array([0.5]))
+
+
+def _write(w: SegmentWriter, n: int, dt: float = 0.1) -> None:
+    for i in range(n):
+        img = np.full((48, 64, 3), i % 255, np.uint8)
+        w.write(img, i * dt, i, _ids(i, i * dt))
+
+
+def test_segments_are_whole_with_their_frames_and_identities(tmp_path):
+    w = SegmentWriter(tmp_path, segment_s=1.0, fps=10.0)
+    _write(w, 25)
+    ids = w.close(tmp_path)
+    files = segment_files(tmp_path)
+    assert [f.name for f in files] == [f"masked_{k:06d}.mp4" for k in range(3)]
+    counts = []
+    for k, f in enumerate(files):
+        cap = cv2.VideoCapture(str(f))
+        n = 0
+        while cap.read()[0]:
+            n += 1
+        fr = Frames.from_csv(tmp_path / "segments" / f"masked_{k:06d}_frames.csv")
+        seg_ids = Identities.from_csv(tmp_path / "segments" / f"identities_{k:06d}.csv")
+        assert n == len(fr) == len(seg_ids)
+        assert seg_ids.frame.tolist() == list(range(n))  # the segment's own numbers
+        np.testing.assert_allclose(fr.t_s, (np.arange(n) + 10 * k) * 0.1, atol=1e-6)
+        counts.append(n)
+    assert counts == [10, 10, 5]
+    back = Identities.from_csv(tmp_path / "identities.csv")
+    assert len(back) == len(ids) == 25
+    assert back.tag_id.tolist() == ["A" if i % 2 else "" for i in range(25)]
+    assert back.frame.tolist() == list(range(25))  # the session's numbers
+
+
+def test_a_crash_loses_only_the_open_segment(tmp_path):
+    w = SegmentWriter(tmp_path, segment_s=1.0, fps=10.0)
+    _write(w, 15)  # one whole segment, one open
+    del w  # the process dies: nothing is closed
+    files = segment_files(tmp_path)
+    assert [f.name for f in files] == ["masked_000000.mp4"]
+    assert (tmp_path / "segments" / "masked_000000_frames.csv").is_file()
+    assert len(Identities.from_csv(tmp_path / "segments" / "identities_000000.csv")) == 10
+    assert not (tmp_path / "identities.csv").exists()
