@@ -33,6 +33,7 @@ from optincam.io.tables import Detections, Frames, Identities, TagTracks, Trackl
 
 if TYPE_CHECKING:
     from optincam.geometry.camera import CameraModel
+    from optincam.uwb.tracker import UwbTrackerConfig
     from optincam.vision.detectors import Detector
     from optincam.vision.linking import LinkResult
     from optincam.vision.tracking import PersonTrackerConfig
@@ -99,15 +100,19 @@ def make_tag_tracks(recording: Recording, calibration: Calibration, config: RunC
 
 def track_readings(readings: UwbReadings, calibration: Calibration, config: RunConfig,
                    nlos=None, online: bool = False) -> TagTracks:  # noqa: ANN001
-    """:func:`make_tag_tracks` of a table of readings (``optincam live``'s window)."""
+    """:func:`make_tag_tracks` of a table of readings."""
     from optincam.uwb import track_tags
 
-    uwb = config.uwb
-    if online:
-        delay, refine = config.online.delay_s, config.online.refine_lag_s
-        uwb = replace(uwb, smoother_lag_s=delay,
-                      refine_lag_s=refine if refine is not None and refine > delay else None)
-    return track_tags(readings, calibration, uwb, nlos)
+    return track_tags(readings, calibration, online_uwb_config(config) if online
+                      else config.uwb, nlos)
+
+
+def online_uwb_config(config: RunConfig) -> UwbTrackerConfig:
+    """The tag filter's settings online: smoothed over the output delay, refined over
+    ``config.online.refine_lag_s`` where that is longer."""
+    delay, refine = config.online.delay_s, config.online.refine_lag_s
+    return replace(config.uwb, smoother_lag_s=delay,
+                   refine_lag_s=refine if refine is not None and refine > delay else None)
 
 
 def person_tracker_config(config: RunConfig, online: bool) -> PersonTrackerConfig:

@@ -36,6 +36,7 @@ import numpy as np
 from optincam.config import LiveConfig, RunConfig
 from optincam.io.calibration import Calibration
 from optincam.io.tables import Detections, Frames, Identities, TagTracks, Tracklets, UwbReadings
+from optincam.uwb.smoother import FilterHistory
 
 if TYPE_CHECKING:
     from optincam.masking.masker import Masker
@@ -96,7 +97,8 @@ class LiveSession:
                  live: LiveConfig | None = None, frame_rate_hz: float | None = None,
                  background: np.ndarray | None = None, nlos=None) -> None:  # noqa: ANN001
         from optincam.masking.background import RunningMedianBackground
-        from optincam.pipeline import person_tracker_config
+        from optincam.pipeline import online_uwb_config, person_tracker_config
+        from optincam.uwb.tracker import TagTracker
         from optincam.vision.tracking import TrackletBuilder
 
         self.calibration = calibration
@@ -114,7 +116,10 @@ class LiveSession:
             if background is None and style.uses_background else None
         self._frames: deque[tuple[int, float]] = deque()
         self._pending: deque[_Pending] = deque()
-        self._readings: deque[UwbReadings] = deque()
+        self._uwb_config = online_uwb_config(self.config)
+        self._tag_tracker = TagTracker(calibration, self._uwb_config, nlos,
+                                       record_history=self._uwb_config.smoother == "rts")
+        self._tags: deque[tuple[TagTracks, FilterHistory]] = deque()
         self._hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._last_tick: float = -math.inf
         self._last_t: float = -math.inf
@@ -134,10 +139,13 @@ class LiveSession:
 
     # ------------------------------------------------------------------ input
     def add_readings(self, readings: UwbReadings | None) -> None:
-        """Readings that arrived (on the camera's clock after the calibration's offset,
-        as ``uwb.csv``'s are)."""
-        if readings is not None and len(readings):
-            self._readings.append(readings)
+        """Readings that arrived (on the UWB clock, as ``uwb.csv``'s are), filtered now:
+        the tag filter runs once over each reading, as ``run``'s does over the log."""
+        if readings is None or not len(readings):
+            return
+        with self._stage("uwb_tracking"):
+            tracks = self._tag_tracker.update(readings)
+            self._tags.append((tracks, self._tag_tracker.take_history()))
 
     def add_frame(self, index: int, t_s: float, image: np.ndarray,
                   detections: Detections | None = None) -> list[EmittedFrame]:
@@ -183,30 +191,47 @@ class LiveSession:
     def _stage(self, name: str) -> _Timer:
         return _Timer(self.seconds, name)
 
-    def _window(self, T: float) -> tuple[Frames, UwbReadings | None]:
+    def _window(self, T: float) -> Frames:
         start = T - self.live.history_s
         while self._frames and self._frames[0][1] < start:
             self._frames.popleft()
-        # readings are on the UWB clock: a second more than the clock offset before the
-        # window's start (the filter's first states)
-        margin = 1.0 + abs(float(self.calibration.clock_offset_s))
-        while self._readings and float(self._readings[0].t_s.max()) < start - margin:
-            self._readings.popleft()
+        # the tag states a second before the window's start (the smoother's first rows)
+        while self._tags and (not len(self._tags[0][0])
+                              or float(self._tags[0][0].t_s.max()) < start - 1.0):
+            self._tags.popleft()
         self._builder.forget(start)
         for f in [f for f in self._hist if not self._frames or f < self._frames[0][0]]:
             del self._hist[f]
         fr = np.array([f for f, _ in self._frames], np.int64)
         ts = np.array([t for _, t in self._frames], float)
-        readings = UwbReadings.concat(list(self._readings)) if self._readings else None
-        return Frames(frame=fr, t_s=ts), readings
+        return Frames(frame=fr, t_s=ts)
+
+    def _tag_tracks(self) -> TagTracks:
+        """The window's tag states with the online smoothers' columns (as
+        :func:`optincam.uwb.tracker.track_tags_with_report` adds them)."""
+        from optincam.uwb.tracker import REFINED_COLUMNS, add_smoothed_columns
+
+        if not self._tags:
+            return TagTracks.empty()
+        tracks = TagTracks.concat([t for t, _ in self._tags])
+        c = self._uwb_config
+        if c.smoother != "rts":
+            return tracks
+        history = FilterHistory.concat([h for _, h in self._tags])
+        lag = math.inf if c.smoother_lag_s is None else float(c.smoother_lag_s)
+        tracks = add_smoothed_columns(tracks, history, lag)
+        if c.refine_lag_s is not None:
+            tracks = add_smoothed_columns(tracks, history, float(c.refine_lag_s),
+                                          REFINED_COLUMNS)
+        return tracks
 
     def _tick(self, T: float, final: bool) -> list[EmittedFrame]:
-        from optincam.pipeline import make_identities, track_readings
+        from optincam.pipeline import make_identities
         from optincam.vision.ground import ground_positions
 
         self.ticks += 1
         cfg, cal = self.config, self.calibration
-        frames, readings = self._window(T)
+        frames = self._window(T)
         due_t = math.inf if final else T - self.delay_s + 1e-9
         due = [p for p in self._pending if p.t_s <= due_t]
         if not due:
@@ -226,9 +251,8 @@ class LiveSession:
 
                 with self._stage("linking"):
                     tracklets = link_tracklets(tracklets, hist, cfg, online=True).tracklets
-        with self._stage("uwb_tracking"):
-            tags = track_readings(readings, cal, cfg, self.nlos, online=True) \
-                if readings is not None else TagTracks.empty()
+        with self._stage("uwb_smoothing"):
+            tags = self._tag_tracks()
         with self._stage("matching"):
             ids = make_identities(tags, tracklets, cal, cfg, online=True)
             if hist is not None and cfg.appearance.check:

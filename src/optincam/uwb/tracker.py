@@ -398,6 +398,14 @@ class TagTracker:
         empty unless ``record_history``)."""
         return FilterHistory.concat(self._history)
 
+    def take_history(self) -> FilterHistory:
+        """The moments recorded since the last call (or the start), which the tracker
+        then forgets: a long-running tracker keeps no history of its own (``optincam
+        live`` keeps the window it smooths over)."""
+        out = FilterHistory.concat(self._history)
+        self._history = []
+        return out
+
     def state(self, tag_id: str) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The current filter state of a tag: ``(x (5,), P (5, 5), t_uwb_s)`` of its last
         used reading (copies), or None when the tag has no live track."""
