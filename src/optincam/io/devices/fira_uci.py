@@ -63,8 +63,8 @@ from optincam.io.devices.common import (
     text_lines,
 )
 
-__all__ = ["Packet", "decode_packets", "hex_line_packet", "join_segments", "read",
-           "split_binary"]
+__all__ = ["Packet", "decode_packets", "hex_line_packet", "join_segments", "parse_hex_text",
+           "read", "split_binary"]
 
 MT_DATA, MT_NOTIFICATION = 0, 3
 GID_SESSION_CONTROL, OID_SESSION_INFO = 2, 0
@@ -255,13 +255,22 @@ def read_hex_lines(path: Path, text: str) -> Iterator[tuple[Packet, int]]:
             yield hex_line_packet(path, s, i)
 
 
+def parse_hex_text(path: Path, text: str, options: ReadOptions | None = None
+                   ) -> list[Measurement]:
+    """The measurements of hex-lines text; ``path`` names it in errors.
+
+    What :func:`read` does with a text file (``optincam live`` parses the lines of a
+    serial port with it).
+    """
+    options = options or ReadOptions()
+    return decode_packets(path, join_segments(path, read_hex_lines(path, text)), options)
+
+
 def read(path: str | Path, options: ReadOptions | None = None) -> list[Measurement]:
     """The measurements of a ``fira-uci`` file (binary or hex lines, see the module doc)."""
     path = Path(path)
     options = options or ReadOptions()
     data = path.read_bytes()
     if data and _is_text(data):
-        items: Iterable[tuple[Packet, int]] = read_hex_lines(path, data.decode("ascii"))
-    else:
-        items = split_binary(path, data)
-    return decode_packets(path, join_segments(path, items), options)
+        return parse_hex_text(path, data.decode("ascii"), options)
+    return decode_packets(path, join_segments(path, split_binary(path, data)), options)

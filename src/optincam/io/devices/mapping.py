@@ -50,7 +50,7 @@ from optincam.io.devices.common import (
 from optincam.io.devices.common import parse_host_time as _iso_time
 from optincam.io.errors import InputFileError
 
-__all__ = ["Mapping", "read"]
+__all__ = ["Mapping", "parse_text", "read"]
 
 CORE = ("tag_id", "range_m", "azimuth_deg", "elevation_deg", "status")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "iso": None}
@@ -125,9 +125,8 @@ class Mapping:
         return InputFileError(self.path, problem)
 
 
-def _rows(path: Path, kind: str) -> list[tuple[int, dict[str, Any]]]:
-    """(line, {column: value}) of each data row."""
-    text = decode_text(path, path.read_bytes())
+def _rows(path: Path, text: str, kind: str) -> list[tuple[int, dict[str, Any]]]:
+    """(line, {column: value}) of each data row of ``text``."""
     # lines end at \n, \r\n or \r (not at \f, \x1c, \x85, U+2028 as str.splitlines has it)
     lines = re.split(r"\r\n|\r|\n", text)
     out: list[tuple[int, dict[str, Any]]] = []
@@ -197,8 +196,21 @@ def read(path: str | Path, options: ReadOptions | None = None) -> list[Measureme
     if options.mapping is None:
         raise ValueError("format 'mapping' needs a mapping file (--mapping M.json)")
     mp = Mapping(options.mapping)
+    return parse_text(path, decode_text(path, path.read_bytes()), mp, options)
+
+
+def parse_text(path: Path, text: str, mp: Mapping, options: ReadOptions | None = None
+               ) -> list[Measurement]:
+    """The measurements of log ``text`` read through the parsed mapping ``mp``.
+
+    What :func:`read` does after parsing the mapping and decoding the file (``optincam
+    live`` parses the lines of a serial port with it). CSV or JSON lines: ``mp.input``,
+    else ``path``'s extension (``.jsonl``, ``.ndjson``: JSON lines); ``path`` names the
+    input in errors.
+    """
+    options = options or ReadOptions()
     kind = mp.input or ("jsonl" if path.suffix.lower() in (".jsonl", ".ndjson") else "csv")
-    rows = _rows(path, kind)
+    rows = _rows(path, text, kind)
     src = {t: s for s, t in mp.columns.items()}
     needed = list(mp.columns) + [c for c, _ in mp.times.values()]
     out = []

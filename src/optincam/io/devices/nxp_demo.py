@@ -41,17 +41,33 @@ from optincam.io.devices.common import (
     text_lines,
 )
 
-__all__ = ["read"]
+__all__ = ["parse_text", "read", "rx_line"]
 
 _RX = re.compile(r"^(?P<pre>.*?)\b(?P<mod>TMLUWB|HALUCI)\s*:\s*RX\s*<\s*:\s*RECV\s*:"
                  r"(?P<hex>.*)$")
 
 
+def rx_line(line: str) -> tuple[str, str] | None:
+    """(module, packet hex) of a HAL RX line (``TMLUWB :RX < :RECV :62...``), else None."""
+    m = _RX.match(line)
+    return None if m is None else (m.group("mod"), m.group("hex").strip())
+
+
 def read(path: str | Path, options: ReadOptions | None = None) -> list[Measurement]:
     """The measurements of an NXP demo log (see the module doc)."""
     path = Path(path)
+    return parse_text(path, decode_text(path, path.read_bytes()), options)
+
+
+def parse_text(path: Path, text: str, options: ReadOptions | None = None
+               ) -> list[Measurement]:
+    """The measurements of NXP demo log text; ``path`` names it in errors.
+
+    What :func:`read` does after decoding the file (``optincam live`` parses the lines
+    of a serial port with it).
+    """
     options = options or ReadOptions()
-    lines = text_lines(decode_text(path, path.read_bytes()))
+    lines = text_lines(text)
     hits = [(i, m) for i, line in enumerate(lines, start=1) if (m := _RX.match(line))]
     if any(m.group("mod") == "TMLUWB" for _, m in hits):
         hits = [(i, m) for i, m in hits if m.group("mod") == "TMLUWB"]

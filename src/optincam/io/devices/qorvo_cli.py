@@ -50,7 +50,7 @@ from optincam.io.devices.common import (
     text_lines,
 )
 
-__all__ = ["read"]
+__all__ = ["parse_text", "read"]
 
 START = "SESSION_INFO_NTF:"
 _HEAD = re.compile(r"^\s*\{\s*session_handle=([0-9]+),\s*sequence_number=([0-9]+),\s*"
@@ -150,8 +150,17 @@ def _record(path: Path, text: str, starts: list[int], lines: list[int], block_ms
 def read(path: str | Path, options: ReadOptions | None = None) -> list[Measurement]:
     """The measurements of a ``qorvo-cli`` log (see the module doc)."""
     path = Path(path)
+    return parse_text(path, decode_text(path, path.read_bytes()), options)
+
+
+def parse_text(path: Path, text: str, options: ReadOptions | None = None
+               ) -> list[Measurement]:
+    """The measurements of ``qorvo-cli`` log text; ``path`` names it in errors.
+
+    What :func:`read` does after decoding the file (``optincam live`` parses the lines
+    of a serial port with it).
+    """
     options = options or ReadOptions()
-    text = decode_text(path, path.read_bytes())
     lines = text_lines(text)  # a lone \r (the firmware's "\r\n\r [") ends no line
     block_ms = NAN if options.block_ms is None else float(options.block_ms)
     out: list[Measurement] = []
