@@ -131,6 +131,8 @@ def run_command(args: argparse.Namespace) -> int:
     finally:
         for sig, h in previous.items():
             signal.signal(sig, h)
+    for note in s.get("warnings", []) + s.get("uwb_warnings", []):
+        print(f"optincam live: warning: {note}", file=sys.stderr)
     c = s["counts"]
     print(f"live ({s['status']}): {c['frames_processed']} frames processed, "
           f"{c['frames_dropped']} dropped, {c['segments']} segments, "

@@ -15,10 +15,13 @@ from __future__ import annotations
 import json
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
+
+import numpy as np
 
 from optincam.config import LiveConfig, RunConfig, to_dict
 from optincam.io.calibration import Calibration
@@ -126,7 +129,11 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     frames = FrameSource(inputs.camera, clock, pace=inputs.pace)
     uwb = UwbSource(inputs.uwb, clock, raw_log=out / "uwb_raw.log"
                     if inputs.uwb.startswith("serial:") else None)
-    session = LiveSession(calib, _detector(inputs), make_masker(config), MaskStyle(m.style),
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        masker = make_masker(config)  # box masking where silhouettes are unavailable
+    notes = [str(w.message) for w in caught]
+    session = LiveSession(calib, _detector(inputs), masker, MaskStyle(m.style),
                           config, live, frames.nominal_fps, background,
                           load_nlos_detector(calib))
     writer = SegmentWriter(out, live.segment_s, frames.nominal_fps or 10.0)
@@ -136,12 +143,16 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
 
         view = LiveView(*serve)
     summary: dict = {}
-    ev = _open_events(events)
+    outs = _Outputs(writer, view, _open_events(events), session, frames, clock,
+                    timed=inputs.pace)
 
     def write_summary(status: str) -> None:
         summary.clear()
         summary.update(_summary(status, inputs, config, live, calib, frames, uwb, session,
                                 writer, clock))
+        summary["latency_s"] = outs.latency()
+        summary["masking_mode"] = "silhouette" if hasattr(masker, "segmenter") else "box"
+        summary["warnings"] = notes
         write_text_atomic(out / "live.json", json.dumps(summary, indent=2, default=str))
 
     status = "running"
@@ -165,8 +176,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
             if not inputs.pace:
                 clock.frame_t = fr.t_s
             session.add_readings(uwb.poll())
-            _deliver(session.add_frame(fr.index, fr.t_s, fr.image), writer, view, ev,
-                     session, frames)
+            outs.deliver(session.add_frame(fr.index, fr.t_s, fr.image))
             if writer.n_segments > segments_done:
                 segments_done = writer.n_segments
                 write_summary("running")
@@ -175,7 +185,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
                         f"{frames.dropped} dropped)")
         status = "stopped" if stop.is_set() else "ended"
         session.add_readings(uwb.poll())
-        _deliver(session.finish(), writer, view, ev, session, frames)
+        outs.deliver(session.finish())
     except BaseException:
         status = "failed"
         raise
@@ -184,8 +194,8 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         uwb.stop()
         if view is not None:
             view.stop()
-        if ev is not None and ev.name != "<stdout>":
-            ev.close()
+        if outs.ev is not None and outs.ev.name != "<stdout>":
+            outs.ev.close()
         if status != "failed":
             writer.close(out)
         else:
@@ -194,24 +204,46 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     return summary
 
 
-def _deliver(emitted: list, writer, view, ev: TextIO | None,  # noqa: ANN001
-             session, frames: FrameSource) -> None:  # noqa: ANN001
-    from optincam.io.events import identity_events
+class _Outputs:
+    """Where each decided frame goes: the segment, the events stream, the live view; and
+    how long after it was taken it went (paced or live inputs)."""
 
-    for e in emitted:
-        writer.write(e.image, e.t_s, e.index, e.identities)
-        if ev is not None:
-            for item in identity_events(e.identities):
-                ev.write(json.dumps(item, allow_nan=False) + "\n")
-            ev.flush()
-        if view is not None:
-            st = dict(e.state)
-            st.update(fps=round(session.fps, 2), dropped_frames=frames.dropped,
-                      delay_s=session.delay_s,
-                      anchor_xy_m=[float(v) for v in session.calibration.anchor.position_m[:2]],
-                      camera_xy_m=[float(v) for v in
-                                   session.calibration.camera.centre_world_m[:2]])
-            view.publish(e.image, st)
+    def __init__(self, writer, view, ev: TextIO | None, session, frames: FrameSource,  # noqa: ANN001
+                 clock: _Clock, timed: bool) -> None:
+        self.writer, self.view, self.ev = writer, view, ev
+        self.session, self.frames, self.clock, self.timed = session, frames, clock, timed
+        self.latency_s: list[float] = []
+
+    def deliver(self, emitted: list) -> None:
+        from optincam.io.events import identity_events
+
+        for e in emitted:
+            self.writer.write(e.image, e.t_s, e.index, e.identities)
+            if self.timed:
+                self.latency_s.append(self.clock() - e.t_s)
+            if self.ev is not None:
+                for item in identity_events(e.identities):
+                    self.ev.write(json.dumps(item, allow_nan=False) + "\n")
+                self.ev.flush()
+            if self.view is not None:
+                self.view.publish(e.image, self._state(e))
+
+    def _state(self, e) -> dict:  # noqa: ANN001
+        cal = self.session.calibration
+        st = dict(e.state)
+        st.update(fps=round(self.session.fps, 2), dropped_frames=self.frames.dropped,
+                  delay_s=self.session.delay_s,
+                  anchor_xy_m=[float(v) for v in cal.anchor.position_m[:2]],
+                  camera_xy_m=[float(v) for v in cal.camera.centre_world_m[:2]])
+        return st
+
+    def latency(self) -> dict | None:
+        """Median, 95th percentile and largest latency (None: unpaced, or no frame)."""
+        if not self.latency_s:
+            return None
+        v = np.asarray(self.latency_s)
+        return {"median": round(float(np.median(v)), 3),
+                "p95": round(float(np.quantile(v, 0.95)), 3), "max": round(float(v.max()), 3)}
 
 
 def _open_events(events: str | Path | None) -> TextIO | None:
