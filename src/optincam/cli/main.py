@@ -1,4 +1,4 @@
-"""optincam: demo, simulate, calibrate, run, evaluate, camera, uwb, live.
+"""optincam: demo, simulate, calibrate, run, evaluate, camera, uwb, live, record.
 
 Each command is a thin wrapper over library functions; bad input ends with a one-line
 message naming the file, line and problem, and exit code 2.
@@ -192,6 +192,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     camera_cli.add_parser(sub)
 
+    from optincam.vision import quantize as quantize_cli
+
+    quantize_cli.add_parser(sub)
+
     from optincam.io.devices import cli as uwb_cli
 
     uwb_cli.add_parser(sub)
@@ -207,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     from optincam.live import cli as live_cli
 
     live_cli.add_parser(sub)
+    live_cli.add_record_parser(sub)
     return p
 
 

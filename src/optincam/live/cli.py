@@ -8,7 +8,7 @@ import sys
 import threading
 from dataclasses import replace
 
-__all__ = ["add_parser"]
+__all__ = ["add_parser", "add_record_parser"]
 
 EPILOG = """\
 examples:
@@ -77,6 +77,57 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
+def add_record_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``optincam record``."""
+    p = subparsers.add_parser(
+        "record", help="a camera and a UWB device into a recording folder (the "
+                       "calibration walk)",
+        description="Record a camera and a UWB device, stamped with one clock on arrival, "
+                    "into a recording folder (video.mp4, frames.csv, uwb.csv, camera.json) "
+                    "that optincam calibrate and run read. The video is NOT masked: record "
+                    "only the calibration walk, with nobody else in view.")
+    p.add_argument("--camera", required=True, help="as for optincam live")
+    p.add_argument("--uwb", required=True, help="as for optincam live")
+    p.add_argument("--camera-model", required=True, metavar="CAMERA_JSON",
+                   help="camera.json of this camera (copied into the folder)")
+    p.add_argument("--out", required=True, help="the recording folder to write")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: Ctrl-C or the input's end)")
+    p.add_argument("--pace", choices=("realtime", "none"), default="realtime",
+                   help="replayed files: at real rate (default) or as fast as they go")
+    p.add_argument("--force", action="store_true", help="replace an existing folder")
+    p.set_defaults(func=run_record)
+    return p
+
+
+def _with_stop(fn):  # noqa: ANN001, ANN202
+    """Run ``fn(stop)`` with Ctrl-C and SIGTERM setting ``stop`` (a clean end)."""
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        return fn(stop)
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    """``optincam record``."""
+    from optincam.live.record import record
+
+    print("optincam record: recording UNMASKED video (for the calibration walk only); "
+          "Ctrl-C ends it", file=sys.stderr)
+    info = _with_stop(lambda stop: record(
+        args.camera, args.uwb, args.camera_model, args.out, duration_s=args.duration,
+        pace=args.pace == "realtime", stop=stop, force=args.force))
+    print(f"recorded {info['frames']} frames and {info['uwb_readings']} UWB readings over "
+          f"{info['seconds']} s -> {args.out}")
+    return 0
+
+
 def _configs(args: argparse.Namespace):  # noqa: ANN202
     from optincam.config import LiveConfig, RunConfig
 
@@ -113,24 +164,15 @@ def run_command(args: argparse.Namespace) -> int:
     inputs = LiveInputs(camera=args.camera, uwb=args.uwb, calibration=args.calibration,
                         detector=args.detector, detections=args.detections,
                         pace=args.pace == "realtime", duration_s=args.duration)
-    stop = threading.Event()
     err = sys.stderr
 
     def say(text: str) -> None:
         if not args.quiet:
             print(f"  live: {text}", file=err, flush=True)
 
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        s = run_live(inputs, args.out, config, live, serve=_serve(args.serve),
-                     events=args.events, stop=stop,
-                     on_view=lambda url: say(f"live view at {url}"), say=say)
-    finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
+    s = _with_stop(lambda stop: run_live(
+        inputs, args.out, config, live, serve=_serve(args.serve), events=args.events,
+        stop=stop, on_view=lambda url: say(f"live view at {url}"), say=say))
     for note in s.get("warnings", []) + s.get("uwb_warnings", []):
         print(f"optincam live: warning: {note}", file=sys.stderr)
     c = s["counts"]
