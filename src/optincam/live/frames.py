@@ -19,8 +19,9 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,11 +41,13 @@ class CapturedFrame:
         index: Frame number in arrival order (0, 1, ...; dropped frames keep theirs).
         t_s: Session-clock time (device) or presentation time (file), seconds.
         image: (H, W, 3) uint8 BGR.
+        detections: Its detections, once a :class:`DetectingSource` ran the detector.
     """
 
     index: int
     t_s: float
     image: np.ndarray
+    detections: Any = None
 
 
 def is_device(spec: str) -> bool:
@@ -188,6 +191,92 @@ class FrameSource:
                 if not self._put(CapturedFrame(index, float(t), image)):
                     break
                 index += 1
+        except BaseException as e:  # noqa: BLE001 (re-raised by read())
+            self._error = e
+        finally:
+            with self._cond:
+                self._done = True
+                self._cond.notify_all()
+
+
+class DetectingSource:
+    """A :class:`FrameSource` whose frames are detected in a thread of their own, so that
+    detecting frame ``n + 1`` overlaps the pipeline's work on frame ``n`` (the detector
+    and the segmenter release the interpreter lock while they compute).
+
+    The thread takes the newest frame, detects it and waits until the pipeline took the
+    previous one: while it waits, the source keeps only the newest frame (live) or waits
+    too (an unpaced file), so nothing queues up behind a slow pipeline.
+
+    Args:
+        frames: The source (started here).
+        detector: A :class:`~optincam.vision.detectors.Detector`.
+    """
+
+    def __init__(self, frames: FrameSource, detector: Any) -> None:
+        self.frames, self.detector = frames, detector
+        self.seconds = 0.0
+        self._needs_image = getattr(detector, "needs_image", True)
+        self._slot: CapturedFrame | None = None
+        self._cond = threading.Condition()
+        self._done = False
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="optincam-detect",
+                                        daemon=True)
+
+    def start(self) -> None:
+        """Start the source and the detection thread."""
+        self.frames.start()
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop both (idempotent)."""
+        self.frames.stop()
+        with self._cond:
+            self._done = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+
+    @property
+    def finished(self) -> bool:
+        """The source ended and its last frame was taken."""
+        with self._cond:
+            return self._done and self._slot is None
+
+    def read(self, timeout_s: float = 0.5) -> CapturedFrame | None:
+        """The next detected frame, waiting up to ``timeout_s`` (None: none yet).
+
+        Raises:
+            Whatever stopped the source or the detector.
+        """
+        with self._cond:
+            if self._slot is None and not self._done:
+                self._cond.wait(timeout_s)
+            fr, self._slot = self._slot, None
+            self._cond.notify_all()
+        if fr is None and self._error is not None:
+            raise self._error
+        return fr
+
+    def _run(self) -> None:
+        try:
+            while True:
+                fr = self.frames.read(timeout_s=0.2)
+                if fr is None:
+                    if self.frames.finished or self._done:
+                        break
+                    continue
+                t0 = time.perf_counter()
+                det = self.detector.detect(fr.image if self._needs_image else None, fr.index)
+                self.seconds += time.perf_counter() - t0
+                with self._cond:
+                    while self._slot is not None and not self._done:
+                        self._cond.wait(0.1)
+                    if self._done:
+                        break
+                    self._slot = replace(fr, detections=det)
+                    self._cond.notify_all()
         except BaseException as e:  # noqa: BLE001 (re-raised by read())
             self._error = e
         finally:

@@ -1,7 +1,8 @@
 """``optincam live``: capture, the online pipeline, segments, events and the live view, in
 one loop (:func:`run_live`).
 
-The main thread takes the newest frame (:class:`~optincam.live.frames.FrameSource`),
+The main thread takes the newest frame (:class:`~optincam.live.frames.FrameSource`, detected
+in a thread of its own: :class:`~optincam.live.frames.DetectingSource`),
 the readings that arrived (:class:`~optincam.live.uwb_source.UwbSource`), and gives them
 to the :class:`~optincam.live.session.LiveSession`; each frame it decides is written to
 the current segment, sent to the live view and, as JSON lines, to the events stream.
@@ -26,7 +27,7 @@ import numpy as np
 from optincam.config import LiveConfig, RunConfig, to_dict
 from optincam.io.calibration import Calibration
 from optincam.io.csvio import write_text_atomic
-from optincam.live.frames import FrameSource, is_device
+from optincam.live.frames import DetectingSource, FrameSource, is_device
 
 __all__ = ["LiveInputs", "run_live"]
 
@@ -126,30 +127,33 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
 
         background = load_background(m.background_image)
     clock = _Clock(follow_frames=not inputs.pace)
-    frames = FrameSource(inputs.camera, clock, pace=inputs.pace)
+    camera = FrameSource(inputs.camera, clock, pace=inputs.pace)
+    detector = _detector(inputs)
+    frames = DetectingSource(camera, detector)
     uwb = UwbSource(inputs.uwb, clock, raw_log=out / "uwb_raw.log"
                     if inputs.uwb.startswith("serial:") else None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         masker = make_masker(config)  # box masking where silhouettes are unavailable
     notes = [str(w.message) for w in caught]
-    session = LiveSession(calib, _detector(inputs), masker, MaskStyle(m.style),
-                          config, live, frames.nominal_fps, background,
+    session = LiveSession(calib, detector, masker, MaskStyle(m.style),
+                          config, live, camera.nominal_fps, background,
                           load_nlos_detector(calib))
-    writer = SegmentWriter(out, live.segment_s, frames.nominal_fps or 10.0)
+    writer = SegmentWriter(out, live.segment_s, camera.nominal_fps or 10.0)
     view = None
     if serve is not None:
         from optincam.live.view import LiveView
 
         view = LiveView(*serve)
     summary: dict = {}
-    outs = _Outputs(writer, view, _open_events(events), session, frames, clock,
+    outs = _Outputs(writer, view, _open_events(events), session, camera, clock,
                     timed=inputs.pace)
 
     def write_summary(status: str) -> None:
         summary.clear()
-        summary.update(_summary(status, inputs, config, live, calib, frames, uwb, session,
+        summary.update(_summary(status, inputs, config, live, calib, camera, uwb, session,
                                 writer, clock))
+        summary["timings_s"]["detection"] = round(frames.seconds, 4)
         summary["latency_s"] = outs.latency()
         summary["masking_mode"] = "silhouette" if hasattr(masker, "segmenter") else "box"
         summary["warnings"] = notes
@@ -158,8 +162,8 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     status = "running"
     try:
         uwb.start()
-        frames.start()
         clock.t0 = time.monotonic()
+        frames.start()
         if view is not None:
             view.start()
             if on_view is not None:
@@ -176,13 +180,13 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
             if not inputs.pace:
                 clock.frame_t = fr.t_s
             session.add_readings(uwb.poll())
-            outs.deliver(session.add_frame(fr.index, fr.t_s, fr.image))
+            outs.deliver(session.add_frame(fr.index, fr.t_s, fr.image, fr.detections))
             if writer.n_segments > segments_done:
                 segments_done = writer.n_segments
                 write_summary("running")
                 if say is not None:
                     say(f"segment {segments_done} written ({writer.frames_written} frames, "
-                        f"{frames.dropped} dropped)")
+                        f"{camera.dropped} dropped)")
         status = "stopped" if stop.is_set() else "ended"
         session.add_readings(uwb.poll())
         outs.deliver(session.finish())
