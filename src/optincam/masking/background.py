@@ -459,13 +459,14 @@ class RunningMedianBackground:
         self.init_blur_frac = float(init_blur_frac)
         self.margin_frac = float(margin_frac)
         self.margin_px = float(margin_px)
-        self._b: np.ndarray | None = None if init is None else init.astype(np.int16)
+        self._b: np.ndarray | None = None if init is None else \
+            np.ascontiguousarray(init, dtype=np.uint8)
         self._n_free: np.ndarray | None = None
 
     @property
     def background(self) -> np.ndarray | None:
         """The current estimate (uint8), or None before the first frame."""
-        return None if self._b is None else self._b.astype(np.uint8)
+        return None if self._b is None else self._b.copy()
 
     @property
     def n_free(self) -> np.ndarray | None:
@@ -500,11 +501,14 @@ class RunningMedianBackground:
                 first = cv2.inpaint(frame_bgr, occ.astype(np.uint8), INPAINT_RADIUS_PX,
                                     cv2.INPAINT_TELEA)
             k = max(3, int(round(self.init_blur_frac * w)) | 1)
-            self._b = cv2.blur(first, (k, k)).astype(np.int16)
+            self._b = cv2.blur(first, (k, k))
         else:
-            delta = self.step * np.sign(frame_bgr.astype(np.int16) - self._b).astype(np.int16)
-            if occ is not None:
-                delta[occ] = 0
-            self._b += delta
-            np.clip(self._b, 0, 255, out=self._b)
-        return self._b.astype(np.uint8)
+            # b += step * sign(frame - b) on the free pixels, saturating at 0 and 255:
+            # OpenCV's saturating uint8 arithmetic, a few passes over the image
+            free = None if occ is None else (~occ).view(np.uint8)
+            step = (float(min(self.step, 255)),) * 4  # a scalar per channel
+            up = cv2.min(cv2.compare(frame_bgr, self._b, cv2.CMP_GT), step)
+            down = cv2.min(cv2.compare(frame_bgr, self._b, cv2.CMP_LT), step)
+            cv2.add(self._b, up, dst=self._b, mask=free)
+            cv2.subtract(self._b, down, dst=self._b, mask=free)
+        return self._b.copy()
