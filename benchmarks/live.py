@@ -10,14 +10,16 @@ Two recordings, each replayed through :func:`optincam.live.run.run_live`:
 
 For each: ``run --online`` on the same recording (frames per second of wall time, the
 baseline), ``live --pace none`` (every frame, as fast as it goes: the live pipeline's
-throughput), and ``live`` at real rate (for PETS the first ``--pets-seconds``): the share
-of frames dropped and the latency from a frame's time to its masked output (median and
-95th percentile; the output delay is ``--delay``). ``live`` decides over ``history_s``
-every ``tick_s`` (``LiveConfig``); the per-tick time of its stages is printed.
+throughput, and what its bounded history costs: recall and wrong-person share of both
+against the ground truth), and ``live`` at real rate (for PETS the first
+``--pets-seconds``): the share of frames dropped and the latency from a frame's time to
+its masked output (median and 95th percentile; the output delay is ``--delay``). ``live``
+decides over ``history_s`` every ``tick_s`` (``LiveConfig``); the per-tick time of its
+stages is printed.
 
 Usage::
 
-    .venv/bin/python benchmarks/live.py [--seconds 30] [--pets-seconds 30] [--delay 0.5]
+    .venv/bin/python benchmarks/live.py [--seconds 60] [--pets-seconds 30] [--delay 0.5]
 
 Ends with ``name: value`` lines.
 """
@@ -35,7 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from optincam.config import LiveConfig, RunConfig
+from optincam.evaluation.metrics import evaluate_identities
 from optincam.io.recording import find_video
+from optincam.io.tables import GroundTruth, Identities
 from optincam.live.run import LiveInputs, run_live
 from optincam.pipeline import run_recording
 from optincam.sim import SceneConfig, simulate
@@ -46,11 +50,18 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 PETS = SHARED / "data" / "pets2009_s2l1"
 
 
-def _run_online(rec: Path, out: Path, config: RunConfig, detector: str | None) -> float:
+def _run_online(rec: Path, out: Path, config: RunConfig, detector: str | None
+                ) -> tuple[float, Identities]:
     t0 = time.perf_counter()
     res = run_recording(rec, rec / "calibration_true.json", out, online=True,
                         detector_path=detector, config=config)
-    return res.summary["counts"]["frames"] / (time.perf_counter() - t0)
+    return res.summary["counts"]["frames"] / (time.perf_counter() - t0), res.identities
+
+
+def _scores(ids: Identities, rec: Path) -> tuple[float, float]:
+    """Recall and the wrong-person share of the revealed boxes, against ``gt.csv``."""
+    ev = evaluate_identities(ids, GroundTruth.from_csv(rec / "gt.csv"))
+    return ev["recall"], ev["misidentification_rate"]
 
 
 def _live(rec: Path, out: Path, config: RunConfig, detector: str | None, pace: bool,
@@ -67,9 +78,13 @@ def _live(rec: Path, out: Path, config: RunConfig, detector: str | None, pace: b
 
 def _report(name: str, rec: Path, work: Path, config: RunConfig, detector: str | None,
             duration: float | None) -> None:
-    fps_run = _run_online(rec, work / f"{name}_run", config, detector)
+    fps_run, ids_run = _run_online(rec, work / f"{name}_run", config, detector)
     fast = _live(rec, work / f"{name}_fast", config, detector, pace=False)
     c = fast["counts"]
+    (r_run, w_run), (r_live, w_live) = _scores(ids_run, rec), _scores(
+        Identities.from_csv(work / f"{name}_fast" / "identities.csv"), rec)
+    print(f"{name}: recall run --online {r_run:.3f} (wrong {w_run:.2%}), live over its "
+          f"{LiveConfig().history_s:g} s history {r_live:.3f} (wrong {w_live:.2%})")
     fps_live = c["frames_processed"] / fast["wall_s"]
     ticks = max(c["ticks"], 1)
     per_tick = {k: 1000 * v / ticks for k, v in fast["timings_s"].items()}
@@ -84,6 +99,9 @@ def _report(name: str, rec: Path, work: Path, config: RunConfig, detector: str |
     print(f"{name}: live at real rate: {r['frames_captured']} frames taken, "
           f"{r['frames_dropped']} dropped ({drop:.1%}), latency median {lat['median']} s, "
           f"p95 {lat['p95']} s")
+    print(f"{name}_run_online_recall: {r_run:.4f}")
+    print(f"{name}_live_recall: {r_live:.4f}")
+    print(f"{name}_live_wrong_share: {w_live:.4f}")
     print(f"{name}_run_online_fps: {fps_run:.2f}")
     print(f"{name}_live_fps_unpaced: {fps_live:.2f}")
     print(f"{name}_live_dropped_share_realtime: {drop:.4f}")
@@ -95,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--people", type=int, default=12)
     p.add_argument("--tags", type=int, default=2)
-    p.add_argument("--seconds", type=float, default=30.0, help="simulated scene length")
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated scene length")
     p.add_argument("--pets-seconds", type=float, default=30.0,
                    help="how much of PETS the real-rate replay plays")
     p.add_argument("--delay", type=float, default=0.5, help="output delay, seconds")
