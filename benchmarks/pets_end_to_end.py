@@ -24,6 +24,7 @@ Figures:
 Usage::
 
     .venv/bin/python benchmarks/pets_end_to_end.py [--seed 0] [--tags 2] [--repeat 1]
+        [--detector yolox_nano|PATH.onnx]   (e.g. an int8 model: optincam quantize-detector)
 
 Without the PETS data or the model the script says SKIPPED and exits 0. Ends with
 ``name: value`` lines. Goal (issue 5): at least 15 fps end to end on 2 cores.

@@ -148,6 +148,25 @@ def letterbox(image_bgr: np.ndarray, input_hw: tuple[int, int],
     return out, r
 
 
+def yolox_preprocess(image_bgr: np.ndarray, input_hw: tuple[int, int]
+                     ) -> tuple[np.ndarray, float]:
+    """YOLOX's network input from an image: letterbox, HWC -> NCHW, float32 0-255 BGR.
+
+    This is what :meth:`YoloxDetector.infer_raw` feeds the network (and what static
+    quantisation calibrates on, see :mod:`optincam.vision.quantize`).
+
+    Args:
+        image_bgr: (H, W, 3) uint8 BGR image.
+        input_hw: ``(height, width)`` of the network input.
+
+    Returns:
+        ``(blob, ratio)``: the (1, 3, h_in, w_in) float32 C-contiguous blob and the
+        letterbox ratio (see :func:`letterbox`).
+    """
+    img, ratio = letterbox(_check_image(image_bgr), input_hw)
+    return np.ascontiguousarray(img.transpose(2, 0, 1)[None], dtype=np.float32), ratio
+
+
 def unletterbox_boxes(boxes_in: np.ndarray, ratio: float,
                       image_wh: tuple[int, int] | None = None) -> np.ndarray:
     """Map boxes from letterboxed-input pixels back to image pixels.
@@ -297,6 +316,16 @@ def _set_input_hw(model: Any, input_hw: tuple[int, int]) -> bool:
     return True
 
 
+#: onnxruntime graph optimisers not to run. ``WeightBiasQuantization`` (in onnxruntime 1.32)
+#: quantises, per tensor, the float weights of a convolution that sits between a
+#: ``DequantizeLinear`` and a ``QuantizeLinear``, i.e. one that an int8 model keeps in float
+#: on purpose (``quantize_detector(..., exclude_nodes=...)``): with YOLOX-Nano's depthwise
+#: convolutions kept float that way, it dropped the best score on a PETS frame from 0.79 to
+#: 0.18. It changes nothing in fp32 models (outputs identical). onnxruntime accepts names it
+#: does not know (checked with 1.32), so versions without this optimiser are unaffected.
+DISABLED_OPTIMIZERS = ("WeightBiasQuantization",)
+
+
 def _session(model: Any, num_threads: int, path: Path) -> Any:
     import onnxruntime as ort
 
@@ -306,7 +335,8 @@ def _session(model: Any, num_threads: int, path: Path) -> Any:
     opts.log_severity_level = 3
     try:
         return ort.InferenceSession(model.SerializeToString(), sess_options=opts,
-                                    providers=["CPUExecutionProvider"])
+                                    providers=["CPUExecutionProvider"],
+                                    disabled_optimizers=list(DISABLED_OPTIMIZERS))
     except Exception as e:
         raise ValueError(f"{path}: onnxruntime cannot load the model ({type(e).__name__}: "
                          f"{str(e).strip()[:200]})") from None
@@ -392,8 +422,7 @@ class YoloxDetector:
         Returns:
             ``(raw, ratio)``: the (N, 5 + C) raw output and the letterbox ratio.
         """
-        img, ratio = letterbox(_check_image(frame_bgr), self.input_size)
-        blob = np.ascontiguousarray(img.transpose(2, 0, 1)[None], dtype=np.float32)
+        blob, ratio = yolox_preprocess(frame_bgr, self.input_size)
         raw = self._sess.run(None, {self._input_name: blob})[0]
         return np.asarray(raw)[0], ratio
 
