@@ -38,7 +38,6 @@ import numpy as np
 
 from optincam.config import LiveConfig, RunConfig
 from optincam.evaluation.metrics import evaluate_identities
-from optincam.io.recording import find_video
 from optincam.io.tables import GroundTruth, Identities
 from optincam.live.run import LiveInputs, run_live
 from optincam.pipeline import run_recording
@@ -66,7 +65,7 @@ def _scores(ids: Identities, rec: Path) -> tuple[float, float]:
 
 def _live(rec: Path, out: Path, config: RunConfig, detector: str | None, pace: bool,
           duration: float | None = None) -> dict:
-    inputs = LiveInputs(camera=str(find_video(rec)), uwb=str(rec / "uwb.csv"),
+    inputs = LiveInputs(camera=str(rec), uwb=str(rec / "uwb.csv"),
                         calibration=rec / "calibration_true.json", detector=detector,
                         detections=None if detector else rec / "detections.csv",
                         pace=pace, duration_s=duration)

@@ -64,6 +64,29 @@ def test_paced_replay_drops_stale_frames_and_keeps_the_newest(tmp_path):
     assert [_number(f.image) for f in got] == idx
 
 
+def test_a_recording_folder_replays_at_its_frames_csv_times(tmp_path):
+    """The container says 25 fps, frames.csv 0.1 s steps for 12 of its 20 frames (the
+    recording's clock, which its uwb.csv shares): the folder's times win, and its frames
+    end where frames.csv does."""
+    _video(tmp_path / "video.mp4", n=20, fps=25.0)
+    Frames(frame=np.arange(12), t_s=0.1 * np.arange(12) + 3.0).to_csv(tmp_path / "frames.csv")
+    src = FrameSource(str(tmp_path), clock=lambda: 0.0, pace=False)
+    src.start()
+    got = []
+    while (fr := src.read(2.0)) is not None or not src.finished:
+        if fr is not None:
+            got.append(fr)
+    src.stop()
+    np.testing.assert_allclose([f.t_s for f in got], 0.1 * np.arange(12) + 3.0)
+    assert [_number(f.image) for f in got] == list(range(12))
+    assert src.nominal_fps == pytest.approx(10.0) and src.notes == []
+    # the video alone keeps its own times, with a note naming the folder
+    alone = FrameSource(str(tmp_path / "video.mp4"), clock=lambda: 0.0)
+    assert alone.nominal_fps == pytest.approx(25.0)
+    assert "frames.csv" in alone.notes[0] and str(tmp_path) in alone.notes[0]
+    alone.stop()
+
+
 def test_missing_video_is_an_input_error(tmp_path):
     with pytest.raises(InputFileError, match="not found"):
         FrameSource(str(tmp_path / "none.mp4"), clock=lambda: 0.0)

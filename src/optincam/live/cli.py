@@ -33,8 +33,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                     "segments, identities.csv and live.json into --out.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--camera", required=True,
-                   help="camera index (0), /dev/videoN, rtsp:// or http:// stream, or a "
-                        "video file (replayed)")
+                   help="camera index (0), /dev/videoN, rtsp:// or http:// stream, a video "
+                        "file (replayed at its own times) or a recording folder (its video "
+                        "replayed at its frames.csv times)")
     p.add_argument("--uwb", required=True,
                    help="serial:PORT?format=F[&baud=B] (F: qorvo-cli, nxp-demo, fira-uci, "
                         "mapping (&mapping=FILE), uwb-csv), or a file: uwb.csv, or a device "

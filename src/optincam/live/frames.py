@@ -8,10 +8,13 @@ pipeline took the last, the older is dropped and counted (``dropped``), so a slo
 pipeline shows fewer frames, never older ones.
 
 A video file is a replay: each frame keeps its presentation time in the file (seconds
-from its first frame, variable frame rates included). ``pace=True`` releases a frame when
-the session clock reaches its time (a camera played back at real rate, dropping as a
-camera would); ``pace=False`` hands over every frame, waiting for the pipeline (a
-recording re-run as fast as it goes, nothing dropped).
+from its first frame, variable frame rates included). A recording folder is a replay of
+its video with the times of its ``frames.csv`` (frame ``i`` at row ``i``'s ``t_s``, on
+the clock its ``uwb.csv`` shares; a container's own rate may be another, e.g. PETS 2009's
+AVI): replaying a recording this way decides as ``optincam run --online`` on it.
+``pace=True`` releases a frame when the session clock reaches its time (a camera played
+back at real rate, dropping as a camera would); ``pace=False`` hands over every frame,
+waiting for the pipeline (a recording re-run as fast as it goes, nothing dropped).
 """
 
 from __future__ import annotations
@@ -59,8 +62,8 @@ class FrameSource:
     """Frames of a camera, a stream or a video file, read in a thread (module docstring).
 
     Args:
-        spec: ``0`` (camera index), ``/dev/videoN``, ``rtsp://...`` / ``http://...``, or
-            a video file.
+        spec: ``0`` (camera index), ``/dev/videoN``, ``rtsp://...`` / ``http://...``, a
+            video file, or a recording folder (its video at its ``frames.csv`` times).
         clock: The session clock, seconds (stamps device frames; paces file replays).
         pace: A file is released at its frames' times (True) or handed over frame by frame
             as the pipeline takes them (False). Devices are always live.
@@ -77,7 +80,10 @@ class FrameSource:
         self.device = is_device(spec)
         self.clock = clock
         self.pace = pace or self.device
-        if not self.device and not Path(spec).is_file():
+        self._times: np.ndarray | None = None
+        if not self.device and Path(spec).is_dir():
+            spec, self._times = _recording_video(Path(spec))
+        elif not self.device and not Path(spec).is_file():
             raise InputFileError(spec, "video file not found")
         src: int | str = int(spec) if spec.isdigit() else spec
         self._cap = cv2.VideoCapture(src)
@@ -87,6 +93,11 @@ class FrameSource:
             raise InputFileError(spec, "cannot open the video (not a video OpenCV reads)")
         fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.nominal_fps = fps if 0 < fps < 1000 else None
+        if self._times is not None and len(self._times) > 1:
+            self.nominal_fps = float((len(self._times) - 1)
+                                     / (self._times[-1] - self._times[0]))
+        self.notes: list[str] = [] if self.device or self._times is not None else \
+            _container_vs_recording(Path(spec), self.nominal_fps)
         self.dropped = 0
         self.captured = 0
         self._slot: CapturedFrame | None = None
@@ -182,6 +193,12 @@ class FrameSource:
                 last_ok = time.monotonic()
                 if self.device:
                     t = self.clock()
+                elif self._times is not None:
+                    if index >= len(self._times):
+                        break  # frames.csv ends: as run, the video's extra frames unused
+                    t = float(self._times[index])
+                    if self.pace:
+                        self._wait_until(t)
                 else:
                     pos = float(self._cap.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
                     t_first = pos if t_first is None else t_first
@@ -197,6 +214,34 @@ class FrameSource:
             with self._cond:
                 self._done = True
                 self._cond.notify_all()
+
+
+def _container_vs_recording(video: Path, fps: float | None) -> list[str]:
+    """A note where ``video`` is a recording folder's video whose own rate is not its
+    ``frames.csv``'s (its times would then not be the recording's)."""
+    from optincam.io.recording import find_video
+    from optincam.io.tables import Frames
+
+    folder = video.parent
+    if not (folder / "frames.csv").is_file() or find_video(folder) != video or not fps:
+        return []
+    frames = Frames.from_csv(folder / "frames.csv")
+    if len(frames) < 2 or abs(frames.fps / fps - 1.0) < 0.01:
+        return []
+    return [f"{video}: the video says {fps:g} fps, its folder's frames.csv "
+            f"{frames.fps:.3g}: its frames are replayed at the video's own times; give "
+            f"the folder ({folder}) to replay them at frames.csv's"]
+
+
+def _recording_video(folder: Path) -> tuple[str, np.ndarray]:
+    """The video of a recording folder and its frames' times (``frames.csv``)."""
+    from optincam.io.recording import find_video
+    from optincam.io.tables import Frames
+
+    video = find_video(folder)
+    if video is None:
+        raise InputFileError(folder, "a recording folder without a video (video.*)")
+    return str(video), Frames.from_csv(folder / "frames.csv").t_s
 
 
 class DetectingSource:

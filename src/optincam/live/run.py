@@ -135,7 +135,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         masker = make_masker(config)  # box masking where silhouettes are unavailable
-    notes = [str(w.message) for w in caught]
+    notes = [str(w.message) for w in caught] + camera.notes
     session = LiveSession(calib, detector, masker, MaskStyle(m.style),
                           config, live, camera.nominal_fps, background,
                           load_nlos_detector(calib))
