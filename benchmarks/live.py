@@ -47,6 +47,8 @@ from optincam.vision.detectors import KNOWN_MODELS, default_models_dir
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 PETS = SHARED / "data" / "pets2009_s2l1"
+#: The session's settings (``--tick``, ``--history``; else the defaults).
+LIVE = LiveConfig()
 
 
 def _run_online(rec: Path, out: Path, config: RunConfig, detector: str | None
@@ -70,7 +72,7 @@ def _live(rec: Path, out: Path, config: RunConfig, detector: str | None, pace: b
                         detections=None if detector else rec / "detections.csv",
                         pace=pace, duration_s=duration)
     t0 = time.perf_counter()
-    s = run_live(inputs, out, config, LiveConfig())
+    s = run_live(inputs, out, config, LIVE)
     s["wall_s"] = time.perf_counter() - t0
     return s
 
@@ -83,7 +85,7 @@ def _report(name: str, rec: Path, work: Path, config: RunConfig, detector: str |
     (r_run, w_run), (r_live, w_live) = _scores(ids_run, rec), _scores(
         Identities.from_csv(work / f"{name}_fast" / "identities.csv"), rec)
     print(f"{name}: recall run --online {r_run:.3f} (wrong {w_run:.2%}), live over its "
-          f"{LiveConfig().history_s:g} s history {r_live:.3f} (wrong {w_live:.2%})")
+          f"{LIVE.history_s:g} s history {r_live:.3f} (wrong {w_live:.2%})")
     fps_live = c["frames_processed"] / fast["wall_s"]
     ticks = max(c["ticks"], 1)
     per_tick = {k: 1000 * v / ticks for k, v in fast["timings_s"].items()}
@@ -117,17 +119,26 @@ def main(argv: list[str] | None = None) -> int:
                    help="how much of PETS the real-rate replay plays")
     p.add_argument("--delay", type=float, default=0.5, help="output delay, seconds")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tick", type=float, default=None, help="LiveConfig.tick_s")
+    p.add_argument("--history", type=float, default=None, help="LiveConfig.history_s")
+    p.add_argument("--only", choices=("sim", "pets"), default=None)
     args = p.parse_args(argv)
+    global LIVE
+    LIVE = LiveConfig(**{k: v for k, v in (("tick_s", args.tick),
+                                           ("history_s", args.history)) if v is not None})
     c = RunConfig()
     config = replace(c, online=replace(c.online, delay_s=args.delay))
-    print(f"{os.cpu_count()} CPUs; delay {args.delay} s; {LiveConfig()}")
+    print(f"{os.cpu_count()} CPUs; delay {args.delay} s; {LIVE}")
     with tempfile.TemporaryDirectory(prefix="optincam_live_bench_") as tmp:
         work = Path(tmp)
         scene = simulate(SceneConfig(n_people=args.people, n_tags=args.tags,
                                      duration_s=args.seconds),
                          np.random.default_rng(args.seed))
         scene.write(work / "sim", person_ids=False)
-        _report("sim", work / "sim", work, config, None, None)
+        if args.only != "pets":
+            _report("sim", work / "sim", work, config, None, None)
+        if args.only == "sim":
+            return 0
         model = default_models_dir() / KNOWN_MODELS["yolox_nano"]
         if not ((PETS / "View_001.avi").is_file() and model.is_file()):
             print("pets: SKIPPED (PETS 2009 data or the YOLOX-Nano model not found)")

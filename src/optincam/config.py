@@ -188,23 +188,33 @@ class LiveConfig:
             carrier model are recomputed over the last ``history_s`` at every tick. 30 s:
             longer than the online matching window (``OnlineConfig.window_s``, 20 s) plus
             the refine lag (2 s), so the carrier model sees as much of a track as the
-            rules matcher's window does; the cost grows with it (over 20 s of a 12-person
-            10 fps scene one tick's stages took about 0.15 s here).
+            rules matcher's window does. What the bound costs against an unbounded one
+            (``run --online``): recall 0.142 -> 0.138 on a 12-person simulated scene and
+            0.629 -> 0.626 on PETS, the wrong-person share unchanged
+            (``benchmarks/live.py``); the recomputation's time grows with it.
         tick_s: How often the due frames are decided, seconds: a frame leaves the session
-            between ``delay_s`` and ``delay_s + tick_s`` after it was taken. 0.5 s: twice
-            a second keeps the recomputation near a tenth of one core at the default
-            history (measured as above) and the added latency under a walking step.
+            between ``delay_s`` and ``delay_s + tick_s`` after it was taken (plus the
+            tick's own time). 1 s: one tick's stages take about 0.26 s on a 12-person
+            10 fps scene and 0.13 s on PETS with 2 tags (``benchmarks/live.py``), so once
+            a second they keep to a quarter of one core (half at 0.5 s, where the live
+            pipeline's throughput fell from 25.7 to 17.5 fps on that scene), for a median
+            latency of ``delay_s`` + 0.6-0.8 s.
+        queue_s: Frames waiting for the pipeline, at most this long's worth of the
+            camera's nominal rate (the oldest are dropped beyond it): a tick's burst of
+            work (0.1-0.4 s, as above) passes without dropping frames, and the output
+            never falls further behind than this.
         segment_s: Length of each masked video segment, seconds: a crash loses at most
             the segment being written. 10 s: a few hundred kilobytes per segment at the
             simulator's resolution, few enough files for an hour (360).
     """
 
     history_s: float = 30.0
-    tick_s: float = 0.5
+    tick_s: float = 1.0
+    queue_s: float = 0.5
     segment_s: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("history_s", "tick_s", "segment_s"):
+        for name in ("history_s", "tick_s", "queue_s", "segment_s"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"live.{name} must be finite and positive, got {v}")

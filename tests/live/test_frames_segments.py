@@ -44,23 +44,25 @@ def test_unpaced_file_gives_every_frame_with_its_time(tmp_path):
     assert src.dropped == 0
 
 
-def test_paced_replay_drops_stale_frames_and_keeps_the_newest(tmp_path):
+@pytest.mark.parametrize("max_queue", [1, 3])
+def test_paced_replay_drops_the_oldest_beyond_the_queue(tmp_path, max_queue):
     t0 = time.monotonic()
-    src = FrameSource(str(_video(tmp_path / "v.mp4", n=30)), lambda: time.monotonic() - t0,
-                      pace=True)
+    clock = lambda: time.monotonic() - t0  # noqa: E731
+    src = FrameSource(str(_video(tmp_path / "v.mp4", n=30)), clock, pace=True,
+                      max_queue=max_queue)
     src.start()
-    got = []
+    got, behind = [], []
     while (fr := src.read(2.0)) is not None or not src.finished:
         if fr is not None:
             got.append(fr)
+            # the newest frame released by now is frame floor(clock / 0.1)
+            behind.append(min(int(clock() / 0.1), 29) - fr.index)
             time.sleep(0.35)  # slower than the 10 fps the file plays at
     src.stop()
     idx = [f.index for f in got]
     assert idx == sorted(idx) and len(idx) < 30
     assert src.dropped == 30 - len(got) and src.captured == 30
-    # each frame taken was the newest one released by then (at most one step behind)
-    for f in got[1:]:
-        assert f.t_s >= f.index * 0.1 - 1e-6
+    assert max(behind) <= max_queue + 1  # the queue, and a frame of scheduling slack
     assert [_number(f.image) for f in got] == idx
 
 

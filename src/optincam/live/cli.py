@@ -62,6 +62,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="segment length in seconds (default 10)")
     p.add_argument("--history", type=float, default=None, metavar="S",
                    help="how far back each decision looks, seconds (default 30)")
+    p.add_argument("--tick", type=float, default=None, metavar="S",
+                   help="how often the due frames are decided, seconds (default 1; "
+                        "shorter: less latency, more CPU)")
+    p.add_argument("--queue", type=float, default=None, metavar="S",
+                   help="frames waiting for the pipeline, at most S seconds' worth "
+                        "(default 0.5; the oldest are dropped beyond it)")
     p.add_argument("--masking", choices=("auto", "silhouette", "box"), default=None,
                    help="reveal silhouettes or whole boxes (default auto)")
     p.add_argument("--style", choices=("background", "blur", "pixelate", "fill"),
@@ -144,7 +150,9 @@ def _configs(args: argparse.Namespace):  # noqa: ANN202
     if masking:
         config = replace(config, masking=replace(config.masking, **masking))
     live = LiveConfig(**{k: v for k, v in (("segment_s", args.segment),
-                                           ("history_s", args.history)) if v is not None})
+                                           ("history_s", args.history),
+                                           ("tick_s", args.tick),
+                                           ("queue_s", args.queue)) if v is not None})
     return config, live
 
 

@@ -3,9 +3,10 @@ thread and stamped on arrival.
 
 A camera (``0``, ``1``, ... or ``/dev/videoN``) or a stream (``rtsp://``, ``http://``) is
 read as fast as it delivers; each frame is stamped with the session clock when it
-arrives. Only the newest frame waits for the pipeline: when a newer one arrives before the
-pipeline took the last, the older is dropped and counted (``dropped``), so a slow
-pipeline shows fewer frames, never older ones.
+arrives. At most ``max_queue`` frames wait for the pipeline (a short burst of work, such
+as a decision tick, passes without loss): when another arrives, the oldest waiting is
+dropped and counted (``dropped``), so a slow pipeline shows fewer frames, never older
+ones.
 
 A video file is a replay: each frame keeps its presentation time in the file (seconds
 from its first frame, variable frame rates included). A recording folder is a replay of
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -67,13 +69,15 @@ class FrameSource:
         clock: The session clock, seconds (stamps device frames; paces file replays).
         pace: A file is released at its frames' times (True) or handed over frame by frame
             as the pipeline takes them (False). Devices are always live.
+        max_queue: Most frames waiting for the pipeline (live and paced).
 
     Raises:
         InputFileError: A video file that does not exist or cannot be opened.
         OSError: A camera or stream that cannot be opened.
     """
 
-    def __init__(self, spec: str, clock: Callable[[], float], *, pace: bool = True) -> None:
+    def __init__(self, spec: str, clock: Callable[[], float], *, pace: bool = True,
+                 max_queue: int = 1) -> None:
         import cv2
 
         self.spec = spec
@@ -100,7 +104,8 @@ class FrameSource:
             _container_vs_recording(Path(spec), self.nominal_fps)
         self.dropped = 0
         self.captured = 0
-        self._slot: CapturedFrame | None = None
+        self.max_queue = max(1, int(max_queue))
+        self._queue: deque[CapturedFrame] = deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._done = False
@@ -127,7 +132,7 @@ class FrameSource:
     def finished(self) -> bool:
         """The file ended (or the source failed) and its last frame was taken."""
         with self._cond:
-            return self._done and self._slot is None
+            return self._done and not self._queue
 
     @property
     def error(self) -> BaseException | None:
@@ -135,15 +140,15 @@ class FrameSource:
         return self._error
 
     def read(self, timeout_s: float = 0.5) -> CapturedFrame | None:
-        """The newest frame not yet taken, waiting up to ``timeout_s`` (None: none came).
+        """The oldest frame waiting, waiting up to ``timeout_s`` for one (None: none came).
 
         Raises:
             OSError: The camera or stream failed (stalled, unplugged).
         """
         with self._cond:
-            if self._slot is None and not self._done:
+            if not self._queue and not self._done:
                 self._cond.wait(timeout_s)
-            fr, self._slot = self._slot, None
+            fr = self._queue.popleft() if self._queue else None
             self._cond.notify_all()
         if fr is None and self._error is not None:
             raise self._error
@@ -151,17 +156,19 @@ class FrameSource:
 
     # ------------------------------------------------------------------ thread
     def _put(self, fr: CapturedFrame) -> bool:
-        """Hand ``fr`` over: live, replacing an untaken frame; unpaced, waiting until the
-        last was taken. False where the source is stopping."""
+        """Hand ``fr`` over: live, dropping the oldest waiting frame where ``max_queue``
+        wait; unpaced, waiting until the last was taken. False where the source is
+        stopping."""
         with self._cond:
             if not self.pace:
-                while self._slot is not None and not self._stop.is_set():
+                while self._queue and not self._stop.is_set():
                     self._cond.wait(0.1)
-            elif self._slot is not None:
+            elif len(self._queue) >= self.max_queue:
+                self._queue.popleft()
                 self.dropped += 1
             if self._stop.is_set():
                 return False
-            self._slot = fr
+            self._queue.append(fr)
             self.captured += 1
             self._cond.notify_all()
         return True

@@ -14,6 +14,7 @@ complete segment.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 import warnings
@@ -128,6 +129,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         background = load_background(m.background_image)
     clock = _Clock(follow_frames=not inputs.pace)
     camera = FrameSource(inputs.camera, clock, pace=inputs.pace)
+    camera.max_queue = max(1, int(math.ceil(live.queue_s * (camera.nominal_fps or 10.0))))
     detector = _detector(inputs)
     frames = DetectingSource(camera, detector)
     uwb = UwbSource(inputs.uwb, clock, raw_log=out / "uwb_raw.log"
