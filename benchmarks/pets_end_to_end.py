@@ -84,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=1, help="online runs, fastest kept")
     p.add_argument("--config", type=Path, default=None,
                    help="a run configuration file (as for optincam run --config)")
+    p.add_argument("--detect-every", type=int, default=1, metavar="K",
+                   help="run the detector on every K-th frame (RunConfig.detect_every); "
+                        "K > 1 also runs every frame online in the same invocation, as "
+                        "the baseline")
     p.add_argument("--keep", type=Path, default=None,
                    help="write the recording and runs here instead of a temporary folder")
     args = p.parse_args(argv)
@@ -98,6 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     config = RunConfig.from_json(args.config) if args.config else None
+    baseline_config = config
+    if args.detect_every > 1:
+        from dataclasses import replace
+
+        config = replace(config or RunConfig(), detect_every=args.detect_every)
     with tempfile.TemporaryDirectory(prefix="optincam_pets_e2e_") as tmp:
         work = args.keep or Path(tmp)
         t0 = time.perf_counter()
@@ -130,6 +139,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"misidentification {ev['misidentification_rate']:.3%} of "
                   f"{c['revealed_boxes']} revealed boxes, leak {ev['leak_rate']:.3%}; "
                   f"{res.summary['counts']['tracklets']} tracklets")
+
+        if args.detect_every > 1:  # the baseline, every frame, on the same machine now
+            base, wall_base = timed_run(rec, work / "online_every_frame", True,
+                                        args.detector, config=baseline_config)
+            print(describe("online run, every frame", base, wall_base))
+            ev = evaluate_identities(base.identities, gt, tracklets=base.tracklets)
+            nb = base.summary["counts"]["frames"]
+            print(f"e2e_fps_online_every_frame: {nb / wall_base:.2f}")
+            print(f"pets_recall_online_every_frame: {ev['recall']:.4f}")
+            print(f"pets_mis_online_every_frame: {ev['misidentification_rate']:.4f}")
 
     n = online.summary["counts"]["frames"]
     t = online.summary["timings_s"]

@@ -256,8 +256,17 @@ class RunConfig:
     #: settings in ``matching``).
     matcher: str = "model"
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    #: Run the image detector on every ``detect_every``-th frame only (1: every frame):
+    #: the tracker skips the others and their rows are filled between its detected
+    #: frames (``person_tracking.interpolate_gaps_s``; online only within the output
+    #: delay, so at delay 0 the skipped frames have nobody revealed). A speed lever of
+    #: issue 26, measured in ``benchmarks/pets_end_to_end.py --detect-every 2``
+    #: (docs/RESULTS.md); not the default, as it costs recall.
+    detect_every: int = 1
 
     def __post_init__(self) -> None:
+        if int(self.detect_every) < 1:
+            raise ValueError(f"detect_every must be >= 1, got {self.detect_every}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got "
                              f"{self.matcher!r}")

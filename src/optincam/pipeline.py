@@ -174,12 +174,15 @@ def make_tracklets(recording: Recording, calibration: Calibration, config: RunCo
             raise InputFileError(recording.folder, "a detector needs the recording's video")
         detector = load_detector(detector_path or "yolox_nano")
         if getattr(detector, "needs_image", True):
+            every = int(config.detect_every)
             dets = detect_video_frames(detector, recording.video_path, recording.frames,
-                                       frame_store, progress, details)
+                                       frame_store, progress, details, every)
+            detected = None if every == 1 else np.arange(len(recording.frames)) % every == 0
             t0 = time.perf_counter()
             tracklets = track_detections(
                 dets, recording.frames, tracker_config,
-                video_images(recording, frame_store) if looks else None, config.appearance)
+                video_images(recording, frame_store) if looks else None, config.appearance,
+                detected)
             details["track_s"] = time.perf_counter() - t0
         else:
             tracklets = track_people(detector, recording.frames,
@@ -757,8 +760,10 @@ def decode_into(store: FrameStore, video_path: Path, frames: Frames) -> None:
 
 def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
                         store: FrameStore | None = None, progress: Progress | None = None,
-                        details: dict[str, float] | None = None) -> Detections:
-    """Run an image detector over the video, decoding in a reader thread.
+                        details: dict[str, float] | None = None, every: int = 1
+                        ) -> Detections:
+    """Run an image detector over the video (every ``every``-th frame: rows ``0, every,
+    2 every, ...``), decoding in a reader thread.
 
     Args:
         detector: The detector (``needs_image``).
@@ -779,6 +784,10 @@ def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
     t_det = 0.0
     t0 = time.perf_counter()
     for row, f, img in _prefetched(read_video_frames(video_path, frames)):
+        if store is not None:
+            store.add(row, img)
+        if row % every:
+            continue
         t1 = time.perf_counter()
         try:
             d = detector.detect(img, f)
@@ -788,8 +797,6 @@ def detect_video_frames(detector: Detector, video_path: Path, frames: Frames,
         t_det += time.perf_counter() - t1
         if len(d):
             parts.append(d)
-        if store is not None:
-            store.add(row, img)
         if progress is not None:
             progress("person_tracking", (row + 1) / n)
     if details is not None:

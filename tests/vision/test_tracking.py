@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -221,3 +222,34 @@ def test_images_out_of_step_are_refused_and_a_short_video_falls_back_to_motion()
     short = track_detections(dets, frames, images=zip(range(10), images[:10], strict=True))
     motion = track_detections(dets, frames)
     np.testing.assert_array_equal(short.track_id, motion.track_id)
+
+
+def test_detection_on_every_other_frame_fills_the_skipped_ones_between() -> None:
+    """The tracker skips the frames the detector did not run on (a skipped frame is not a
+    miss: the tracks are confirmed and live on) and their rows are interpolated between
+    the detected ones; online within the output delay only."""
+    boxes, heads = _scene(20)
+    frames = Frames(frame=np.arange(20), t_s=np.arange(20) / FPS)
+    detected = np.arange(20) % 2 == 0
+    dets = _detections(boxes, heads)
+    dets = dets.select(np.isin(dets.frame, np.flatnonzero(detected)))  # what ran
+    tl = track_detections(dets, frames, detected=detected)
+    assert sorted(np.unique(tl.track_id).tolist()) == [0, 1]
+    interp = tl.extra["interpolated"] > 0
+    assert set(tl.frame[interp].tolist()) == set(range(1, 19, 2))  # the skipped ones
+    assert not interp[np.isin(tl.frame, np.flatnonzero(detected))].any()
+    # an interpolated box lies between its neighbours (the scene moves linearly)
+    row = np.flatnonzero(interp & (tl.frame == 9) & (tl.track_id == 0))[0]
+    both = [np.flatnonzero((tl.frame == f) & (tl.track_id == 0))[0] for f in (8, 10)]
+    np.testing.assert_allclose(tl.xyxy[row], tl.xyxy[both].mean(0), atol=1e-6)
+    # online at delay 0 nobody is filled in the skipped frames; with a delay they are
+    causal = PersonTrackerConfig(backfill=False)
+    assert not np.isin(track_detections(dets, frames, causal, detected=detected).frame,
+                       np.flatnonzero(~detected)).any()
+    delayed = replace(causal, causal_delay_s=0.2)
+    got = track_detections(dets, frames, delayed, detected=detected)
+    assert (got.extra["interpolated"] > 0).any()
+    # every frame detected: a frame with nobody found is a miss, which kills tentative
+    # tracks (so the mask matters)
+    empty = track_detections(dets, frames)
+    assert len(empty) < len(tl)

@@ -361,7 +361,8 @@ def detect_video(detector: Detector, frames: Frames, video_path: str | Path | No
 def track_detections(detections: Detections, frames: Frames,
                      config: PersonTrackerConfig = PersonTrackerConfig(),
                      images: Iterable[tuple[int, np.ndarray]] | None = None,
-                     appearance: AppearanceConfig | None = None) -> Tracklets:
+                     appearance: AppearanceConfig | None = None,
+                     detected: np.ndarray | None = None) -> Tracklets:
     """Offline tracking of a whole recording's detections.
 
     Heads are paired with persons per frame; with ``config.backfill`` a track's rows
@@ -382,10 +383,18 @@ def track_detections(detections: Detections, frames: Frames,
         images: ``(frame index, BGR image)`` for the rows of ``frames``, in order (None:
             motion alone). Where it ends early, the remaining frames use motion alone.
         appearance: Histogram settings (bins, least pixels; defaults when None).
+        detected: (F,) bool, the frames the detector ran on (None: all). The tracker
+            skips the others (it predicts across them at its next step) and their rows
+            come from gap filling (``config.interpolate_gaps_s``; online within
+            ``causal_delay_s``): detection on every k-th frame.
 
     Returns:
         Tracklets sorted by frame then track id (ground positions not yet made).
     """
+    if detected is not None:
+        detected = np.asarray(detected, bool)
+        if detected.shape != (len(frames),):
+            raise ValueError(f"detected has {detected.shape} entries for {len(frames)} frames")
     saved = SavedDetections(detections)
     paired = [_pair_persons(saved.detect(None, f), config.pairing)
               for f in frames.frame.tolist()]
@@ -396,7 +405,8 @@ def track_detections(detections: Detections, frames: Frames,
             props.add(pp)
     builder = TrackletBuilder(config, _frame_rate(frames, config), appearance, props)
     image_iter = iter(images) if images is not None and builder.uses_looks else None
-    for f, t, pp in zip(frames.frame.tolist(), frames.t_s.tolist(), paired, strict=True):
+    for i, (f, t, pp) in enumerate(zip(frames.frame.tolist(), frames.t_s.tolist(), paired,
+                                       strict=True)):
         image = None
         if image_iter is not None:
             nxt = next(image_iter, None)
@@ -407,7 +417,8 @@ def track_detections(detections: Detections, frames: Frames,
                     raise ValueError(f"images out of step with the frames: image of frame "
                                      f"{nxt[0]} given for frame {f}")
                 image = nxt[1]
-        builder.update(f, t, pp, image)
+        if detected is None or detected[i]:
+            builder.update(f, t, pp, image)
     return builder.tracklets(frames)
 
 
