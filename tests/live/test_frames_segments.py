@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import cv2
@@ -87,6 +88,43 @@ def test_a_recording_folder_replays_at_its_frames_csv_times(tmp_path):
     assert alone.nominal_fps == pytest.approx(25.0)
     assert "frames.csv" in alone.notes[0] and str(tmp_path) in alone.notes[0]
     alone.stop()
+
+
+def test_a_network_stream_is_read_live_and_a_stall_is_an_error():
+    """An MJPEG stream over HTTP (the live view's own) is a device: its frames are
+    stamped on arrival; when the stream goes away, reading fails with its address."""
+    from optincam.live.view import LiveView
+
+    view = LiveView()
+    view.start()
+    stop = threading.Event()
+
+    def publish() -> None:
+        i = 0
+        while not stop.is_set():
+            view.publish(np.full((48, 64, 3), (8 * i) % 256, np.uint8), {"i": i})
+            i += 1
+            time.sleep(0.05)
+
+    th = threading.Thread(target=publish, daemon=True)
+    th.start()
+    t0 = time.monotonic()
+    src = FrameSource(view.url + "stream.mjpg", lambda: time.monotonic() - t0,
+                      stall_timeout_s=1.0)
+    assert src.device
+    src.start()
+    got = [fr for _ in range(15) if (fr := src.read(2.0)) is not None]
+    stop.set()
+    th.join()
+    view.stop()
+    assert len(got) >= 10 and got[0].image.shape == (48, 64, 3)
+    t = np.array([f.t_s for f in got])
+    assert (np.diff(t) >= 0).all() and t[-1] > t[0]  # stamped on arrival, in order
+    assert len({int(f.image.mean()) for f in got}) > 3  # distinct frames, not a repeat
+    with pytest.raises(OSError, match="stream.mjpg"):
+        for _ in range(40):
+            src.read(0.2)
+    src.stop()
 
 
 def test_missing_video_is_an_input_error(tmp_path):

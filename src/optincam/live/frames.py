@@ -70,6 +70,7 @@ class FrameSource:
         pace: A file is released at its frames' times (True) or handed over frame by frame
             as the pipeline takes them (False). Devices are always live.
         max_queue: Most frames waiting for the pipeline (live and paced).
+        stall_timeout_s: A camera or stream silent this long is an error.
 
     Raises:
         InputFileError: A video file that does not exist or cannot be opened.
@@ -77,7 +78,7 @@ class FrameSource:
     """
 
     def __init__(self, spec: str, clock: Callable[[], float], *, pace: bool = True,
-                 max_queue: int = 1) -> None:
+                 max_queue: int = 1, stall_timeout_s: float = STALL_TIMEOUT_S) -> None:
         import cv2
 
         self.spec = spec
@@ -105,6 +106,7 @@ class FrameSource:
         self.dropped = 0
         self.captured = 0
         self.max_queue = max(1, int(max_queue))
+        self.stall_timeout_s = float(stall_timeout_s)
         self._queue: deque[CapturedFrame] = deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -192,8 +194,8 @@ class FrameSource:
                 if not ok:
                     if not self.device:
                         break  # the end of the file
-                    if time.monotonic() - last_ok > STALL_TIMEOUT_S:
-                        raise OSError(f"{self.spec}: no frame for {STALL_TIMEOUT_S:g} s "
+                    if time.monotonic() - last_ok > self.stall_timeout_s:
+                        raise OSError(f"{self.spec}: no frame for {self.stall_timeout_s:g} s "
                                       "(camera unplugged or stream stalled)")
                     self._stop.wait(0.01)
                     continue
