@@ -304,7 +304,8 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
                   out_dir: str | Path, *, online: bool = False,
                   detector_path: str | Path | None = None,
                   config: RunConfig | None = None, write_video: bool = True,
-                  progress: Progress | None = None) -> RunResult:
+                  progress: Progress | None = None,
+                  uwb: str | Path | None = None) -> RunResult:
     """Run the whole pipeline on a recording folder and write the spec's outputs.
 
     Args:
@@ -318,6 +319,8 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
         write_video: Write ``masked.mp4`` (and ``debug.mp4`` when configured) when the
             recording has a video.
         progress: Called with (stage name, fraction done).
+        uwb: The UWB readings from this instead of the folder's ``uwb.csv``: a device log
+            as ``FILE?format=F`` (:func:`optincam.io.recording.load_recording`).
 
     Returns:
         The run's products and summary.
@@ -330,7 +333,7 @@ def run_recording(recording_dir: str | Path, calibration: Calibration | str | Pa
     with timer.stage("load"):
         calib = calibration if isinstance(calibration, Calibration) else \
             Calibration.from_json(calibration)
-        recording = load_recording(recording_dir)
+        recording = load_recording(recording_dir, uwb=uwb)
         nlos = load_nlos_detector(calib)
         if recording.video_path is not None:
             check_video(recording.video_path, calib.camera.image_size)

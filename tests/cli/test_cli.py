@@ -539,3 +539,50 @@ def test_top_level_help_is_plain_text(capsys):
         main(["--help"])
     out = capsys.readouterr().out
     assert "``" not in out and "optincam: demo, simulate" in out
+
+
+def _qorvo_log(uwb, path: Path) -> dict[str, str]:
+    """The recording's readings as a Qorvo DWM3001CDK CLI log (``qorvo_cli``'s layout),
+    each block after its host time in seconds; the tag names it gives them."""
+    names = {t: f"0x{i + 1:04X}" for i, t in enumerate(sorted(set(uwb.tag_id.tolist())))}
+    lines = []
+    for i in range(len(uwb)):
+        head = (f"{uwb.t_s[i]:.6f} SESSION_INFO_NTF: {{session_handle=1, sequence_number={i},"
+                f" block_index={i}, n_measurements=1 [mac_address={names[uwb.tag_id[i]]}, ")
+        if not np.isfinite(uwb.range_m[i]):
+            lines.append(head + 'status="RX_TIMEOUT"]}')
+            continue
+        ang = "".join(f" {k}={np.rad2deg(v):.2f}," for k, v in
+                      (("loc_az", uwb.azimuth_rad[i]), ("loc_el", uwb.elevation_rad[i]))
+                      if np.isfinite(v))
+        lines.append(head + f'status="SUCCESS", distance[cm]={round(uwb.range_m[i] * 100)},'
+                     f"{ang} RSSI[dBm]=-70.0]}}")
+    path.write_text("\r\n".join(lines) + "\r\n")
+    return names
+
+
+def test_run_reads_a_device_log_in_place_of_uwb_csv(recording, tmp_path, capsys):
+    rec = load_recording(recording)
+    names = _qorvo_log(rec.uwb, tmp_path / "qorvo.log")
+    out = tmp_path / "run"
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(out), "--no-video",
+                 "--uwb", f"{tmp_path / 'qorvo.log'}?format=qorvo-cli", "--quiet"]) == 0
+    tags = TagTracks.from_csv(out / "tag_tracks.csv")
+    assert set(tags.tag_id.tolist()) == set(names.values())  # the log's tags, not tag0..
+    assert len(tags) == len(rec.uwb)  # a row per reading, failed rounds included
+    run = json.loads((out / "run.json").read_text())
+    assert "qorvo.log" in run["inputs_sha256"] and "uwb.csv" not in run["inputs_sha256"]
+    # the same positions as from uwb.csv, within the log's cm and 0.01 degree rounding
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(tmp_path / "ref"),
+                 "--no-video", "--quiet"]) == 0
+    ref = TagTracks.from_csv(tmp_path / "ref" / "tag_tracks.csv")
+    a, b = tags.with_state(), ref.with_state()
+    assert len(a) == len(b)
+    assert np.nanmax(np.abs(a.xyz_world_m[:, :2] - b.xyz_world_m[:, :2])) < 0.05
+    capsys.readouterr()
+    assert main(["run", str(recording), "--calibration",
+                 str(recording / "calibration_true.json"), "--out", str(tmp_path / "bad"),
+                 "--uwb", f"{tmp_path / 'none.log'}?format=qorvo-cli", "--quiet"]) == 2
+    assert "none.log" in capsys.readouterr().err

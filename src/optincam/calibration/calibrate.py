@@ -710,8 +710,8 @@ def _train_detector(uwb: object, labels: np.ndarray, cfg: CalibrationConfig,
 
 def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
                         camera_path: str | Path | None = None,
-                        config: CalibrationConfig | None = None, seed: int = 0
-                        ) -> tuple[Calibration, str]:
+                        config: CalibrationConfig | None = None, seed: int = 0,
+                        uwb: str | Path | None = None) -> tuple[Calibration, str]:
     """``optincam calibrate``: calibrate from a recording folder and write the files.
 
     Writes ``out_path`` (``calibration.json``) and, when a detector was trained,
@@ -724,6 +724,8 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
         camera_path: A ``camera.json`` to use instead of the recording's.
         config: Settings (default :class:`CalibrationConfig`).
         seed: Seed of the random generator.
+        uwb: The walk's UWB readings from this instead of its ``uwb.csv`` (a device log
+            as ``FILE?format=F``: :func:`optincam.io.recording.load_recording`).
 
     Returns:
         ``(calibration, summary)``: the calibration (as read back from ``out_path``) and a
@@ -732,7 +734,7 @@ def calibrate_recording(recording_dir: str | Path, out_path: str | Path,
     Raises:
         InputFileError: Bad recording or camera file (names the file).
     """
-    rec = load_recording(recording_dir)
+    rec = load_recording(recording_dir, uwb=uwb)
     camera = CameraModel.from_json(camera_path) if camera_path is not None else None
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)

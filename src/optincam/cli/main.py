@@ -73,7 +73,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         config = replace(config, masking=replace(config.masking, **masking))
     result = run_recording(args.recording, args.calibration, args.out, online=args.online,
                            detector_path=args.detector, config=config,
-                           write_video=not args.no_video, progress=Progress(args.quiet))
+                           write_video=not args.no_video, progress=Progress(args.quiet),
+                           uwb=args.uwb)
     if args.events:
         from optincam.io.events import write_events
 
@@ -113,7 +114,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from optincam.calibration import calibrate_recording
 
-    calib, report = calibrate_recording(args.recording, args.out, camera_path=args.camera)
+    calib, report = calibrate_recording(args.recording, args.out, camera_path=args.camera,
+                                        uwb=args.uwb)
     print(report)
     return 0
 
@@ -146,6 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("recording", help="the calibration-walk recording folder")
     c.add_argument("--out", required=True, help="calibration.json to write")
     c.add_argument("--camera", help="camera.json to use instead of the recording's")
+    c.add_argument("--uwb", metavar="FILE[?format=F]", default=None,
+                   help="the UWB readings from FILE instead of the recording's uwb.csv: "
+                        "a uwb.csv, or a device log as FILE?format=F (F: fira-uci, "
+                        "qorvo-cli, nxp-demo, mapping with &mapping=M.json), on the "
+                        "recording's UWB clock")
     c.set_defaults(func=_cmd_calibrate)
 
     r = sub.add_parser("run", help="the pipeline: tag tracks, tracklets, identities, video")
@@ -178,6 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write every identity row as a JSON line (frame, t_s, "
                         "track_id, revealed, tag_id, confidence, xyxy) to FILE, or to "
                         "standard output with -")
+    r.add_argument("--uwb", metavar="FILE[?format=F]", default=None,
+                   help="the UWB readings from FILE instead of the recording's uwb.csv: "
+                        "a uwb.csv, or a device log as FILE?format=F (F: fira-uci, "
+                        "qorvo-cli, nxp-demo, mapping with &mapping=M.json), on the "
+                        "recording's UWB clock")
     r.add_argument("--no-video", action="store_true", help="skip masked.mp4")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=_cmd_run)

@@ -27,6 +27,8 @@ class Recording:
         video_path: The video file, or None.
         detections: Saved detections, or None.
         gt_path: ``gt.csv`` if present (never read by ``run``).
+        uwb_path: Where ``uwb`` was read from (the folder's ``uwb.csv``, or the log given
+            instead).
     """
 
     folder: Path
@@ -36,11 +38,13 @@ class Recording:
     video_path: Path | None
     detections: Detections | None
     gt_path: Path | None
+    uwb_path: Path | None = None
 
     @property
     def input_files(self) -> list[Path]:
         """The files the recording was read from."""
-        files = [self.folder / n for n in ("uwb.csv", "frames.csv", "camera.json")]
+        files = [self.uwb_path or self.folder / "uwb.csv"] + \
+            [self.folder / n for n in ("frames.csv", "camera.json")]
         if self.video_path:
             files.append(self.video_path)
         if self.detections is not None:
@@ -57,12 +61,17 @@ def find_video(folder: Path) -> Path | None:
     return None
 
 
-def load_recording(folder: str | Path, *, need_video: bool = False) -> Recording:
+def load_recording(folder: str | Path, *, need_video: bool = False,
+                   uwb: str | Path | None = None) -> Recording:
     """Read and validate a recording folder.
 
     Args:
         folder: The recording folder.
         need_video: Require a video (e.g. to write ``masked.mp4`` or run a detector).
+        uwb: Read the UWB readings from this instead of the folder's ``uwb.csv``: a
+            ``uwb.csv`` elsewhere, or a device log as ``FILE?format=F`` (``F`` a format of
+            :mod:`optincam.io.devices`; ``&mapping=M.json`` for ``mapping``), its times on
+            the recording's UWB clock.
 
     Raises:
         InputFileError: A file is missing or malformed.
@@ -70,7 +79,8 @@ def load_recording(folder: str | Path, *, need_video: bool = False) -> Recording
     folder = Path(folder)
     if not folder.is_dir():
         raise InputFileError(folder, "recording folder not found")
-    uwb = UwbReadings.from_csv(folder / "uwb.csv")
+    uwb_path = folder / "uwb.csv" if uwb is None else _uwb_log_path(str(uwb))
+    readings = UwbReadings.from_csv(uwb_path) if uwb is None else _read_uwb_log(str(uwb))
     frames = Frames.from_csv(folder / "frames.csv")
     camera = read_camera(folder / "camera.json")
     video = find_video(folder)
@@ -88,8 +98,36 @@ def load_recording(folder: str | Path, *, need_video: bool = False) -> Recording
                                            f"{int(detections.frame[unknown][0])}, beyond the "
                                            f"last frame {int(frames.frame[-1])} of frames.csv")
     gt = folder / "gt.csv"
-    return Recording(folder=folder, uwb=uwb, frames=frames, camera=camera, video_path=video,
-                     detections=detections, gt_path=gt if gt.is_file() else None)
+    return Recording(folder=folder, uwb=readings, frames=frames, camera=camera,
+                     video_path=video, detections=detections,
+                     gt_path=gt if gt.is_file() else None, uwb_path=uwb_path)
+
+
+def _split_uwb_spec(spec: str) -> tuple[Path, dict[str, str]]:
+    """``FILE?format=F&mapping=M`` -> (FILE, options)."""
+    path, _, query = spec.partition("?")
+    opts: dict[str, str] = {}
+    for item in filter(None, query.split("&")):
+        key, sep, value = item.partition("=")
+        if not sep or key not in ("format", "mapping"):
+            raise ValueError(f"--uwb {spec!r}: {item!r} is not format=F or mapping=FILE")
+        opts[key] = value
+    return Path(path), opts
+
+
+def _uwb_log_path(spec: str) -> Path:
+    return _split_uwb_spec(spec)[0]
+
+
+def _read_uwb_log(spec: str) -> UwbReadings:
+    from optincam.io.devices import ReadOptions, read_readings
+
+    path, opts = _split_uwb_spec(spec)
+    if not path.is_file():
+        raise InputFileError(path, "UWB file not found")
+    mapping = opts.get("mapping")
+    return read_readings(path, opts.get("format"),
+                         ReadOptions(mapping=Path(mapping) if mapping else None))
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:

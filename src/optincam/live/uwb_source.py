@@ -71,7 +71,7 @@ from optincam.io.devices import (
     mapping,
     nxp_demo,
     qorvo_cli,
-    read_device,
+    read_readings,
     to_readings,
 )
 from optincam.io.errors import InputFileError
@@ -536,12 +536,8 @@ class UwbSource:
     # -- file replay ------------------------------------------------------------------
 
     def _read_file(self) -> UwbReadings:
-        if self.spec.format == "uwb-csv":
-            rows = UwbReadings.from_csv(self.spec.target)
-        else:
-            ms = read_device(self.spec.format, self.spec.target, self._options)
-            rows = to_readings(self.spec.target, ms, time="auto", anchor_id=self._anchor_id)
-        return rows.sorted_by_time()
+        return read_readings(self.spec.target, self.spec.format, self._options,
+                             self._anchor_id)
 
     def _release_due(self) -> float | None:
         """Move the readings due by ``clock()`` to the pending list (lock held).

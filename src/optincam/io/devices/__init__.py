@@ -24,7 +24,7 @@ from optincam.io.devices.common import (
 from optincam.io.tables import UwbReadings
 
 __all__ = ["AOA_MODES", "FORMATS", "TIME_SOURCES", "DeviceFormat", "Measurement",
-           "ReadOptions", "convert", "read_device", "to_readings"]
+           "ReadOptions", "convert", "read_device", "read_readings", "to_readings"]
 
 
 @dataclass(frozen=True)
@@ -75,3 +75,19 @@ def convert(fmt: str, src: str | Path, out: str | Path, options: ReadOptions | N
                            anchor_id=anchor_id)
     readings.to_csv(out)
     return UwbReadings.from_csv(out)
+
+
+def read_readings(path: str | Path, fmt: str | None = None,
+                  options: ReadOptions | None = None, anchor_id: str = "0") -> UwbReadings:
+    """The readings of a ``uwb.csv`` (``fmt`` None or ``uwb-csv``) or of a device log in
+    format ``fmt`` (its times as ``uwb convert --time auto`` takes them), in time order.
+
+    Raises:
+        InputFileError: The file is malformed (named with its line or byte offset).
+    """
+    if fmt in (None, "uwb-csv"):
+        rows = UwbReadings.from_csv(path)
+    else:
+        rows = to_readings(path, read_device(fmt, path, options), time="auto",
+                           anchor_id=anchor_id)
+    return rows.sorted_by_time()
