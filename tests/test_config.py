@@ -13,8 +13,21 @@ from optincam.io.errors import InputFileError
 def test_round_trip_of_defaults():
     d = to_dict(RunConfig())
     assert set(d) == {"uwb", "person_tracking", "appearance", "ground", "matching", "masking",
-                      "online", "matcher", "identify"}
+                      "online", "matcher", "identify", "detect_every"}
     assert from_dict(RunConfig, json.loads(json.dumps(d))) == RunConfig()
+
+
+def test_live_config_round_trips_and_rejects_bad_values():
+    from optincam.config import LiveConfig
+
+    d = to_dict(LiveConfig(tick_s=0.5))
+    assert from_dict(LiveConfig, json.loads(json.dumps(d))) == LiveConfig(tick_s=0.5)
+    for bad in ({"tick_s": 0.0}, {"history_s": float("nan")}, {"queue_s": -1.0},
+                {"tick_s": 40.0, "history_s": 30.0}):
+        with pytest.raises(ValueError):
+            LiveConfig(**bad)
+    with pytest.raises(ValueError, match="detect_every"):
+        RunConfig(detect_every=0)
 
 
 def test_partial_file_changes_only_what_it_names(tmp_path):
