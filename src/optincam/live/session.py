@@ -43,7 +43,15 @@ if TYPE_CHECKING:
     from optincam.masking.styles import MaskStyle
     from optincam.vision.detectors import Detector
 
-__all__ = ["EmittedFrame", "LiveSession"]
+__all__ = ["BACKGROUND_STEP", "EmittedFrame", "LiveSession"]
+
+#: Grey levels per frame that the live background moves towards each frame's free pixels
+#: (:class:`~optincam.masking.background.RunningMedianBackground`'s ``step``). 4: the
+#: blurred first frame it starts from gives way to the scene within about 2 s at 10 fps
+#: (a 100-level difference in 25 frames; with step 1 the blur of the people present at
+#: the start stayed visible for more than 12 s of a simulated replay), while the pixels
+#: of detected people are not updated at all, so a larger step does not absorb them.
+BACKGROUND_STEP = 4
 
 
 @dataclass
@@ -112,7 +120,7 @@ class LiveSession:
         self._looks = ap.track_online and self._builder.uses_looks
         self._want_hist = ap.link_online or ap.check
         self._background = background
-        self._running_bg = RunningMedianBackground() \
+        self._running_bg = RunningMedianBackground(step=BACKGROUND_STEP) \
             if background is None and style.uses_background else None
         self._frames: deque[tuple[int, float]] = deque()
         self._pending: deque[_Pending] = deque()
