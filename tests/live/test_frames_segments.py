@@ -82,12 +82,20 @@ def test_a_recording_folder_replays_at_its_frames_csv_times(tmp_path):
     src.stop()
     np.testing.assert_allclose([f.t_s for f in got], 0.1 * np.arange(12) + 3.0)
     assert [_number(f.image) for f in got] == list(range(12))
-    assert src.nominal_fps == pytest.approx(10.0) and src.notes == []
-    # the video alone keeps its own times, with a note naming the folder
-    alone = FrameSource(str(tmp_path / "video.mp4"), clock=lambda: 0.0)
-    assert alone.nominal_fps == pytest.approx(25.0)
-    assert "frames.csv" in alone.notes[0] and str(tmp_path) in alone.notes[0]
+    assert src.nominal_fps == pytest.approx(10.0)
+    # the recording's video named alone is still the recording's: frames.csv's times
+    alone = FrameSource(str(tmp_path / "video.mp4"), clock=lambda: 0.0, pace=False)
+    assert alone.nominal_fps == pytest.approx(10.0)
+    alone.start()
+    first = alone.read(2.0)
     alone.stop()
+    assert first.t_s == pytest.approx(3.0)
+    # a video outside a recording keeps the container's times
+    (tmp_path / "other").mkdir()
+    _video(tmp_path / "other" / "clip.mp4", n=5, fps=25.0)
+    clip = FrameSource(str(tmp_path / "other" / "clip.mp4"), clock=lambda: 0.0, pace=False)
+    assert clip.nominal_fps == pytest.approx(25.0)
+    clip.stop()
 
 
 def test_a_network_stream_is_read_live_and_a_stall_is_an_error():
@@ -134,6 +142,7 @@ def test_missing_video_is_an_input_error(tmp_path):
     with pytest.raises(InputFileError, match="cannot open"):
         FrameSource(str(tmp_path / "bad.mp4"), clock=lambda: 0.0)
     assert is_device("0") and is_device("rtsp://h/s") and not is_device("a/video.mp4")
+    assert is_device("/dev/v4l/by-id/usb-cam-video-index0")  # a stable camera name
 
 
 def _ids(index: int, t: float) -> Identities:

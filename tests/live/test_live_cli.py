@@ -164,3 +164,25 @@ def test_bad_arguments_are_clear_errors(scene, tmp_path, capsys):
     assert "HOST:PORT" in capsys.readouterr().err
     assert main(_args(scene, tmp_path / "o", "--uwb", "serial:?format=qorvo-cli")) == 2
     assert "port" in capsys.readouterr().err
+    # saved boxes cannot stand for a live camera's people
+    live_cam = ["live", "--camera", "/dev/video9", "--detections",
+                str(scene / "detections.csv"), "--uwb", str(scene / "uwb.csv"),
+                "--calibration", str(scene / "calibration_true.json"), "--out",
+                str(tmp_path / "o")]
+    assert main(live_cam) == 2
+    assert "live camera" in capsys.readouterr().err
+    # a history too short for the delay would leave frames undecided
+    assert main(_args(scene, tmp_path / "o", "--uwb", str(scene / "uwb.csv"),
+                      "--history", "2", "--delay", "1.5")) == 2
+    assert "history" in capsys.readouterr().err
+    # an earlier session is never overwritten without --force
+    done = tmp_path / "done"
+    (done / "segments").mkdir(parents=True)
+    (done / "live.json").write_text("{}")
+    assert main(_args(scene, done, "--uwb", str(scene / "uwb.csv"), "--pace", "none",
+                      "--duration", "1")) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (done / "live.json").read_text() == "{}"
+    assert main(_args(scene, done, "--uwb", str(scene / "uwb.csv"), "--pace", "none",
+                      "--duration", "1", "--force")) == 0
+    assert json.loads((done / "live.json").read_text())["status"] == "ended"

@@ -121,9 +121,10 @@ def test_bounded_history_keeps_only_the_history(scene):
     rec, out, _ = _live(scene, 0.0, LiveConfig(history_s=3.0, tick_s=0.5))
     session = _live.session
     assert [e.index for e in out] == list(range(len(rec.frames)))
-    assert len(session._frames) <= 3.0 * 10 + 1
+    # the history before the oldest frame still waiting (at most delay + tick old)
+    assert len(session._frames) <= (3.0 + 0.5) * 10 + 1
     kept = np.concatenate([r.t_s for r in session._builder._rows])
-    assert kept.min() >= rec.frames.t_s[-1] - 3.0 - 0.5 - 1e-6
+    assert kept.min() >= rec.frames.t_s[-1] - 3.0 - 0.5 - 0.5 - 1e-6
 
 
 def test_frame_times_must_increase(scene):

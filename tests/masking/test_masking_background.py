@@ -87,3 +87,22 @@ def test_load_background(tmp_path):
     np.testing.assert_array_equal(load_background(tmp_path / "bg.png"), img)
     with pytest.raises(FileNotFoundError):
         load_background(tmp_path / "nope.png")
+
+
+def test_running_background_warms_up_fast_then_slows_and_keeps_its_init_image():
+    from optincam.masking.background import RunningMedianBackground
+
+    init = np.zeros((20, 30, 3), np.uint8)
+    bright = np.full((20, 30, 3), 200, np.uint8)
+    rb = RunningMedianBackground(step=1, warm_step=4, warm_updates=5, init=init)
+    got = [int(rb.update(bright)[0, 0, 0]) for _ in range(8)]
+    assert got == [4, 8, 12, 16, 20, 21, 22, 23]  # 5 warm updates, then step 1
+    assert (init == 0).all()  # the caller's image is never written
+    # a pixel under a box does not move and does not use up its warm-up
+    rb = RunningMedianBackground(step=1, warm_step=4, warm_updates=2, init=init)
+    box = np.array([[0.0, 0.0, 9.0, 9.0]])
+    for _ in range(3):
+        out = rb.update(bright, box)
+    assert out[0, 0, 0] == 0 and out[19, 29, 0] == 9  # free: 4 + 4 + 1
+    out = rb.update(bright)
+    assert out[0, 0, 0] == 4  # its first free update is a warm one

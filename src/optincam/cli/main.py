@@ -245,7 +245,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except OSError as e:  # a full disk, a file over a size limit, a device gone
         where = "" if e.filename is not None or getattr(args, "out", None) is None else \
-            f" (writing into {args.out}; nothing of this run was kept)"
+            f" (writing into {args.out}; nothing of this run was kept)" \
+            if args.command not in ("live", "record") else \
+            f" (in {args.out}: the segments written so far are kept)"
         print(f"optincam {args.command}: error: cannot read or write: {e}{where}",
               file=sys.stderr)
         return 2

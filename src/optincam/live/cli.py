@@ -19,7 +19,7 @@ examples:
   optincam live --camera rtsp://192.168.1.20/stream --uwb 'serial:/dev/ttyUSB0?format=nxp-demo' \\
       --calibration calibration.json --out live_out --delay 0.5
   # replay a recording at real rate (or as fast as it goes with --pace none)
-  optincam live --camera rec/video.mp4 --uwb rec/uwb.csv --calibration cal.json --out replay
+  optincam live --camera rec --uwb rec/uwb.csv --calibration cal.json --out replay
 Stop with Ctrl-C: the current segment is finished and live.json written.
 """
 
@@ -79,6 +79,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="mask the tagged people and show everyone else")
     p.add_argument("--events", metavar="FILE|-", default=None,
                    help="every decided row as a JSON line, to FILE or standard output (-)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an earlier session in --out (refused otherwise)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run_command)
     return p
@@ -181,7 +183,8 @@ def run_command(args: argparse.Namespace) -> int:
 
     s = _with_stop(lambda stop: run_live(
         inputs, args.out, config, live, serve=_serve(args.serve), events=args.events,
-        stop=stop, on_view=lambda url: say(f"live view at {url}"), say=say))
+        stop=stop, on_view=lambda url: say(f"live view at {url}"), say=say,
+        force=args.force))
     for note in s.get("warnings", []) + s.get("uwb_warnings", []):
         print(f"optincam live: warning: {note}", file=sys.stderr)
     c = s["counts"]

@@ -20,6 +20,7 @@ waiting for the pipeline (a recording re-run as fast as it goes, nothing dropped
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -56,8 +57,9 @@ class CapturedFrame:
 
 
 def is_device(spec: str) -> bool:
-    """Whether ``spec`` names a camera or a stream (else a video file)."""
-    return spec.isdigit() or spec.startswith("/dev/video") or "://" in spec
+    """Whether ``spec`` names a camera or a stream (an index, a ``/dev/`` path such as
+    ``/dev/video0`` or ``/dev/v4l/by-id/...``, a URL), else a video file or folder."""
+    return spec.isdigit() or spec.startswith("/dev/") or "://" in spec
 
 
 class FrameSource:
@@ -90,6 +92,9 @@ class FrameSource:
             spec, self._times = _recording_video(Path(spec))
         elif not self.device and not Path(spec).is_file():
             raise InputFileError(spec, "video file not found")
+        elif not self.device and _is_recording_video(Path(spec)):
+            # a recording's own video: its frames.csv holds the times its uwb.csv shares
+            spec, self._times = _recording_video(Path(spec).parent)
         src: int | str = int(spec) if spec.isdigit() else spec
         self._cap = cv2.VideoCapture(src)
         if not self._cap.isOpened():
@@ -101,8 +106,8 @@ class FrameSource:
         if self._times is not None and len(self._times) > 1:
             self.nominal_fps = float((len(self._times) - 1)
                                      / (self._times[-1] - self._times[0]))
-        self.notes: list[str] = [] if self.device or self._times is not None else \
-            _container_vs_recording(Path(spec), self.nominal_fps)
+        self.notes: list[str] = []
+        self.nonincreasing = 0
         self.dropped = 0
         self.captured = 0
         self.max_queue = max(1, int(max_queue))
@@ -128,13 +133,14 @@ class FrameSource:
             self._cond.notify_all()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
-        self._cap.release()
+        if self._thread is None:
+            self._cap.release()  # never started; else the reader thread releases it
 
     @property
     def finished(self) -> bool:
         """The file ended (or the source failed) and its last frame was taken."""
         with self._cond:
-            return self._done and not self._queue
+            return self._done and not self._queue and self._error is None
 
     @property
     def error(self) -> BaseException | None:
@@ -187,6 +193,7 @@ class FrameSource:
 
         index = 0
         last_ok = time.monotonic()
+        last_t = -math.inf
         t_first: float | None = None
         try:
             while not self._stop.is_set():
@@ -214,32 +221,29 @@ class FrameSource:
                     t = round(pos - t_first, 6)  # as frames.csv writes times
                     if self.pace:
                         self._wait_until(t)
+                if t <= last_t:  # a repeated or earlier time (a file's pts, a coarse
+                    self.nonincreasing += 1  # clock): the frame is left out, counted
+                    index += 1
+                    continue
+                last_t = t
                 if not self._put(CapturedFrame(index, float(t), image)):
                     break
                 index += 1
         except BaseException as e:  # noqa: BLE001 (re-raised by read())
             self._error = e
         finally:
+            self._cap.release()  # here, not in stop(): never under a read in progress
             with self._cond:
                 self._done = True
                 self._cond.notify_all()
 
 
-def _container_vs_recording(video: Path, fps: float | None) -> list[str]:
-    """A note where ``video`` is a recording folder's video whose own rate is not its
-    ``frames.csv``'s (its times would then not be the recording's)."""
+def _is_recording_video(video: Path) -> bool:
+    """Whether ``video`` is the video of a recording folder (beside its ``frames.csv``)."""
     from optincam.io.recording import find_video
-    from optincam.io.tables import Frames
 
     folder = video.parent
-    if not (folder / "frames.csv").is_file() or find_video(folder) != video or not fps:
-        return []
-    frames = Frames.from_csv(folder / "frames.csv")
-    if len(frames) < 2 or abs(frames.fps / fps - 1.0) < 0.01:
-        return []
-    return [f"{video}: the video says {fps:g} fps, its folder's frames.csv "
-            f"{frames.fps:.3g}: its frames are replayed at the video's own times; give "
-            f"the folder ({folder}) to replay them at frames.csv's"]
+    return (folder / "frames.csv").is_file() and find_video(folder) == video
 
 
 def _recording_video(folder: Path) -> tuple[str, np.ndarray]:
@@ -296,7 +300,12 @@ class DetectingSource:
     def finished(self) -> bool:
         """The source ended and its last frame was taken."""
         with self._cond:
-            return self._done and self._slot is None
+            return self._done and self._slot is None and self.error is None
+
+    @property
+    def error(self) -> BaseException | None:
+        """What stopped the detector or the source, if anything went wrong."""
+        return self._error or self.frames.error
 
     def read(self, timeout_s: float = 0.5) -> CapturedFrame | None:
         """The next detected frame, waiting up to ``timeout_s`` (None: none yet).
@@ -309,8 +318,8 @@ class DetectingSource:
                 self._cond.wait(timeout_s)
             fr, self._slot = self._slot, None
             self._cond.notify_all()
-        if fr is None and self._error is not None:
-            raise self._error
+        if fr is None and self.error is not None:
+            raise self.error
         return fr
 
     def _run(self) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 from optincam.config import LiveConfig, RunConfig, to_dict
 from optincam.io.calibration import Calibration
 from optincam.io.csvio import write_text_atomic
+from optincam.io.errors import InputFileError
 from optincam.live.frames import DetectingSource, FrameSource, is_device
 
 __all__ = ["LiveInputs", "run_live"]
@@ -73,6 +74,35 @@ class _Clock:
         return self.frame_t if self.follow_frames else time.monotonic() - self.t0
 
 
+def _check_inputs(inputs: LiveInputs, config: RunConfig, live: LiveConfig, out: Path,
+                  force: bool) -> None:
+    """Refuse what would silently give wrong output (``ValueError``)."""
+    import shutil
+
+    camera_live = is_device(inputs.camera)
+    if not inputs.pace and (camera_live or inputs.uwb.startswith("serial:")):
+        raise ValueError("--pace none replays files as fast as the pipeline goes: the "
+                         "camera and the UWB input must both be files")
+    if inputs.detections is not None and camera_live:
+        raise ValueError("--detections are a replayed video's saved boxes, by frame "
+                         "number: they cannot stand for a live camera's people")
+    need = float(config.online.delay_s) + live.tick_s
+    if live.history_s < need + 1.0:
+        raise ValueError(f"live.history_s ({live.history_s:g} s) must be at least the "
+                         f"delay plus the tick plus 1 s ({need + 1.0:g} s): a frame is "
+                         "decided from the history that ends delay_s after it")
+    earlier = [out / "live.json", out / "identities.csv", out / "segments"]
+    if any(p.exists() for p in earlier):
+        if not force:
+            raise ValueError(f"{out}: holds an earlier session (live.json, segments/); "
+                             "give another --out, or --force to replace it")
+        for p in earlier + [out / "uwb_raw.log"]:
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+
+
 def _detector(inputs: LiveInputs):  # noqa: ANN202 (a Detector)
     from optincam.io.tables import Detections
     from optincam.vision.detectors import SavedDetections, load_detector
@@ -86,7 +116,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
              live: LiveConfig | None = None, *, serve: tuple[str, int] | None = None,
              events: str | Path | None = None, stop: threading.Event | None = None,
              on_view: Callable[[str], None] | None = None,
-             say: Callable[[str], None] | None = None) -> dict:
+             say: Callable[[str], None] | None = None, force: bool = False) -> dict:
     """Run a live session until the input ends, ``duration_s`` passes or ``stop`` is set.
 
     Args:
@@ -100,6 +130,8 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         stop: Set it to end the session cleanly (the CLI sets it on Ctrl-C / SIGTERM).
         on_view: Called with the live view's address once it serves.
         say: Progress lines.
+        force: Write into an ``out_dir`` that holds an earlier session (its files are
+            removed first; without it such a folder is refused, never overwritten).
 
     Returns:
         The summary written to ``live.json``.
@@ -115,11 +147,8 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     live = live or LiveConfig()
     stop = stop or threading.Event()
     out = Path(out_dir)
+    _check_inputs(inputs, config, live, out, force)
     out.mkdir(parents=True, exist_ok=True)
-    devices = is_device(inputs.camera) or inputs.uwb.startswith("serial:")
-    if not inputs.pace and devices:
-        raise ValueError("--pace none replays files as fast as the pipeline goes: the "
-                         "camera and the UWB input must both be files")
     calib = Calibration.from_json(inputs.calibration)
     m = config.masking
     background = None
@@ -127,17 +156,25 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         from optincam.masking.background import load_background
 
         background = load_background(m.background_image)
+        if (background.shape[1], background.shape[0]) != tuple(calib.camera.image_size):
+            raise InputFileError(m.background_image, f"{background.shape[1]}x"
+                                 f"{background.shape[0]} pixels, but the camera's image "
+                                 f"size is {list(calib.camera.image_size)}")
     clock = _Clock(follow_frames=not inputs.pace)
     camera = FrameSource(inputs.camera, clock, pace=inputs.pace)
     camera.max_queue = max(1, int(math.ceil(live.queue_s * (camera.nominal_fps or 10.0))))
     detector = _detector(inputs)
     frames = DetectingSource(camera, detector)
     uwb = UwbSource(inputs.uwb, clock, raw_log=out / "uwb_raw.log"
-                    if inputs.uwb.startswith("serial:") else None)
+                    if inputs.uwb.startswith("serial:") else None,
+                    clock_offset_s=calib.clock_offset_s)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         masker = make_masker(config)  # box masking where silhouettes are unavailable
     notes = [str(w.message) for w in caught] + camera.notes
+    for note in notes:  # at the start, not only in live.json at the end
+        if say is not None:
+            say(f"warning: {note}")
     session = LiveSession(calib, detector, masker, MaskStyle(m.style),
                           config, live, camera.nominal_fps, background,
                           load_nlos_detector(calib))
@@ -174,7 +211,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         while not stop.is_set():
             if inputs.duration_s is not None and clock() >= inputs.duration_s:
                 break
-            fr = frames.read(timeout_s=0.2)
+            fr = frames.read(timeout_s=0.2)  # raises what stopped the camera or detector
             if fr is None:
                 if frames.finished:
                     break
@@ -277,6 +314,7 @@ def _summary(status: str, inputs: LiveInputs, config: RunConfig, live: LiveConfi
                    "pace": "realtime" if inputs.pace else "none"},
         "config": to_dict(config), "live": to_dict(live), "calibration": calib.to_dict(),
         "counts": {"frames_captured": frames.captured, "frames_dropped": frames.dropped,
+                   "frames_nonincreasing_time": frames.nonincreasing,
                    "frames_processed": session.frames_in,
                    "frames_written": writer.frames_written,
                    "segments": writer.n_segments, "ticks": session.ticks,

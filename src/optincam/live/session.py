@@ -43,15 +43,20 @@ if TYPE_CHECKING:
     from optincam.masking.styles import MaskStyle
     from optincam.vision.detectors import Detector
 
-__all__ = ["BACKGROUND_STEP", "EmittedFrame", "LiveSession"]
+__all__ = ["BACKGROUND_STEP", "BACKGROUND_WARM_UPDATES", "EmittedFrame", "LiveSession"]
 
 #: Grey levels per frame that the live background moves towards each frame's free pixels
-#: (:class:`~optincam.masking.background.RunningMedianBackground`'s ``step``). 4: the
-#: blurred first frame it starts from gives way to the scene within about 2 s at 10 fps
-#: (a 100-level difference in 25 frames; with step 1 the blur of the people present at
-#: the start stayed visible for more than 12 s of a simulated replay), while the pixels
-#: of detected people are not updated at all, so a larger step does not absorb them.
+#: during a pixel's first :data:`BACKGROUND_WARM_UPDATES` free frames
+#: (:class:`~optincam.masking.background.RunningMedianBackground`'s ``warm_step``; 1
+#: after them). 4 for 25 frames: the blurred first frame it starts from gives way to the
+#: scene within about 2.5 s at 10 fps (a 100-level difference; with step 1 throughout
+#: the blur of the people present at the start stayed visible for more than 12 s of a
+#: simulated replay), while afterwards a still person the detector misses takes about
+#: 130 frames to be absorbed (a 140-level difference at step 1), not 33 (a review's
+#: measurement at step 4). Detected people's pixels are never updated.
 BACKGROUND_STEP = 4
+#: See :data:`BACKGROUND_STEP`.
+BACKGROUND_WARM_UPDATES = 25
 
 
 @dataclass
@@ -120,7 +125,8 @@ class LiveSession:
         self._looks = ap.track_online and self._builder.uses_looks
         self._want_hist = ap.link_online or ap.check
         self._background = background
-        self._running_bg = RunningMedianBackground(step=BACKGROUND_STEP) \
+        self._running_bg = RunningMedianBackground(
+            step=1, warm_step=BACKGROUND_STEP, warm_updates=BACKGROUND_WARM_UPDATES) \
             if background is None and style.uses_background else None
         self._frames: deque[tuple[int, float]] = deque()
         self._pending: deque[_Pending] = deque()
@@ -180,8 +186,8 @@ class LiveSession:
         with self._stage("person_tracking"):
             self._builder.update(index, t_s, detections, image if self._looks else None)
         self._frames.append((index, float(t_s)))
-        persons = detections.xyxy[~detections.is_head] if len(detections) else \
-            np.zeros((0, 4))
+        # every detected box, heads too, keeps the background off its pixels
+        persons = detections.xyxy if len(detections) else np.zeros((0, 4))
         self._pending.append(_Pending(index, float(t_s), image, persons))
         self.frames_in += 1
         if t_s - self._last_tick + 1e-9 < self.live.tick_s:
@@ -201,6 +207,8 @@ class LiveSession:
 
     def _window(self, T: float) -> Frames:
         start = T - self.live.history_s
+        if self._pending:  # never past what a frame still waiting needs (after a gap)
+            start = min(start, self._pending[0].t_s - self.live.history_s)
         while self._frames and self._frames[0][1] < start:
             self._frames.popleft()
         # the tag states a second before the window's start (the smoother's first rows)
@@ -316,15 +324,28 @@ class LiveSession:
                 image, n = RevealPlan(rows, opt_out).compose(
                     p.image, hidden_image(p.image, bg, self.style), self.masker, p.index)
             state = _map_state(p, rows, tracklets.select(tracklets.frame == p.index),
-                               states)
+                               states, _shown(rows, opt_out))
             out.append(EmittedFrame(p.index, p.t_s, image, rows, n, state))
             self.frames_out += 1
         return out
 
 
-def _map_state(p: _Pending, ids: Identities, rows: Tracklets, tags: TagTracks) -> dict:
+def _shown(ids: Identities, opt_out: bool) -> np.ndarray:
+    """(N,) bool: the rows the output shows (opt-in: the revealed; opt-out: all but the
+    tagged and the likely tagged, as :class:`~optincam.masking.masker.RevealPlan`)."""
+    from optincam.masking.masker import RevealPlan
+
+    plan = RevealPlan(ids, opt_out)
+    order = np.argsort(ids.frame, kind="stable")
+    shown = np.empty(len(ids), bool)
+    shown[order] = plan._shown
+    return shown
+
+
+def _map_state(p: _Pending, ids: Identities, rows: Tracklets, tags: TagTracks,
+               shown: np.ndarray) -> dict:
     """Where the tags (their latest state at the frame's time) and the frame's people
-    are, for the live view's map."""
+    are, for the live view's map (``shown``: each identity row shown or not)."""
     tag_list = []
     for tag in tags.tag_ids:
         sub = tags.of_tag(tag)
@@ -339,7 +360,7 @@ def _map_state(p: _Pending, ids: Identities, rows: Tracklets, tags: TagTracks) -
         tag = str(ids.tag_id[i]) if i is not None else ""
         x, y = rows.xy_world_m[j]
         people.append({"track_id": int(tid), "x_m": float(x), "y_m": float(y),
-                       "revealed": bool(tag), "tag_id": tag})
+                       "revealed": bool(i is not None and shown[i]), "tag_id": tag})
     return {"t_s": p.t_s, "frame": p.index, "tags": tag_list, "people": people}
 
 

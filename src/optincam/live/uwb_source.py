@@ -415,6 +415,10 @@ class UwbSource:
             spec's ``mapping=`` replaces ``options.mapping``.
         raw_log: File to append every line received from a port to (serial only).
         anchor_id: The anchor of a device format's readings (a uwb.csv has its own).
+        clock_offset_s: A replayed file's ``t_camera = t_uwb + clock_offset_s`` (the
+            calibration's): a reading is released once its camera time has come, so that a
+            decision sees no reading from after ``t + delay`` (devices: unused, their
+            readings are stamped with the session clock).
 
     Raises:
         ValueError: A bad spec or ``options.aoa``.
@@ -422,8 +426,9 @@ class UwbSource:
 
     def __init__(self, spec: str, clock: Callable[[], float], *,
                  options: ReadOptions | None = None, raw_log: Path | None = None,
-                 anchor_id: str = "0") -> None:
+                 anchor_id: str = "0", clock_offset_s: float = 0.0) -> None:
         self.spec = parse_uwb_spec(spec)
+        self.clock_offset_s = float(clock_offset_s)
         options = options or ReadOptions()
         if options.aoa not in AOA_MODES:
             raise ValueError(f"aoa must be one of {', '.join(AOA_MODES)}, got {options.aoa!r}")
@@ -547,14 +552,16 @@ class UwbSource:
         """
         rows = self._replay_rows
         assert rows is not None
-        k = max(self._cursor, int(np.searchsorted(rows.t_s, self._clock(), side="right")))
+        # a reading is due once its camera time (t_uwb + clock offset) has come
+        due = self._clock() - self.clock_offset_s
+        k = max(self._cursor, int(np.searchsorted(rows.t_s, due, side="right")))
         if k > self._cursor:
             part = rows.select(slice(self._cursor, k))
             self._pending.append(part)
             self.stats["measurements"] += len(part)
             self.stats["failed_rounds"] += int(part.failed.sum())
             self._cursor = k
-        return float(rows.t_s[k]) if k < len(rows) else None
+        return float(rows.t_s[k]) + self.clock_offset_s if k < len(rows) else None
 
     def _replay(self) -> None:
         try:
@@ -613,11 +620,10 @@ class UwbSource:
             while not self._stop.is_set():
                 data = port.read(max(1, port.in_waiting))
                 if data:
-                    t = self._clock()
                     *lines, rest = (buf + data).split(b"\n")
                     buf = bytearray(rest)
-                    for raw in lines:
-                        self._line(raw, t)
+                    for raw in lines:  # each line its own stamp: rounds that came in
+                        self._line(raw, self._clock())  # one read stay distinct
                     if lines:
                         last = time.monotonic()
                     if len(buf) > MAX_LINE_BYTES:

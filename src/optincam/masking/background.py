@@ -448,19 +448,29 @@ class RunningMedianBackground:
         margin_frac: Growth of each person box edge as a fraction of its size (default
             :data:`MARGIN_FRAC`).
         margin_px: Growth of each person box edge in pixels (default :data:`MARGIN_PX`).
+        warm_step: Grey levels per update while a pixel has been free fewer than
+            ``warm_updates`` times (None: ``step``): the initialisation gives way fast,
+            and later the slow ``step`` keeps a person the detector misses for a while
+            from being absorbed.
+        warm_updates: See ``warm_step`` (0: no warm-up).
     """
 
     def __init__(self, step: int = 1, init: np.ndarray | None = None,
                  init_blur_frac: float = 0.1, margin_frac: float = MARGIN_FRAC,
-                 margin_px: float = MARGIN_PX) -> None:
+                 margin_px: float = MARGIN_PX, warm_step: int | None = None,
+                 warm_updates: int = 0) -> None:
         if int(step) < 1:
             raise ValueError("step must be >= 1")
         self.step = int(step)
+        self.warm_step = self.step if warm_step is None else int(warm_step)
+        self.warm_updates = int(warm_updates)
+        if self.warm_step < 1 or self.warm_updates < 0:
+            raise ValueError("warm_step must be >= 1 and warm_updates >= 0")
         self.init_blur_frac = float(init_blur_frac)
         self.margin_frac = float(margin_frac)
         self.margin_px = float(margin_px)
         self._b: np.ndarray | None = None if init is None else \
-            np.ascontiguousarray(init, dtype=np.uint8)
+            np.array(init, dtype=np.uint8, copy=True)  # updated in place: never the caller's
         self._n_free: np.ndarray | None = None
 
     @property
@@ -492,6 +502,7 @@ class RunningMedianBackground:
                                                         self.margin_px)
         if self._n_free is None:
             self._n_free = np.zeros((h, w), np.int32)
+        warm = self._n_free < self.warm_updates if self.warm_updates else None
         self._n_free += 1 if occ is None else ~occ
         if self._b is None:
             first = frame_bgr
@@ -505,10 +516,14 @@ class RunningMedianBackground:
         else:
             # b += step * sign(frame - b) on the free pixels, saturating at 0 and 255:
             # OpenCV's saturating uint8 arithmetic, a few passes over the image
-            free = None if occ is None else (~occ).view(np.uint8)
-            step = (float(min(self.step, 255)),) * 4  # a scalar per channel
-            up = cv2.min(cv2.compare(frame_bgr, self._b, cv2.CMP_GT), step)
-            down = cv2.min(cv2.compare(frame_bgr, self._b, cv2.CMP_LT), step)
-            cv2.add(self._b, up, dst=self._b, mask=free)
-            cv2.subtract(self._b, down, dst=self._b, mask=free)
+            free = np.ones((h, w), bool) if occ is None else ~occ
+            gt = cv2.compare(frame_bgr, self._b, cv2.CMP_GT)
+            lt = cv2.compare(frame_bgr, self._b, cv2.CMP_LT)
+            parts = [(free, self.step)] if warm is None or not warm.any() else \
+                [(free & ~warm, self.step), (free & warm, self.warm_step)]
+            for where, step in parts:
+                k = (float(min(step, 255)),) * 4  # a scalar per channel
+                m = where.view(np.uint8)
+                cv2.add(self._b, cv2.min(gt, k), dst=self._b, mask=m)
+                cv2.subtract(self._b, cv2.min(lt, k), dst=self._b, mask=m)
         return self._b.copy()
