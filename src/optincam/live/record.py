@@ -9,7 +9,8 @@ in view. Nothing is dropped while the writer keeps up (each frame taken is writt
 ``frames.csv`` holds each written frame's time, so a camera's uneven rate is kept.
 
 The folder is built as ``OUT.partial`` and renamed to ``OUT`` when the recording ends
-(the input's end, ``duration_s``, or ``stop``); a crash leaves only the partial folder.
+(the input's end, ``duration_s``, or ``stop``). Where the camera or the device fails
+mid-walk, the partial folder keeps what was taken (video, ``frames.csv``, ``uwb.csv``).
 """
 
 from __future__ import annotations
@@ -98,6 +99,14 @@ def record(camera: str, uwb: str, camera_model: str | Path, out_dir: str | Path,
                 chunks.append(r)
         if (r := source.poll()) is not None:
             chunks.append(r)
+    except BaseException:
+        # the camera or the device failed mid-walk: what was taken stays usable in the
+        # partial folder (video, frames.csv, uwb.csv), which the error names
+        if writer is not None:
+            writer.release()
+            writer = None
+        _write_tables(part, times, chunks)
+        raise
     finally:
         frames.stop()
         source.stop()
@@ -106,21 +115,29 @@ def record(camera: str, uwb: str, camera_model: str | Path, out_dir: str | Path,
     return _finish(part, out, cam, camera_model, times, chunks, source, force)
 
 
+def _write_tables(part: Path, times: list[float], chunks: list[UwbReadings]) -> None:
+    """``frames.csv`` and ``uwb.csv`` of what was recorded, where there is any."""
+    from optincam.live.uwb_source import concat_readings
+
+    if times:
+        t = np.asarray(times)
+        Frames(frame=np.arange(len(t)), t_s=t).to_csv(part / "frames.csv")
+    if chunks:
+        concat_readings(chunks).to_csv(part / "uwb.csv")
+
+
 def _finish(part: Path, out: Path, cam: CameraModel, camera_model: str | Path,
             times: list[float], chunks: list[UwbReadings], source, force: bool  # noqa: ANN001
             ) -> dict:
     """Write ``frames.csv``, ``uwb.csv`` and ``camera.json``, check the folder loads, and
     rename it into place."""
-    from optincam.live.uwb_source import concat_readings
-
     if not times:
         raise InputFileError(part, "no frame was recorded")
     if not chunks:
         raise InputFileError(part, "no UWB reading was recorded (is the device sending?)")
+    _write_tables(part, times, chunks)
     t = np.asarray(times)
-    Frames(frame=np.arange(len(t)), t_s=t).to_csv(part / "frames.csv")
-    readings = concat_readings(chunks)
-    readings.to_csv(part / "uwb.csv")
+    readings = UwbReadings.from_csv(part / "uwb.csv")
     shutil.copyfile(camera_model, part / "camera.json")
     load_recording(part, need_video=True)  # what calibrate will read
     if out.exists() and force:

@@ -18,6 +18,7 @@ import math
 import threading
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -235,6 +236,8 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     finally:
         frames.stop()
         uwb.stop()
+        if outs.player is not None:
+            outs.player.close()
         if view is not None:
             view.stop()
         if outs.ev is not None and outs.ev.name != "<stdout>":
@@ -247,6 +250,56 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
     return summary
 
 
+class _ViewPlayer:
+    """Plays the decided frames out to the live view at their own pace: a tick decides a
+    second of frames at once, and published at once the browser would see one of them
+    and then a frozen picture. Each frame is published at the time of the first frame of
+    the play plus its time after it (a tick later than it was decided, at most); where
+    the player falls behind by more than ``slack_s`` it restarts from the newest frame.
+
+    Args:
+        view: The :class:`~optincam.live.view.LiveView`.
+        slack_s: How far behind the player may fall before it skips ahead.
+    """
+
+    def __init__(self, view, slack_s: float) -> None:  # noqa: ANN001
+        self.view, self.slack_s = view, float(slack_s)
+        self._items: deque[tuple[float, np.ndarray, dict]] = deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="optincam-view", daemon=True)
+        self._thread.start()
+
+    def put(self, t_s: float, image: np.ndarray, state: dict) -> None:
+        with self._cond:
+            self._items.append((t_s, image, state))
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        base: tuple[float, float] | None = None  # (wall time, frame time) of the play
+        while True:
+            with self._cond:
+                while not self._items and not self._stop:
+                    self._cond.wait(0.5)
+                if self._stop:
+                    return
+                t, image, state = self._items.popleft()
+                behind = self._items[-1][0] - t if self._items else 0.0
+            now = time.monotonic()
+            if base is None or behind > self.slack_s or t < base[1]:
+                base = (now, t)
+            wait = base[0] + (t - base[1]) - now
+            if wait > 0:
+                time.sleep(min(wait, self.slack_s))
+            self.view.publish(image, state)
+
+
 class _Outputs:
     """Where each decided frame goes: the segment, the events stream, the live view; and
     how long after it was taken it went (paced or live inputs)."""
@@ -256,6 +309,8 @@ class _Outputs:
         self.writer, self.view, self.ev = writer, view, ev
         self.session, self.frames, self.clock, self.timed = session, frames, clock, timed
         self.latency_s: list[float] = []
+        self.player = _ViewPlayer(view, 2.0 * session.live.tick_s + 0.5) \
+            if view is not None and timed else None
 
     def deliver(self, emitted: list) -> None:
         from optincam.io.events import identity_events
@@ -268,7 +323,9 @@ class _Outputs:
                 for item in identity_events(e.identities):
                     self.ev.write(json.dumps(item, allow_nan=False) + "\n")
                 self.ev.flush()
-            if self.view is not None:
+            if self.player is not None:
+                self.player.put(e.t_s, e.image, self._state(e))
+            elif self.view is not None:
                 self.view.publish(e.image, self._state(e))
 
     def _state(self, e) -> dict:  # noqa: ANN001
