@@ -94,7 +94,9 @@ class SegmentWriter:
                    ).to_csv(self._name("identities", k, ".csv"))
         self._all_ids.append(ids)
         video = self._name("masked", k, ".mp4")
-        self._name(".masked", k, ".part.mp4").replace(video)
+        part = self._name(".masked", k, ".part.mp4")
+        _sync_or_fail(part, n)
+        part.replace(video)
         self.n_segments += 1
         self._index, self._times, self._ids = [], [], []
         return video
@@ -105,6 +107,19 @@ class SegmentWriter:
         ids = Identities.concat(self._all_ids) if self._all_ids else _no_identities()
         ids.to_csv(Path(out_dir) / "identities.csv")
         return ids
+
+
+def _sync_or_fail(path: Path, n_frames: int) -> None:
+    """Flush ``path`` to the disk before it is renamed into place (a power cut then leaves
+    no empty "whole" segment); an empty file for frames written is an error (OpenCV's
+    writer fails silently on a full disk)."""
+    import os
+
+    size = path.stat().st_size if path.exists() else 0
+    if n_frames and size == 0:
+        raise OSError(f"{path}: the segment's video was not written (is the disk full?)")
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
 
 
 def _no_identities() -> Identities:
