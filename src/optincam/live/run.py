@@ -173,6 +173,9 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         warnings.simplefilter("always")
         masker = make_masker(config)  # box masking where silhouettes are unavailable
     notes = [str(w.message) for w in caught] + camera.notes
+    if config.detect_every != 1:
+        notes.append(f"detect_every {config.detect_every} is a setting of run; live "
+                     "detects every frame it takes (a slow machine drops frames instead)")
     for note in notes:  # at the start, not only in live.json at the end
         if say is not None:
             say(f"warning: {note}")
