@@ -75,6 +75,20 @@ class _Clock:
         return self.frame_t if self.follow_frames else time.monotonic() - self.t0
 
 
+#: Memory for the frames waiting for their decision above which ``live`` warns, bytes
+#: (2 GiB: a quarter of a small 8-GB machine; a 1080p camera at 30 fps with a 10-s delay
+#: needs about 2 GB).
+WAITING_WARN_BYTES = 2 * 2**30
+
+
+def _waiting_bytes(calib: Calibration, config: RunConfig, live: LiveConfig,
+                   fps: float) -> float:
+    """Bytes of the frames that wait for their decision (delay + tick + queue)."""
+    w, h = calib.camera.image_size
+    seconds = float(config.online.delay_s) + live.tick_s + live.queue_s
+    return seconds * fps * w * h * 3
+
+
 def _check_inputs(inputs: LiveInputs, config: RunConfig, live: LiveConfig, out: Path,
                   force: bool) -> None:
     """Refuse what would silently give wrong output (``ValueError``)."""
@@ -173,6 +187,11 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
         warnings.simplefilter("always")
         masker = make_masker(config)  # box masking where silhouettes are unavailable
     notes = [str(w.message) for w in caught] + camera.notes
+    waiting = _waiting_bytes(calib, config, live, camera.nominal_fps or 30.0)
+    if waiting > WAITING_WARN_BYTES:
+        notes.append(f"frames wait {config.online.delay_s + live.tick_s:g} s for their "
+                     f"decision at full resolution: about {waiting / 2**30:.1f} GiB of "
+                     "memory (a shorter --delay or a smaller camera resolution needs less)")
     if config.detect_every != 1:
         notes.append(f"detect_every {config.detect_every} is a setting of run; live "
                      "detects every frame it takes (a slow machine drops frames instead)")
