@@ -8,12 +8,14 @@ on the same data:
 
 * per frame, as it arrives: detection and the person tracker
   (:class:`~optincam.vision.tracking.TrackletBuilder`, the tracker's looks from the
-  frame's image);
-* every ``tick_s`` (:class:`~optincam.config.LiveConfig`), over the last ``history_s``:
-  the tracklets' final rows, their ground positions, the rows' looks (computed once, when
-  their frame is decided), the causal re-linking of fragments, the tag filter and
-  fixed-lag smoother, the carrier model with lag ``delay_s`` and the causal appearance
-  check; the frames up to ``T - delay_s`` not yet decided are then masked and emitted.
+  frame's image); per reading, as it arrives: the tag filter
+  (:class:`~optincam.uwb.tracker.TagTracker`);
+* every ``tick_s`` (:class:`~optincam.config.LiveConfig`), over the last ``history_s``
+  before the oldest frame still waiting: the tracklets' final rows, their ground
+  positions, the rows' looks (computed once, when their frame is decided), the causal
+  re-linking of fragments, the tag states' fixed-lag smoothers, the carrier model with
+  lag ``delay_s`` and the causal appearance check; the frames up to ``T - delay_s`` not
+  yet decided are then masked and emitted.
 
 Every online stage is causal with the delay (a frame's decision depends on nothing after
 ``t + delay_s``), so over a history at least as long as the input a session decides every
