@@ -234,7 +234,9 @@ def test_short_clip_runs_end_to_end_with_the_detector(tmp_path, monkeypatch):
     assert (tmp_path / "run" / "masked_frames.csv").read_text() == \
         (tmp_path / "ref" / "masked_frames.csv").read_text()
 
-    monkeypatch.setattr(pipeline, "FRAME_CACHE_MAX_BYTES", 0)
+    from optincam.vision import video
+
+    monkeypatch.setattr(video, "FRAME_CACHE_MAX_BYTES", 0)
     res2 = pipeline.run_recording(rec, rec / "calibration_true.json", tmp_path / "run2",
                                   online=True, detector_path="yolox_nano")
     assert res2.summary["video"]["frames_in_memory"] == 0

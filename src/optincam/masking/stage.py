@@ -1,7 +1,7 @@
 """Stage 4 of ``optincam run``: the masker the configuration asks for, the background and
 ``masked.mp4`` (with ``background.png``), decoding the video at most once more.
 
-:func:`write_masked_video` reuses the frames detection kept (``pipeline.FrameStore``);
+:func:`write_masked_video` reuses the frames detection kept (``vision.video.FrameStore``);
 :func:`make_masker` builds the silhouette masker where its model and runtime are
 installed and falls back to boxes with a warning ``run.json`` records.
 """
@@ -21,7 +21,8 @@ from optincam.io.tables import Frames, Identities
 if TYPE_CHECKING:
     from optincam.config import RunConfig
     from optincam.masking.masker import Masker
-    from optincam.pipeline import FrameStore, Progress
+    from optincam.pipeline import Progress
+    from optincam.vision.video import FrameStore
 
 __all__ = ["clean_background", "make_masker", "write_image_atomic", "write_masked_video"]
 
@@ -72,7 +73,7 @@ def write_masked_video(recording: Recording, identities: Identities, out_path: P
     """
     from optincam.masking.masker import RevealPlan, decoded_frames, write_masked
     from optincam.masking.styles import MaskStyle
-    from optincam.pipeline import FrameStore, decode_into
+    from optincam.vision.video import FrameStore, decode_into
 
     assert recording.video_path is not None
     m = config.masking
