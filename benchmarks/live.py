@@ -47,8 +47,6 @@ from optincam.vision.detectors import KNOWN_MODELS, default_models_dir
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 PETS = SHARED / "data" / "pets2009_s2l1"
-#: The session's settings (``--tick``, ``--history``; else the defaults).
-LIVE = LiveConfig()
 
 
 def _run_online(rec: Path, out: Path, config: RunConfig, detector: str | None
@@ -65,27 +63,27 @@ def _scores(ids: Identities, rec: Path) -> tuple[float, float]:
     return ev["recall"], ev["misidentification_rate"]
 
 
-def _live(rec: Path, out: Path, config: RunConfig, detector: str | None, pace: bool,
-          duration: float | None = None) -> dict:
+def _live(rec: Path, out: Path, config: RunConfig, live: LiveConfig, detector: str | None,
+          pace: bool, duration: float | None = None) -> dict:
     inputs = LiveInputs(camera=str(rec), uwb=str(rec / "uwb.csv"),
                         calibration=rec / "calibration_true.json", detector=detector,
                         detections=None if detector else rec / "detections.csv",
                         pace=pace, duration_s=duration)
     t0 = time.perf_counter()
-    s = run_live(inputs, out, config, LIVE)
+    s = run_live(inputs, out, config, live)
     s["wall_s"] = time.perf_counter() - t0
     return s
 
 
-def _report(name: str, rec: Path, work: Path, config: RunConfig, detector: str | None,
-            duration: float | None) -> None:
+def _report(name: str, rec: Path, work: Path, config: RunConfig, live: LiveConfig,
+            detector: str | None, duration: float | None) -> None:
     fps_run, ids_run = _run_online(rec, work / f"{name}_run", config, detector)
-    fast = _live(rec, work / f"{name}_fast", config, detector, pace=False)
+    fast = _live(rec, work / f"{name}_fast", config, live, detector, pace=False)
     c = fast["counts"]
     (r_run, w_run), (r_live, w_live) = _scores(ids_run, rec), _scores(
         Identities.from_csv(work / f"{name}_fast" / "identities.csv"), rec)
     print(f"{name}: recall run --online {r_run:.3f} (wrong {w_run:.2%}), live over its "
-          f"{LIVE.history_s:g} s history {r_live:.3f} (wrong {w_live:.2%})")
+          f"{live.history_s:g} s history {r_live:.3f} (wrong {w_live:.2%})")
     fps_live = c["frames_processed"] / fast["wall_s"]
     ticks = max(c["ticks"], 1)
     per_tick = {k: 1000 * v / ticks for k, v in fast["timings_s"].items()}
@@ -93,7 +91,8 @@ def _report(name: str, rec: Path, work: Path, config: RunConfig, detector: str |
           f"({c['frames_processed']} frames, {ticks} ticks, masking "
           f"{fast['masking_mode']}); stage ms per tick: "
           + ", ".join(f"{k} {v:.0f}" for k, v in per_tick.items()))
-    real = _live(rec, work / f"{name}_real", config, detector, pace=True, duration=duration)
+    real = _live(rec, work / f"{name}_real", config, live, detector, pace=True,
+                 duration=duration)
     r = real["counts"]
     drop = r["frames_dropped"] / max(r["frames_captured"], 1)
     lat = real["latency_s"] or {"median": float("nan"), "p95": float("nan")}
@@ -123,20 +122,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--history", type=float, default=None, help="LiveConfig.history_s")
     p.add_argument("--only", choices=("sim", "pets"), default=None)
     args = p.parse_args(argv)
-    global LIVE
-    LIVE = LiveConfig(**{k: v for k, v in (("tick_s", args.tick),
+    live = LiveConfig(**{k: v for k, v in (("tick_s", args.tick),
                                            ("history_s", args.history)) if v is not None})
     c = RunConfig()
     config = replace(c, online=replace(c.online, delay_s=args.delay))
-    print(f"{os.cpu_count()} CPUs; delay {args.delay} s; {LIVE}")
+    print(f"{os.cpu_count()} CPUs; delay {args.delay} s; {live}")
     with tempfile.TemporaryDirectory(prefix="optincam_live_bench_") as tmp:
         work = Path(tmp)
-        scene = simulate(SceneConfig(n_people=args.people, n_tags=args.tags,
-                                     duration_s=args.seconds),
-                         np.random.default_rng(args.seed))
-        scene.write(work / "sim", person_ids=False)
         if args.only != "pets":
-            _report("sim", work / "sim", work, config, None, None)
+            scene = simulate(SceneConfig(n_people=args.people, n_tags=args.tags,
+                                         duration_s=args.seconds),
+                             np.random.default_rng(args.seed))
+            scene.write(work / "sim", person_ids=False)
+            _report("sim", work / "sim", work, config, live, None, None)
         if args.only == "sim":
             return 0
         model = default_models_dir() / KNOWN_MODELS["yolox_nano"]
@@ -146,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         rec = make_pets_recording(PETS, work / "pets", 2, np.random.default_rng(args.seed))
         info = json.loads((rec / "pets.json").read_text())
         print(f"pets: {info['frames']} frames at {info['fps']} fps")
-        _report("pets", rec, work, config, "yolox_nano", args.pets_seconds)
+        _report("pets", rec, work, config, live, "yolox_nano", args.pets_seconds)
     return 0
 
 

@@ -50,6 +50,7 @@ class Progress:
 def _cmd_run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from optincam.cli.options import with_masking_options
     from optincam.config import RunConfig
     from optincam.pipeline import run_recording
 
@@ -65,12 +66,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         config = replace(config, matcher=args.matcher)
     if args.debug_video:
         config = replace(config, masking=replace(config.masking, debug_video=True))
-    masking = {k: v for k, v in (("mode", args.masking), ("style", args.style),
-                                  ("background_image", args.background)) if v is not None}
-    if args.opt_out:
-        masking["opt_out"] = True
-    if masking:
-        config = replace(config, masking=replace(config.masking, **masking))
+    config = with_masking_options(config, args)
     result = run_recording(args.recording, args.calibration, args.out, online=args.online,
                            detector_path=args.detector, config=config,
                            write_video=not args.no_video, progress=Progress(args.quiet),
@@ -155,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "recording's UWB clock")
     c.set_defaults(func=_cmd_calibrate)
 
+    from optincam.cli.options import add_masking_options
+
     r = sub.add_parser("run", help="the pipeline: tag tracks, tracklets, identities, video")
     r.add_argument("recording", help="recording folder")
     r.add_argument("--calibration", required=True, help="calibration.json")
@@ -170,17 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(the paper's program, Eq. 2-5, with the calibration's c_th/u_th) "
                         "or rules (the assignment with privacy rules)")
     r.add_argument("--debug-video", action="store_true", help="also write debug.mp4")
-    r.add_argument("--masking", choices=("auto", "silhouette", "box"), default=None,
-                   help="reveal each shown person's silhouette (inside their box) or their "
-                        "whole box (default auto: silhouette where the model and "
-                        "ai-edge-litert are installed)")
-    r.add_argument("--style", choices=("background", "blur", "pixelate", "fill"),
-                   default=None, help="what hidden pixels show (default background)")
-    r.add_argument("--background", metavar="IMAGE", default=None,
-                   help="a clean image of the scene without people, for the hidden pixels "
-                        "(default: built from pixels no detected person covers)")
-    r.add_argument("--opt-out", action="store_true",
-                   help="mask the tagged people and show everyone else")
+    add_masking_options(r)
     r.add_argument("--events", metavar="FILE|-", default=None,
                    help="also write every identity row as a JSON line (frame, t_s, "
                         "track_id, revealed, tag_id, confidence, xyxy) to FILE, or to "

@@ -8,6 +8,8 @@ import sys
 import threading
 from dataclasses import replace
 
+from optincam.cli.options import add_masking_options, with_masking_options
+
 __all__ = ["add_parser", "add_record_parser"]
 
 EPILOG = """\
@@ -68,15 +70,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--queue", type=float, default=None, metavar="S",
                    help="frames waiting for the pipeline, at most S seconds' worth "
                         "(default 0.5; the oldest are dropped beyond it)")
-    p.add_argument("--masking", choices=("auto", "silhouette", "box"), default=None,
-                   help="reveal silhouettes or whole boxes (default auto)")
-    p.add_argument("--style", choices=("background", "blur", "pixelate", "fill"),
-                   default=None, help="what hidden pixels show (default background)")
-    p.add_argument("--background", metavar="IMAGE", default=None,
-                   help="a clean image of the scene (default: a running median of the "
-                        "pixels no detected person covers)")
-    p.add_argument("--opt-out", action="store_true",
-                   help="mask the tagged people and show everyone else")
+    add_masking_options(p)
     p.add_argument("--events", metavar="FILE|-", default=None,
                    help="every decided row as a JSON line, to FILE or standard output (-)")
     p.add_argument("--force", action="store_true",
@@ -145,12 +139,7 @@ def _configs(args: argparse.Namespace):  # noqa: ANN202
         if args.delay < 0:
             raise ValueError("--delay must be >= 0")
         config = replace(config, online=replace(config.online, delay_s=args.delay))
-    masking = {k: v for k, v in (("mode", args.masking), ("style", args.style),
-                                  ("background_image", args.background)) if v is not None}
-    if args.opt_out:
-        masking["opt_out"] = True
-    if masking:
-        config = replace(config, masking=replace(config.masking, **masking))
+    config = with_masking_options(config, args)
     live = LiveConfig(**{k: v for k, v in (("segment_s", args.segment),
                                            ("history_s", args.history),
                                            ("tick_s", args.tick),

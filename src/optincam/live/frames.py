@@ -25,7 +25,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,20 @@ from optincam.io.errors import InputFileError
 #: (a camera that is unplugged or a stream that stalls: the session ends with an error
 #: rather than waiting for ever; several seconds covers a stream's reconnection).
 STALL_TIMEOUT_S = 10.0
+
+
+@dataclass
+class SessionClock:
+    """The session clock of ``live`` and ``record``: real time since ``t0`` (set when the
+    capture starts), or, for an unpaced replay (``follow_frames``), the time of the latest
+    frame taken (``frame_t``)."""
+
+    follow_frames: bool
+    t0: float = field(default_factory=time.monotonic)
+    frame_t: float = 0.0
+
+    def __call__(self) -> float:
+        return self.frame_t if self.follow_frames else time.monotonic() - self.t0
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from optincam.io.errors import InputFileError
 from optincam.io.jsonio import read_camera
 from optincam.io.recording import load_recording
 from optincam.io.tables import Frames, UwbReadings
-from optincam.live.frames import FrameSource, is_device
+from optincam.live.frames import FrameSource, SessionClock, is_device
 
 __all__ = ["record"]
 
@@ -56,7 +56,6 @@ def record(camera: str, uwb: str, camera_model: str | Path, out_dir: str | Path,
             recorded.
         FileExistsError: ``out_dir`` exists and ``force`` is False.
     """
-    from optincam.live.run import _Clock
     from optincam.live.uwb_source import UwbSource
     from optincam.masking.masker import open_writer
 
@@ -70,7 +69,7 @@ def record(camera: str, uwb: str, camera_model: str | Path, out_dir: str | Path,
     part = out.with_name(out.name + ".partial")
     shutil.rmtree(part, ignore_errors=True)
     part.mkdir(parents=True)
-    clock = _Clock(follow_frames=not pace)
+    clock = SessionClock(follow_frames=not pace)
     frames = FrameSource(camera, clock, pace=pace)
     source = UwbSource(uwb, clock, raw_log=part / "uwb_raw.log"
                        if uwb.startswith("serial:") else None)

@@ -20,7 +20,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
@@ -30,7 +30,7 @@ from optincam.config import LiveConfig, RunConfig, to_dict
 from optincam.io.calibration import Calibration
 from optincam.io.csvio import write_text_atomic
 from optincam.io.errors import InputFileError
-from optincam.live.frames import DetectingSource, FrameSource, is_device
+from optincam.live.frames import DetectingSource, FrameSource, SessionClock, is_device
 
 __all__ = ["LiveInputs", "run_live"]
 
@@ -60,19 +60,6 @@ class LiveInputs:
     detections: str | Path | None = None
     pace: bool = True
     duration_s: float | None = None
-
-
-@dataclass
-class _Clock:
-    """The session clock: real time since the start, or (unpaced replay) the time of the
-    latest frame taken."""
-
-    follow_frames: bool
-    t0: float = field(default_factory=time.monotonic)
-    frame_t: float = 0.0
-
-    def __call__(self) -> float:
-        return self.frame_t if self.follow_frames else time.monotonic() - self.t0
 
 
 #: Memory for the frames waiting for their decision above which ``live`` warns, bytes
@@ -175,7 +162,7 @@ def run_live(inputs: LiveInputs, out_dir: str | Path, config: RunConfig | None =
             raise InputFileError(m.background_image, f"{background.shape[1]}x"
                                  f"{background.shape[0]} pixels, but the camera's image "
                                  f"size is {list(calib.camera.image_size)}")
-    clock = _Clock(follow_frames=not inputs.pace)
+    clock = SessionClock(follow_frames=not inputs.pace)
     camera = FrameSource(inputs.camera, clock, pace=inputs.pace)
     camera.max_queue = max(1, int(math.ceil(live.queue_s * (camera.nominal_fps or 10.0))))
     detector = _detector(inputs)
@@ -327,7 +314,7 @@ class _Outputs:
     how long after it was taken it went (paced or live inputs)."""
 
     def __init__(self, writer, view, ev: TextIO | None, session, frames: FrameSource,  # noqa: ANN001
-                 clock: _Clock, timed: bool) -> None:
+                 clock: SessionClock, timed: bool) -> None:
         self.writer, self.view, self.ev = writer, view, ev
         self.session, self.frames, self.clock, self.timed = session, frames, clock, timed
         self.latency_s: list[float] = []
@@ -380,7 +367,7 @@ def _open_events(events: str | Path | None) -> TextIO | None:
 
 def _summary(status: str, inputs: LiveInputs, config: RunConfig, live: LiveConfig,
              calib: Calibration, frames: FrameSource, uwb, session, writer,  # noqa: ANN001
-             clock: _Clock) -> dict:
+             clock: SessionClock) -> dict:
     from optincam import __version__
 
     elapsed = clock()

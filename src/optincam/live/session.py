@@ -53,9 +53,10 @@ __all__ = ["BACKGROUND_STEP", "BACKGROUND_WARM_UPDATES", "EmittedFrame", "LiveSe
 #: after them). 4 for 25 frames: the blurred first frame it starts from gives way to the
 #: scene within about 2.5 s at 10 fps (a 100-level difference; with step 1 throughout
 #: the blur of the people present at the start stayed visible for more than 12 s of a
-#: simulated replay), while afterwards a still person the detector misses takes about
-#: 130 frames to be absorbed (a 140-level difference at step 1), not 33 (a review's
-#: measurement at step 4). Detected people's pixels are never updated.
+#: simulated replay), while afterwards a still person the detector misses, 140 levels
+#: off the background, takes 140 frames to be absorbed rather than 35 at step 4 (one
+#: level per update: ``tests/masking/test_masking_background.py``). Detected people's
+#: pixels are never updated.
 BACKGROUND_STEP = 4
 #: See :data:`BACKGROUND_STEP`.
 BACKGROUND_WARM_UPDATES = 25
@@ -225,23 +226,14 @@ class LiveSession:
         return Frames(frame=fr, t_s=ts)
 
     def _tag_tracks(self) -> TagTracks:
-        """The window's tag states with the online smoothers' columns (as
-        :func:`optincam.uwb.tracker.track_tags_with_report` adds them)."""
-        from optincam.uwb.tracker import REFINED_COLUMNS, add_smoothed_columns
+        """The window's tag states with the online smoothers' columns (as ``run``'s)."""
+        from optincam.uwb.tracker import smoothed_tracks
 
         if not self._tags:
             return TagTracks.empty()
-        tracks = TagTracks.concat([t for t, _ in self._tags])
-        c = self._uwb_config
-        if c.smoother != "rts":
-            return tracks
-        history = FilterHistory.concat([h for _, h in self._tags])
-        lag = math.inf if c.smoother_lag_s is None else float(c.smoother_lag_s)
-        tracks = add_smoothed_columns(tracks, history, lag)
-        if c.refine_lag_s is not None:
-            tracks = add_smoothed_columns(tracks, history, float(c.refine_lag_s),
-                                          REFINED_COLUMNS)
-        return tracks
+        return smoothed_tracks(TagTracks.concat([t for t, _ in self._tags]),
+                               FilterHistory.concat([h for _, h in self._tags]),
+                               self._uwb_config)
 
     def _tick(self, T: float, final: bool) -> list[EmittedFrame]:
         from optincam.pipeline import make_identities
@@ -323,25 +315,14 @@ class LiveSession:
                     boxes = np.concatenate([rows.xyxy, p.boxes]) if len(p.boxes) \
                         else rows.xyxy
                     bg = self._running_bg.update(p.image, boxes)
-                image, n = RevealPlan(rows, opt_out).compose(
-                    p.image, hidden_image(p.image, bg, self.style), self.masker, p.index)
+                plan = RevealPlan(rows, opt_out)
+                image, n = plan.compose(p.image, hidden_image(p.image, bg, self.style),
+                                        self.masker, p.index)
             state = _map_state(p, rows, tracklets.select(tracklets.frame == p.index),
-                               states, _shown(rows, opt_out))
+                               states, plan.shown)
             out.append(EmittedFrame(p.index, p.t_s, image, rows, n, state))
             self.frames_out += 1
         return out
-
-
-def _shown(ids: Identities, opt_out: bool) -> np.ndarray:
-    """(N,) bool: the rows the output shows (opt-in: the revealed; opt-out: all but the
-    tagged and the likely tagged, as :class:`~optincam.masking.masker.RevealPlan`)."""
-    from optincam.masking.masker import RevealPlan
-
-    plan = RevealPlan(ids, opt_out)
-    order = np.argsort(ids.frame, kind="stable")
-    shown = np.empty(len(ids), bool)
-    shown[order] = plan._shown
-    return shown
 
 
 def _map_state(p: _Pending, ids: Identities, rows: Tracklets, tags: TagTracks,

@@ -169,6 +169,8 @@ class RevealPlan:
         identities: The matching result.
         opt_out: Mask the tagged and show everyone else.
         hide_posterior: Opt-out's threshold (see :data:`OPT_OUT_HIDE_POSTERIOR`).
+        shown: (N,) bool, set from the others: which identity rows the output shows, in
+            the identities' order.
     """
 
     identities: Identities
@@ -181,6 +183,7 @@ class RevealPlan:
         if self.opt_out:
             conf = np.nan_to_num(ids.confidence, nan=1.0)
             shown = ~(ids.revealed | (conf >= self.hide_posterior))
+        object.__setattr__(self, "shown", shown)
         order = np.argsort(ids.frame, kind="stable")
         object.__setattr__(self, "_frame", ids.frame[order])
         object.__setattr__(self, "_shown", shown[order])

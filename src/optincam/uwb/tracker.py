@@ -817,17 +817,26 @@ def track_tags_with_report(readings: UwbReadings, calibration: Calibration,
                            ) -> tuple[TagTracks, TrackingReport]:
     """:func:`track_tags` and the counts of what it did."""
     config = UwbTrackerConfig() if config is None else config
-    smooth = config.smoother == "rts"
-    tracker = TagTracker(calibration, config, nlos, record_history=smooth)
+    tracker = TagTracker(calibration, config, nlos,
+                         record_history=config.smoother == "rts")
     tracks = tracker.update(readings)
-    if smooth:
-        lag = math.inf if config.smoother_lag_s is None else float(config.smoother_lag_s)
-        history = tracker.history()
-        tracks = add_smoothed_columns(tracks, history, lag)
-        if config.refine_lag_s is not None:
-            tracks = add_smoothed_columns(tracks, history, float(config.refine_lag_s),
-                                          REFINED_COLUMNS)
-    return tracks, tracker.report
+    return smoothed_tracks(tracks, tracker.history(), config), tracker.report
+
+
+def smoothed_tracks(tracks: TagTracks, history: FilterHistory,
+                    config: UwbTrackerConfig) -> TagTracks:
+    """``tracks`` with the smoothed columns ``config`` asks for (``smoother`` ``rts``:
+    :data:`SMOOTH_COLUMNS` over ``smoother_lag_s``, and :data:`REFINED_COLUMNS` over
+    ``refine_lag_s`` where set); ``history`` is the filter's, row-aligned with
+    ``tracks``."""
+    if config.smoother != "rts":
+        return tracks
+    lag = math.inf if config.smoother_lag_s is None else float(config.smoother_lag_s)
+    tracks = add_smoothed_columns(tracks, history, lag)
+    if config.refine_lag_s is not None:
+        tracks = add_smoothed_columns(tracks, history, float(config.refine_lag_s),
+                                      REFINED_COLUMNS)
+    return tracks
 
 
 def track_tags(readings: UwbReadings, calibration: Calibration,
